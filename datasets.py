@@ -1,0 +1,592 @@
+# docs: docs/cwm_plsm.md#datasets
+"""Offline transition datasets for the PLSM contrastive world-model experiments (Saanum et al. 2024, Sec. 4).
+
+This is the one module the scripts share. Every dataset is a function that returns an ``Episodes`` record of numpy
+arrays, is deterministic given its seed, and is cached under a data directory keyed by every generation parameter.
+
+Storage is compact: one uint8 frame per time step and episode, ``frames[e, i]`` of shape ``(C, H, W)``. The
+observation at step ``t`` stacks ``stack`` frames newest first, as c-swm does for Atari (``concat(f_t, f_{t-1})``):
+``obs_t = concat(frames[e, t + stack - 1], ..., frames[e, t])``. An episode of ``T`` transitions holds
+``T + stack`` frames and ``T`` actions; action ``actions[e, t]`` takes ``obs_t`` to ``obs_{t+1}``.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import hashlib
+import json
+import os
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+CACHE_VERSION = 1  # bump when a generator's output changes, so old caches are not reused
+GRID = 5  # c-swm's BlockPushing grid is 5 x 5 cells of 10 px: 50 x 50 images
+CELL = 10
+DIRECTIONS = np.array([(-1, 0), (0, 1), (1, 0), (0, -1)])  # (row, col) steps: up, right, down, left, as c-swm
+# c-swm colours shapes with matplotlib's Set1 at i / 9, which for 9 objects is Set1's 9 entries in order.
+SET1 = ["#e41a1c", "#377eb8", "#4daf4a", "#984ea3", "#ff7f00", "#ffff33", "#a65628", "#f781bf", "#999999"]
+# c-swm's five cube colours (purple, green, orange, blue, brown), then four more so that 9 cubes are distinct.
+CUBE_COLORS = ["#800080", "#008000", "#ffa500", "#0000ff", "#a52a2a", "#ff0000", "#00ffff", "#ffd700", "#ff00ff"]
+ATARI = {  # c-swm's Atari protocol: game id, frameskip, warm-start steps, rows kept by the crop
+    "pong": ("ALE/Pong-v5", 4, 58, (35, 190)),
+    "spaceinvaders": ("ALE/SpaceInvaders-v5", 3, 50, (30, 200)),
+}
+# dSprites' factor grid: 3 shapes, 6 scales in [0.5, 1], 40 orientations in [0, 2 pi], 32 x 32 positions.
+DSPRITES_LEVELS = {"x": 32, "y": 32, "scale": 6, "rotation": 40}
+DSPRITES_STEPS = {"x": 2, "y": 2, "scale": 1, "rotation": 2}  # levels moved by one action
+DSPRITES_FACTORS = ("x", "y", "scale", "rotation")
+
+
+@dataclass
+class Episodes:
+    """A set of episodes of equal length, stored as uint8 frames."""
+
+    frames: np.ndarray
+    """uint8 ``(E, T + stack, C, H, W)``"""
+    actions: np.ndarray
+    """int64 ``(E, T)``; all zeros for action-free data"""
+    num_actions: int
+    """size of the discrete action space; 0 for action-free data"""
+    stack: int
+    """frames per observation"""
+    factors: np.ndarray | None = None
+    """float32 ``(E, T + stack, num_sprites, 4)`` ground-truth factor levels (x, y, scale, rotation), dsprites only"""
+
+    @property
+    def num_episodes(self) -> int:
+        return self.frames.shape[0]
+
+    @property
+    def episode_length(self) -> int:
+        return self.actions.shape[1]
+
+    @property
+    def obs_shape(self) -> tuple:
+        _, _, c, h, w = self.frames.shape
+        return (c * self.stack, h, w)
+
+    def observations(self, t: int) -> np.ndarray:
+        """uint8 ``(E, C * stack, H, W)``: every episode's observation at step ``t``, newest frame first."""
+        return np.concatenate([self.frames[:, t + self.stack - 1 - i] for i in range(self.stack)], axis=1)
+
+
+def default_data_dir() -> Path:
+    """``$PLSM_DATA_DIR``, else ``$XDG_CACHE_HOME/plsm``, else ``~/.cache/plsm``."""
+    if os.environ.get("PLSM_DATA_DIR"):
+        return Path(os.environ["PLSM_DATA_DIR"])
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "plsm"
+
+
+class Progress:
+    """A one-line progress report on stderr, refreshed at most every half second."""
+
+    def __init__(self, desc: str, total: int):
+        self.desc, self.total, self.done, self.start, self.last = desc, total, 0, time.time(), 0.0
+
+    def update(self, n: int = 1):
+        self.done += n
+        now = time.time()
+        if now - self.last > 0.5 or self.done >= self.total:
+            self.last = now
+            rate = self.done / max(now - self.start, 1e-9)
+            end = "\n" if self.done >= self.total else ""
+            print(f"\r{self.desc}: {self.done}/{self.total} ({rate:.0f}/s)", end=end, file=sys.stderr, flush=True)
+
+
+def cached(name: str, params: dict, build: Callable[[], Episodes], data_dir: str | Path | None = None) -> Episodes:
+    """Load ``name`` generated with ``params`` from the cache, or build it and write it there atomically."""
+    key = json.dumps({"name": name, "version": CACHE_VERSION, **params}, sort_keys=True, default=str)
+    path = Path(data_dir or default_data_dir()) / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
+    if path.exists():
+        with np.load(path, allow_pickle=False) as f:
+            factors = f["factors"] if "factors" in f.files else None
+            return Episodes(f["frames"], f["actions"], int(f["num_actions"]), int(f["stack"]), factors)
+    data = build()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = dict(frames=data.frames, actions=data.actions, num_actions=data.num_actions, stack=data.stack, key=key)
+    if data.factors is not None:
+        arrays["factors"] = data.factors
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:  # a killed run leaves only the temporary file; rename is atomic
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+    return data
+
+
+def _hex_rgb(colors: list[str]) -> np.ndarray:
+    return np.array([[int(c[i : i + 2], 16) for i in (1, 3, 5)] for c in colors], dtype=np.float32) / 255.0
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Grid worlds: c-swm's BlockPushing (shapes and cubes)
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def block_pushing(num_episodes: int, episode_length: int, num_objects: int, present_objects: int, seed: int):
+    """Simulate BlockPushing: positions ``(E, T + 1, K, 2)``, presence ``(E, K)`` and actions ``(E, T)``.
+
+    Action ``a`` moves object ``a // 4`` one cell in direction ``a % 4``. A move off the grid or into an occupied
+    cell is a no-op (c-swm has no pushing chains). Actions are uniform over the present objects' moves, so with all
+    objects present the policy is c-swm's uniform random one; absent objects are never moved and never drawn.
+    """
+    if not 1 <= num_objects <= GRID * GRID - 1:
+        raise ValueError(f"num_objects must be in [1, {GRID * GRID - 1}], got {num_objects}")
+    if not 1 <= present_objects <= num_objects:
+        raise ValueError(f"present_objects must be in [1, num_objects={num_objects}], got {present_objects}")
+    rng = np.random.default_rng(seed)
+    E, T, K = num_episodes, episode_length, num_objects
+    cells = np.argsort(rng.random((E, GRID * GRID)), axis=1)[:, :K]  # distinct cells per episode
+    pos = np.stack([cells // GRID, cells % GRID], axis=-1)
+    present = np.zeros((E, K), dtype=bool)
+    chosen = np.argsort(rng.random((E, K)), axis=1)[:, :present_objects]
+    np.put_along_axis(present, chosen, True, axis=1)
+    obj = chosen[np.arange(E)[:, None], rng.integers(0, present_objects, (E, T))]
+    actions = obj * 4 + rng.integers(0, 4, (E, T))
+    positions = np.empty((E, T + 1, K, 2), dtype=np.int64)
+    positions[:, 0] = pos
+    rows = np.arange(E)
+    for t in range(T):
+        o, d = actions[:, t] // 4, actions[:, t] % 4
+        target = pos[rows, o] + DIRECTIONS[d]
+        inside = np.all((target >= 0) & (target < GRID), axis=1)
+        occupied = np.any(np.all(pos == target[:, None], axis=2) & present, axis=1)
+        move = inside & ~occupied
+        pos = pos.copy()
+        pos[rows[move], o[move]] = target[move]
+        positions[:, t + 1] = pos
+    return positions, present, actions.astype(np.int64)
+
+
+def _occupancy(positions: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """``(N, 25)`` object index per cell, -1 where empty, for positions ``(N, K, 2)`` and presence ``(N, K)``."""
+    n, k, _ = positions.shape
+    grid = np.full((n, GRID * GRID), -1, dtype=np.int64)
+    rows, objs = np.nonzero(present)
+    grid[rows, positions[rows, objs, 0] * GRID + positions[rows, objs, 1]] = objs
+    return grid
+
+
+def shape_sprites(num_objects: int) -> np.ndarray:
+    """uint8 ``(K + 1, 10, 10, 3)``: object ``i`` is a circle, triangle or square by ``i % 3``; the last is empty."""
+    r, c = np.mgrid[0:CELL, 0:CELL]
+    masks = [
+        (r - CELL // 2) ** 2 + (c - CELL // 2) ** 2 < (CELL // 2) ** 2,  # disk of radius 5 around the cell centre
+        np.abs(c - (CELL - 1) / 2) <= r / 2,  # triangle, apex up, base on the bottom row
+        np.ones((CELL, CELL), dtype=bool),  # square
+    ]
+    colors = _hex_rgb(SET1 * (num_objects // len(SET1) + 1))
+    sprites = np.zeros((num_objects + 1, CELL, CELL, 3), dtype=np.uint8)
+    for i in range(num_objects):
+        sprites[i][masks[i % 3]] = np.round(colors[i] * 255)
+    return sprites
+
+
+def render_shapes(grid: np.ndarray, num_objects: int) -> np.ndarray:
+    """uint8 ``(N, 3, 50, 50)`` frames for occupancy ``(N, 25)``. Objects fill disjoint cells: a table lookup."""
+    tiles = shape_sprites(num_objects)[grid]  # empty cells (-1) index the blank last sprite
+    n = grid.shape[0]
+    img = tiles.reshape(n, GRID, GRID, CELL, CELL, 3).transpose(0, 5, 1, 3, 2, 4)
+    return np.ascontiguousarray(img.reshape(n, 3, GRID * CELL, GRID * CELL))
+
+
+def _project(points: np.ndarray, eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rel = points - eye
+    depth = rel @ forward
+    return np.stack([rel @ right / depth, -(rel @ up) / depth], axis=-1)
+
+
+def _polygon_coverage(poly: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Inside test of a convex polygon (either winding) for sample points."""
+    sides = []
+    for i in range(len(poly)):
+        (x0, y0), (x1, y1) = poly[i], poly[(i + 1) % len(poly)]
+        sides.append((x1 - x0) * (ys - y0) - (y1 - y0) * (xs - x0))
+    sides = np.stack(sides)
+    return np.all(sides >= 0, axis=0) | np.all(sides <= 0, axis=0)
+
+
+def cube_layers(size: int = 50, supersample: int = 4):
+    """Pre-render the cubes scene's pieces once, anti-aliased by supersampling.
+
+    Returns the background ``(H, W, 3)`` (white, with c-swm's grey floor), and per cell: shaded coverage ``(25, H, W)``
+    (face brightness times coverage, with dark edges left out), alpha ``(25, H, W)``, and the back-to-front cell order.
+    A frame is the background with each occupied cell's cube composited over it in that order, coloured by its object.
+    """
+    target, eye = np.array([2.5, 2.5, 0.0]), np.array([2.5 + 3.0, 2.5 - 6.0, 9.0])  # above the front-right corner
+    s = size * supersample
+    ys, xs = np.mgrid[0:s, 0:s]
+    xs, ys = (xs + 0.5) / s, (ys + 0.5) / s
+    corners = np.array([[x, y, z] for x in (0, GRID) for y in (0, GRID) for z in (0, 1)], dtype=float)
+    flat = _project(corners, eye, target)
+    lo, hi = flat.min(0), flat.max(0)
+    scale = 0.94 / (hi - lo).max()
+    offset = 0.5 - scale * (lo + hi) / 2
+
+    def to_img(p):
+        return _project(p, eye, target) * scale + offset
+
+    def down(mask):
+        return mask.reshape(size, supersample, size, supersample).mean(axis=(1, 3)).astype(np.float32)
+
+    floor = to_img(np.array([[0, 0, 0], [GRID, 0, 0], [GRID, GRID, 0], [0, GRID, 0]], dtype=float))
+    floor_cov = down(_polygon_coverage(floor, xs, ys))
+    background = np.repeat((1.0 - 0.5 * floor_cov)[..., None], 3, axis=-1)  # white, and a grey (0.5) floor
+    unit = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
+    faces = {  # corner indices (in order around the face), outward normal, brightness
+        "top": ([1, 3, 7, 5], (0, 0, 1), 1.0),
+        "front": ([0, 4, 5, 1], (0, -1, 0), 0.75),
+        "back": ([2, 3, 7, 6], (0, 1, 0), 0.75),
+        "left": ([0, 1, 3, 2], (-1, 0, 0), 0.55),
+        "right": ([4, 6, 7, 5], (1, 0, 0), 0.55),
+    }
+    shade = np.zeros((GRID * GRID, size, size), np.float32)
+    alpha, dist = np.zeros_like(shade), []
+    for cell in range(GRID * GRID):
+        row, col = divmod(cell, GRID)
+        cube = unit + [col, GRID - 1 - row, 0]  # row 0 is the far side of the board, as in the shapes image
+        centre = cube.mean(0)
+        dist.append(np.linalg.norm(centre - eye))
+        for idx, normal, brightness in faces.values():
+            quad = cube[idx]
+            if np.dot(normal, eye - quad.mean(0)) <= 0:
+                continue  # faces turned away from the camera are hidden by the cube itself
+            face = _polygon_coverage(to_img(quad), xs, ys)
+            inset = _polygon_coverage(to_img(quad.mean(0) + 0.85 * (quad - quad.mean(0))), xs, ys)
+            alpha[cell] += down(face)
+            shade[cell] += brightness * down(inset)
+    order = np.argsort(dist)[::-1].copy()
+    return background.astype(np.float32), shade, np.clip(alpha, 0, 1), order
+
+
+def render_cubes(grid: np.ndarray, layers=None) -> np.ndarray:
+    """uint8 ``(N, 3, 50, 50)`` frames for occupancy ``(N, 25)``, compositing pre-rendered cubes back to front."""
+    background, shade, alpha, order = layers if layers is not None else cube_layers()
+    colors = _hex_rgb(CUBE_COLORS * (grid.max(initial=0) // len(CUBE_COLORS) + 1))
+    n = grid.shape[0]
+    out = np.empty((n, 3, *background.shape[:2]), dtype=np.uint8)
+    boxes = []
+    for cell in range(GRID * GRID):
+        r, c = np.nonzero(alpha[cell])
+        boxes.append((r.min(), r.max() + 1, c.min(), c.max() + 1))
+    for start in range(0, n, 2048):
+        g = grid[start : start + 2048]
+        img = np.broadcast_to(background, (len(g), *background.shape)).copy()
+        for cell in order:
+            idx = np.nonzero(g[:, cell] >= 0)[0]
+            if len(idx) == 0:
+                continue
+            r0, r1, c0, c1 = boxes[cell]
+            a = alpha[cell, r0:r1, c0:c1, None]
+            rgb = colors[g[idx, cell]][:, None, None, :] * shade[cell, r0:r1, c0:c1, None]
+            img[idx, r0:r1, c0:c1] = rgb + (1.0 - a) * img[idx, r0:r1, c0:c1]
+        out[start : start + len(g)] = np.round(img * 255).astype(np.uint8).transpose(0, 3, 1, 2)
+    return out
+
+
+def _grid_world(kind: str, num_episodes, episode_length, num_objects, present_objects, seed, data_dir) -> Episodes:
+    present_objects = num_objects if present_objects is None else present_objects
+    params = dict(num_episodes=num_episodes, episode_length=episode_length, num_objects=num_objects,
+                  present_objects=present_objects, seed=seed)  # fmt: skip
+
+    def build():
+        positions, present, actions = block_pushing(num_episodes, episode_length, num_objects, present_objects, seed)
+        E, L, K, _ = positions.shape
+        grid = _occupancy(positions.reshape(E * L, K, 2), np.repeat(present, L, axis=0))
+        layers = cube_layers() if kind == "cubes" else None
+        frames = np.empty((E * L, 3, GRID * CELL, GRID * CELL), dtype=np.uint8)
+        bar = Progress(f"rendering {kind} ({num_episodes} episodes)", E * L)
+        for s in range(0, E * L, 16384):
+            g = grid[s : s + 16384]
+            frames[s : s + len(g)] = render_cubes(g, layers) if kind == "cubes" else render_shapes(g, num_objects)
+            bar.update(len(g))
+        return Episodes(frames.reshape(E, L, *frames.shape[1:]), actions, 4 * num_objects, 1)
+
+    return cached(kind, params, build, data_dir)
+
+
+def shapes(num_episodes=1000, episode_length=100, num_objects=9, present_objects=None, seed=1, data_dir=None):
+    """2D shapes BlockPushing (c-swm): ``num_objects`` circles, triangles and squares on a 5 x 5 grid, 50 x 50 RGB.
+
+    ``present_objects < num_objects`` gives the paper's fewer-objects generalization set: only that many (random)
+    objects appear and are acted on, while the action space stays ``4 * num_objects``.
+    """
+    return _grid_world("shapes", num_episodes, episode_length, num_objects, present_objects, seed, data_dir)
+
+
+def cubes(num_episodes=1000, episode_length=100, num_objects=9, present_objects=None, seed=1, data_dir=None):
+    """3D cubes BlockPushing (c-swm), shaded cubes in perspective on a grey floor, 50 x 50 RGB. See ``shapes``."""
+    return _grid_world("cubes", num_episodes, episode_length, num_objects, present_objects, seed, data_dir)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Atari: c-swm's Pong and Space Invaders protocol on ale-py
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def atari(game: str, num_episodes=1000, episode_length=10, seed=1, data_dir=None) -> Episodes:
+    """c-swm's Atari data: random warm start, then ``episode_length`` random transitions, two stacked frames.
+
+    ``ALE/Pong-v5`` (frameskip 4, 58 warm-start steps) or ``ALE/SpaceInvaders-v5`` (frameskip 3, 50 steps), both
+    without sticky actions, as the Deterministic-v4 ids c-swm used. After the warm start c-swm takes one NOOP, so
+    an episode's frames are: the frame after warm-up, the frame after the NOOP, then one per action. Frames are
+    cropped to the rows c-swm keeps and resized to 50 x 50 with Lanczos (PIL's former ANTIALIAS).
+    """
+    if game not in ATARI:
+        raise ValueError(f"unknown Atari game {game!r}; choose from {sorted(ATARI)}")
+    env_id, frameskip, warmstart, (top, bottom) = ATARI[game]
+    params = dict(game=game, num_episodes=num_episodes, episode_length=episode_length, seed=seed)
+
+    def build():
+        import ale_py
+        import gymnasium as gym
+        from PIL import Image
+
+        gym.register_envs(ale_py)
+        env = gym.make(env_id, frameskip=frameskip, repeat_action_probability=0.0, full_action_space=False)
+        env.action_space.seed(seed)
+
+        def crop(frame):
+            img = Image.fromarray(frame[top:bottom]).resize((50, 50), Image.Resampling.LANCZOS)
+            return np.asarray(img).transpose(2, 0, 1)
+
+        frames = np.empty((num_episodes, episode_length + 2, 3, 50, 50), dtype=np.uint8)
+        actions = np.empty((num_episodes, episode_length), dtype=np.int64)
+        bar = Progress(f"generating {game} ({num_episodes} episodes)", num_episodes)
+        for e in range(num_episodes):
+            ob, _ = env.reset(seed=seed if e == 0 else None)
+            for _ in range(warmstart):
+                ob, *_ = env.step(env.action_space.sample())
+            frames[e, 0] = crop(ob)
+            ob, *_ = env.step(0)
+            frames[e, 1] = crop(ob)
+            for t in range(episode_length):
+                actions[e, t] = env.action_space.sample()
+                ob, _, terminated, truncated, _ = env.step(actions[e, t])
+                frames[e, t + 2] = crop(ob)
+                if (terminated or truncated) and t < episode_length - 1:
+                    raise RuntimeError(f"{env_id} ended after {t + 1} recorded steps; lower episode_length")
+            bar.update()
+        env.close()
+        return Episodes(frames, actions, int(env.action_space.n), 2)
+
+    return cached(f"atari-{game}", params, build, data_dir)
+
+
+def pong(num_episodes=1000, episode_length=10, seed=1, data_dir=None) -> Episodes:
+    """Pong, c-swm protocol (see ``atari``)."""
+    return atari("pong", num_episodes, episode_length, seed, data_dir)
+
+
+def spaceinvaders(num_episodes=1000, episode_length=10, seed=1, data_dir=None) -> Episodes:
+    """Space Invaders, c-swm protocol (see ``atari``)."""
+    return atari("spaceinvaders", num_episodes, episode_length, seed, data_dir)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# dSprites-4: four sprites whose factors follow a random walk driven by the actions
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def dsprites_action(a: int) -> tuple[int, str, int]:
+    """Action ``a`` in ``[0, 8 * num_sprites)``: sprite ``a // 8``, factor ``(a // 2) % 4``, direction -1 or +1."""
+    return a // 8, DSPRITES_FACTORS[(a // 2) % 4], 1 if a % 2 else -1
+
+
+def _dsprites_patches(size: int = 64, patch: int = 25) -> np.ndarray:
+    """bool ``(3, 6, 40, patch, patch)`` procedural masks: square, ellipse, heart at every scale and orientation."""
+    c = (np.arange(patch) - (patch - 1) / 2) / size  # pixel offsets from the sprite centre, in image units
+    y, x = np.meshgrid(c, c, indexing="ij")
+    scales = np.linspace(0.5, 1.0, 6)
+    angles = np.linspace(0.0, 2 * np.pi, 40)
+    out = np.zeros((3, 6, 40, patch, patch), dtype=bool)
+    for i, s in enumerate(scales):
+        for j, th in enumerate(angles):
+            u = (np.cos(th) * x + np.sin(th) * y) / (0.17 * s)  # rotate into the sprite's frame; 0.17: half-size at 1
+            v = (-np.sin(th) * x + np.cos(th) * y) / (0.17 * s)
+            out[0, i, j] = (np.abs(u) <= 0.75) & (np.abs(v) <= 0.75)
+            out[1, i, j] = u**2 + (v / 0.5) ** 2 <= 1.0
+            hx, hy = 1.2 * u, -1.2 * v + 0.15
+            out[2, i, j] = (hx**2 + hy**2 - 1) ** 3 - hx**2 * hy**3 <= 0
+    return out
+
+
+def dsprites(num_episodes=1000, episode_length=100, num_sprites=4, seed=1, data_dir=None, dsprites_path=None):
+    """dSprites-4: ``num_sprites`` coloured sprites on black, 64 x 64 RGB, moved by ``8 * num_sprites`` actions.
+
+    Each episode draws every sprite's shape (square, ellipse, heart), colour (a random saturated hue) and starting
+    factor levels on dSprites' grid. Action ``a`` changes one factor of one sprite by one step: sprite ``a // 8``,
+    factor ``(a // 2) % 4`` of (x, y, scale, rotation), direction ``-1`` for even ``a`` and ``+1`` for odd; a step
+    is 2 levels for x, y and rotation and 1 for scale, and a step past the grid's edge is a no-op. Uniform random
+    actions make the factors a random walk within the episode; colour and shape vary only across episodes. Later
+    sprites are drawn over earlier ones.
+
+    The sprites are rendered procedurally. With ``dsprites_path``, the masks come from the real
+    ``dsprites_ndarray_co1sh3sc6or40x32y32_64x64.npz`` instead.
+    """
+    params = dict(num_episodes=num_episodes, episode_length=episode_length, num_sprites=num_sprites, seed=seed,
+                  source=str(dsprites_path) if dsprites_path else "procedural")  # fmt: skip
+    if dsprites_path is not None and not Path(dsprites_path).is_file():
+        raise FileNotFoundError(f"dsprites_path {dsprites_path} is not a file; give dsprites_ndarray_*.npz")
+
+    def build():
+        rng = np.random.default_rng(seed)
+        E, T, S = num_episodes, episode_length, num_sprites
+        levels = np.array([DSPRITES_LEVELS[f] for f in DSPRITES_FACTORS])
+        steps = np.array([DSPRITES_STEPS[f] for f in DSPRITES_FACTORS])
+        factors = np.empty((E, T + 1, S, 4), dtype=np.int64)
+        factors[:, 0] = rng.integers(0, levels, (E, S, 4))
+        actions = rng.integers(0, 8 * S, (E, T))
+        rows = np.arange(E)
+        for t in range(T):
+            f = factors[:, t].copy()
+            sprite, factor, sign = actions[:, t] // 8, (actions[:, t] // 2) % 4, np.where(actions[:, t] % 2, 1, -1)
+            new = f[rows, sprite, factor] + sign * steps[factor]
+            ok = (new >= 0) & (new < levels[factor])
+            f[rows[ok], sprite[ok], factor[ok]] = new[ok]
+            factors[:, t + 1] = f
+        shape = rng.integers(0, 3, (E, S))
+        hue = rng.random((E, S))
+        color = np.array([colorsys.hsv_to_rgb(h, 1.0, 1.0) for h in hue.ravel()]).reshape(E, S, 3)
+        color = np.round(color * 255).astype(np.uint8)
+        frames = np.zeros((E, T + 1, 64, 64, 3), dtype=np.uint8)
+        if dsprites_path is not None:
+            with np.load(dsprites_path, allow_pickle=False) as f:
+                imgs = f["imgs"]  # (737280, 64, 64): index = shape, scale, orientation, posX, posY (row-major)
+        else:
+            patches = _dsprites_patches()
+            P = patches.shape[-1]
+            k = np.arange(P)
+        bar = Progress(f"rendering dsprites ({E} episodes)", E)
+        for e0 in range(0, E, 64):
+            fr = frames[e0 : e0 + 64]  # a view: drawing into it fills ``frames``
+            n = len(fr)
+            for s in range(S):
+                fx, fy, fs, fo = (factors[e0 : e0 + n, :, s, i] for i in range(4))
+                sh = np.broadcast_to(shape[e0 : e0 + n, s, None], fx.shape)
+                if dsprites_path is not None:
+                    mask = imgs[(((sh * 6 + fs) * 40 + fo) * 32 + fx) * 32 + fy].astype(bool)  # posX is the column
+                else:
+                    canvas = np.zeros((n, T + 1, 64 + P, 64 + P), dtype=bool)
+                    cx = np.round(64 * (0.2 + 0.6 * fx / 31)).astype(np.int64)  # centres stay well inside the image
+                    cy = np.round(64 * (0.2 + 0.6 * fy / 31)).astype(np.int64)
+                    e_i, t_i = np.meshgrid(np.arange(n), np.arange(T + 1), indexing="ij")
+                    canvas[e_i[..., None, None], t_i[..., None, None], cy[..., None, None] + k[:, None],
+                           cx[..., None, None] + k[None, :]] = patches[sh, fs, fo]  # fmt: skip
+                    mask = canvas[:, :, P // 2 : P // 2 + 64, P // 2 : P // 2 + 64]
+                fr[mask] = np.broadcast_to(color[e0 : e0 + n, s, None, None, None], fr.shape)[mask]
+            bar.update(n)
+        return Episodes(frames.transpose(0, 1, 4, 2, 3).copy(), actions.astype(np.int64), 8 * S, 1,
+                        factors.astype(np.float32))  # fmt: skip
+
+    return cached("dsprites", params, build, data_dir)
+
+
+def add_pixel_noise(frames: np.ndarray, sigma: float, seed: int) -> np.ndarray:
+    """Gaussian pixel noise of std ``sigma`` (pixel values in [0, 1]) on uint8 frames, clipped to [0, 1].
+
+    The paper's robustness test (Sec. 4.2) corrupts dSprites test images with sigma 0.1 and 0.2 and does not say
+    whether it clips; we clip, so that corrupted frames are valid images, and quantize back to uint8.
+    """
+    rng = np.random.default_rng(seed)
+    noisy = frames.astype(np.float32) + rng.normal(0.0, sigma * 255.0, frames.shape).astype(np.float32)
+    return np.clip(np.round(noisy), 0, 255).astype(np.uint8)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Action-free data: bouncing balls (a stand-in for MOVi-E) and exported MOVi-E frames
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def bouncing(num_episodes=1000, episode_length=20, num_balls=4, size=64, seed=1, data_dir=None) -> Episodes:
+    """Bouncing balls: a STAND-IN for MOVi-E, which needs Kubric / TFDS data that cannot be had offline.
+
+    ``num_balls`` coloured discs of random radius and velocity move in a box with elastic collisions (mass grows
+    with area) and reflecting walls. There are no actions. Observations stack 4 frames, as the paper does for
+    MOVi-E; the default 20 transitions per episode give 24 frames, MOVi-E's video length.
+    """
+    stack = 4
+    params = dict(num_episodes=num_episodes, episode_length=episode_length, num_balls=num_balls, size=size, seed=seed)
+
+    def build():
+        rng = np.random.default_rng(seed)
+        E, B, L, sub = num_episodes, num_balls, episode_length + stack, 4
+        radius = rng.uniform(0.06, 0.1, (E, B))
+        mass = radius**2
+        pos = rng.uniform(0.15, 0.85, (E, B, 2))
+        vel = rng.normal(0.0, 0.03, (E, B, 2))
+        color = np.array([colorsys.hsv_to_rgb((b + 0.5 * rng.random()) / B, 0.9, 1.0) for b in range(B)])
+        traj = np.empty((E, L, B, 2))
+        for t in range(L):
+            traj[:, t] = pos
+            for _ in range(sub):
+                pos = pos + vel / sub
+                low, high = pos < radius[..., None], pos > 1 - radius[..., None]
+                vel = np.where(low | high, -vel, vel)
+                pos = np.clip(pos, radius[..., None], 1 - radius[..., None])
+                for i in range(B):
+                    for j in range(i + 1, B):
+                        d = pos[:, j] - pos[:, i]
+                        dist = np.linalg.norm(d, axis=-1, keepdims=True)
+                        n = d / np.maximum(dist, 1e-9)
+                        approach = np.sum((vel[:, i] - vel[:, j]) * n, axis=-1, keepdims=True)
+                        hit = (dist < radius[:, i, None] + radius[:, j, None]) & (approach > 0)
+                        mi, mj = mass[:, i, None], mass[:, j, None]
+                        impulse = np.where(hit, 2 * approach / (mi + mj), 0.0) * n
+                        vel[:, i] -= mj * impulse
+                        vel[:, j] += mi * impulse
+        c = (np.arange(size) + 0.5) / size
+        frames = np.zeros((E, L, size, size, 3), dtype=np.float32)
+        for b in range(B):
+            dy = c[None, None, :, None] - traj[:, :, b, 1, None, None]
+            dx = c[None, None, None, :] - traj[:, :, b, 0, None, None]
+            inside = dx**2 + dy**2 <= radius[:, b, None, None, None] ** 2
+            frames[inside] = color[b]
+        frames = np.round(frames * 255).astype(np.uint8).transpose(0, 1, 4, 2, 3).copy()
+        return Episodes(frames, np.zeros((E, episode_length), dtype=np.int64), 0, stack)
+
+    return cached("bouncing", params, build, data_dir)
+
+
+def movi(movi_dir, split="train", episode_length=20, size=64, data_dir=None) -> Episodes:
+    """MOVi-E from exported frames: ``{movi_dir}/{split}/<video>/<frame>.png``, frames sorted by file name.
+
+    Each video must hold at least ``episode_length + 4`` frames; the first ``episode_length + 4`` are used,
+    resized to ``size`` x ``size``. Observations stack 4 frames, as the paper does. There are no actions.
+    """
+    root = Path(movi_dir) / split if movi_dir else None
+    if root is None or not root.is_dir():
+        raise FileNotFoundError(
+            f"movi needs exported MOVi-E frames: pass a folder with {split}/<video>/<frame>.png inside "
+            f"(got {movi_dir!r}); MOVi-E itself comes from Kubric / TFDS and cannot be downloaded here"
+        )
+    videos = sorted(p for p in root.iterdir() if p.is_dir())
+    if not videos:
+        raise FileNotFoundError(f"no video folders in {root}")
+    stack, L = 4, episode_length + 4
+    params = dict(root=str(root.resolve()), videos=len(videos), episode_length=episode_length, size=size)
+
+    def build():
+        from PIL import Image
+
+        frames = np.empty((len(videos), L, 3, size, size), dtype=np.uint8)
+        bar = Progress(f"reading MOVi-E {split}", len(videos))
+        for e, video in enumerate(videos):
+            files = sorted(f for f in video.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg"))
+            if len(files) < L:
+                raise ValueError(f"{video} has {len(files)} frames; need at least {L}")
+            for i, f in enumerate(files[:L]):
+                img = Image.open(f).convert("RGB").resize((size, size), Image.Resampling.LANCZOS)
+                frames[e, i] = np.asarray(img).transpose(2, 0, 1)
+            bar.update()
+        return Episodes(frames, np.zeros((len(videos), episode_length), dtype=np.int64), 0, stack)
+
+    return cached(f"movi-{split}", params, build, data_dir)
