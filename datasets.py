@@ -18,6 +18,7 @@ import json
 import os
 import sys
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -103,9 +104,12 @@ def cached(name: str, params: dict, build: Callable[[], Episodes], data_dir: str
     key = json.dumps({"name": name, "version": CACHE_VERSION, **params}, sort_keys=True, default=str)
     path = Path(data_dir or default_data_dir()) / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
     if path.exists():
-        with np.load(path, allow_pickle=False) as f:
-            factors = f["factors"] if "factors" in f.files else None
-            return Episodes(f["frames"], f["actions"], int(f["num_actions"]), int(f["stack"]), factors)
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                factors = f["factors"] if "factors" in f.files else None
+                return Episodes(f["frames"], f["actions"], int(f["num_actions"]), int(f["stack"]), factors)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:  # a cache corrupted outside our atomic writes
+            print(f"dataset cache {path} is unreadable ({err}); rebuilding it", file=sys.stderr)
     data = build()
     path.parent.mkdir(parents=True, exist_ok=True)
     arrays = dict(frames=data.frames, actions=data.actions, num_actions=data.num_actions, stack=data.stack, key=key)
@@ -127,12 +131,28 @@ def _hex_rgb(colors: list[str]) -> np.ndarray:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def block_pushing(num_episodes: int, episode_length: int, num_objects: int, present_objects: int, seed: int):
-    """Simulate BlockPushing: positions ``(E, T + 1, K, 2)``, presence ``(E, K)`` and actions ``(E, T)``.
+def push(pos: np.ndarray, present: np.ndarray, actions: np.ndarray) -> np.ndarray:
+    """One BlockPushing step for a batch: positions ``(E, K, 2)``, presence ``(E, K)``, actions ``(E,)``.
 
-    Action ``a`` moves object ``a // 4`` one cell in direction ``a % 4``. A move off the grid or into an occupied
-    cell is a no-op (c-swm has no pushing chains). Actions are uniform over the present objects' moves, so with all
-    objects present the policy is c-swm's uniform random one; absent objects are never moved and never drawn.
+    Action ``a`` moves object ``a // 4`` one cell in direction ``a % 4``; a move off the grid or into a cell held
+    by a present object is a no-op (c-swm has no pushing chains).
+    """
+    rows = np.arange(len(pos))
+    obj, d = actions // 4, actions % 4
+    target = pos[rows, obj] + DIRECTIONS[d]
+    inside = np.all((target >= 0) & (target < GRID), axis=1)
+    occupied = np.any(np.all(pos == target[:, None], axis=2) & present, axis=1)
+    move = inside & ~occupied
+    new = pos.copy()
+    new[rows[move], obj[move]] = target[move]
+    return new
+
+
+def block_pushing(num_episodes: int, episode_length: int, num_objects: int, present_objects: int, seed: int):
+    """Simulate BlockPushing (see ``push``): positions ``(E, T + 1, K, 2)``, presence ``(E, K)``, actions ``(E, T)``.
+
+    Actions are uniform over the present objects' moves, so with all objects present the policy is c-swm's uniform
+    random one; absent objects are never moved, never drawn and never block.
     """
     if not 1 <= num_objects <= GRID * GRID - 1:
         raise ValueError(f"num_objects must be in [1, {GRID * GRID - 1}], got {num_objects}")
@@ -149,16 +169,8 @@ def block_pushing(num_episodes: int, episode_length: int, num_objects: int, pres
     actions = obj * 4 + rng.integers(0, 4, (E, T))
     positions = np.empty((E, T + 1, K, 2), dtype=np.int64)
     positions[:, 0] = pos
-    rows = np.arange(E)
     for t in range(T):
-        o, d = actions[:, t] // 4, actions[:, t] % 4
-        target = pos[rows, o] + DIRECTIONS[d]
-        inside = np.all((target >= 0) & (target < GRID), axis=1)
-        occupied = np.any(np.all(pos == target[:, None], axis=2) & present, axis=1)
-        move = inside & ~occupied
-        pos = pos.copy()
-        pos[rows[move], o[move]] = target[move]
-        positions[:, t + 1] = pos
+        positions[:, t + 1] = push(positions[:, t], present, actions[:, t])
     return positions, present, actions.astype(np.int64)
 
 

@@ -20,12 +20,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def table(out: Path, envs, seeds) -> str:
-    lines = ["| dataset | model | " + " | ".join(f"Hits@1 h={h}" for h in (1, 5, 10)) + " | MRR h=10 | min/run |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| dataset | model | " + " | ".join(f"Hits@1 h={h}" for h in (1, 5, 10)) + " | MRR h=10 | min/run |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for env in envs:
         for model in ("plsm", "cwm"):
-            runs = [json.loads((out / f"{env}__{model}__{s}" / "summary.json").read_text()) for s in seeds
-                    if (out / f"{env}__{model}__{s}" / "summary.json").exists()]
+            runs = [
+                json.loads((out / f"{env}__{model}__{s}" / "summary.json").read_text())
+                for s in seeds
+                if (out / f"{env}__{model}__{s}" / "summary.json").exists()
+            ]
             if not runs:
                 continue
 
@@ -35,8 +40,11 @@ def table(out: Path, envs, seeds) -> str:
                 return f"{v.mean():.1f} ± {sem:.1f}"
 
             minutes = np.mean([r["wall_time_s"] for r in runs]) / 60
-            lines.append(f"| {env} | {model} (n={len(runs)}) | " + " | ".join(cell(h) for h in (1, 5, 10))
-                         + f" | {cell(10, 'mrr')} | {minutes:.1f} |")
+            lines.append(
+                f"| {env} | {model} (n={len(runs)}) | "
+                + " | ".join(cell(h) for h in (1, 5, 10))
+                + f" | {cell(10, 'mrr')} | {minutes:.1f} |"
+            )
     return "\n".join(lines)
 
 
@@ -55,9 +63,21 @@ if __name__ == "__main__":
                     run_dir = a.out / f"{env}__{model}__{seed}"
                     if (run_dir / "summary.json").exists():
                         continue
-                    cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), "--env", env, "--encoder", "small",
-                           "--epochs", str(a.epochs), "--seed", str(seed), "--run-dir", str(run_dir),
-                           "--plsm" if model == "plsm" else "--no-plsm"]
+                    cmd = [
+                        sys.executable,
+                        str(ROOT / "cwm_plsm.py"),
+                        "--env",
+                        env,
+                        "--encoder",
+                        "small",
+                        "--epochs",
+                        str(a.epochs),
+                        "--seed",
+                        str(seed),
+                        "--run-dir",
+                        str(run_dir),
+                        "--plsm" if model == "plsm" else "--no-plsm",
+                    ]
                     print(" ".join(cmd[1:]), flush=True)
                     t = time.time()
                     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)

@@ -1,0 +1,93 @@
+"""Speed and memory of cwm_plsm.py and datasets.py on this machine; prints figures, asserts nothing.
+
+    python benchmarks/cwm_benchmarks.py datagen    # generation time, peak memory and disk size of each default dataset
+    python benchmarks/cwm_benchmarks.py train      # training throughput (transitions/s), paper CNN and small extractor
+    python benchmarks/cwm_benchmarks.py eval       # evaluation time and peak memory at 10,000 eval episodes
+
+Each measurement runs in a fresh subprocess (peak RSS is that process's own) with a fresh data cache.
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+DATAGEN = """
+import resource, sys, time
+sys.path.insert(0, {root!r})
+import datasets as D
+t = time.time()
+name = {name!r}
+if name in ("shapes", "cubes"):
+    getattr(D, name)(1000, 100, seed=1, data_dir={d!r}); getattr(D, name)(10000, 10, seed=2, data_dir={d!r})
+elif name in ("pong", "spaceinvaders"):
+    D.atari(name, 1000, 10, seed=1, data_dir={d!r}); D.atari(name, 100, 10, seed=2, data_dir={d!r})
+elif name == "dsprites":
+    D.dsprites(1000, 100, seed=1, data_dir={d!r}); D.dsprites(10000, 10, seed=2, data_dir={d!r})
+else:
+    D.bouncing(1000, 20, seed=1, data_dir={d!r}); D.bouncing(1000, 10, seed=2, data_dir={d!r})
+print(time.time() - t, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
+"""
+
+EVAL = """
+import resource, sys, time, torch
+sys.path.insert(0, {root!r})
+import cwm_plsm as C, datasets as D
+data = D.shapes(10000, 10, seed=2, data_dir={d!r})
+rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
+torch.manual_seed(0)
+enc, tr = C.Encoder(data.obs_shape, {encoder!r}, 9, 512, 50), C.Transition(50, 36, 512, True, 50)
+t = time.time()
+C.evaluate(enc, tr, data, (1, 5, 10), torch.device("cpu"), chunk=512)
+total = time.time() - t
+z = torch.randn(10000, 50)
+t = time.time()
+C.ranking_metrics(z, z + torch.randn(10000, 50), chunk=512)
+print(total, time.time() - t, rss0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
+"""
+
+
+def python(code: str) -> list[float]:
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    return [float(x) for x in out.split()]
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", choices=["datagen", "train", "eval"])
+    a = p.parse_args()
+    import torch
+
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
+    if a.what == "datagen":
+        print("| dataset | train + eval episodes | time (s) | peak RSS (GiB) | cache on disk (MiB) |\n|---|---|---|---|---|")
+        for name, counts in [("shapes", "1000 x 100 + 10000 x 10"), ("cubes", "1000 x 100 + 10000 x 10"),
+                             ("pong", "1000 x 10 + 100 x 10"), ("spaceinvaders", "1000 x 10 + 100 x 10"),
+                             ("dsprites", "1000 x 100 + 10000 x 10"), ("bouncing", "1000 x 20 + 1000 x 10")]:  # fmt: skip
+            with tempfile.TemporaryDirectory() as d:
+                seconds, rss = python(DATAGEN.format(root=str(ROOT), name=name, d=d))
+                size = sum(f.stat().st_size for f in Path(d).iterdir()) / 2**20
+            print(f"| {name} | {counts} | {seconds:.1f} | {rss:.2f} | {size:.0f} |", flush=True)
+    elif a.what == "train":
+        print("| encoder | batch | transitions/s |\n|---|---|---|")
+        with tempfile.TemporaryDirectory() as d:
+            for encoder, episodes in (("cnn", 60), ("small", 600)):
+                run = Path(d) / encoder
+                subprocess.run([sys.executable, str(ROOT / "cwm_plsm.py"), "--env", "shapes", "--encoder", encoder,
+                                "--train-episodes", str(episodes), "--eval-episodes", "100", "--epochs", "1",
+                                "--data-dir", d, "--run-dir", str(run)], check=True, capture_output=True)  # fmt: skip
+                sps = json.loads((run / "summary.json").read_text())["sps"]
+                print(f"| {encoder} | 512 | {sps:.0f} |", flush=True)
+    else:
+        print(
+            "| encoder | evaluate(), 10,000 episodes, h = 1, 5, 10 (s) | ranking alone, 10,000 x 10,000 (s) "
+            "| RSS with data (GiB) | peak RSS (GiB) |\n|---|---|---|---|---|"
+        )
+        with tempfile.TemporaryDirectory() as d:
+            for encoder in ("cnn", "small"):
+                total, rank, rss0, rss = python(EVAL.format(root=str(ROOT), d=d, encoder=encoder))
+                print(f"| {encoder} | {total:.1f} | {rank:.1f} | {rss0:.2f} | {rss:.2f} |", flush=True)

@@ -1,0 +1,30 @@
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory) -> Path:
+    """One dataset cache for the whole session, so each tiny dataset is generated once."""
+    return tmp_path_factory.mktemp("plsm_data")
+
+
+@pytest.fixture(scope="session")
+def run_script(data_dir):
+    """Run a script as a user would, with the session's data cache; fail with its output if it fails."""
+
+    def run(script: str, *flags: str, check: bool = True, timeout: int = 300) -> subprocess.CompletedProcess:
+        env = {**os.environ, "PLSM_DATA_DIR": str(data_dir), "PYTHONUNBUFFERED": "1"}
+        proc = subprocess.run([sys.executable, str(ROOT / script), *flags], cwd=ROOT, env=env, capture_output=True,
+                              text=True, timeout=timeout)  # fmt: skip
+        if check and proc.returncode != 0:
+            raise AssertionError(f"{script} {' '.join(flags)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
+        return proc
+
+    return run

@@ -1,0 +1,193 @@
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import cwm_plsm as C
+
+TINY = ["--epochs", "2", "--batch-size", "64", "--hidden-dim", "64", "--eval-episodes", "40", "--train-episodes", "4"]
+
+
+def test_ranks_from_distances_ties_go_to_the_match():
+    dist = torch.tensor(
+        [
+            [0.5, 0.9, 0.7],  # own distance is smallest: rank 0
+            [0.1, 0.4, 0.2],  # two predictions are closer: rank 2
+            [0.3, 0.3, 0.3],  # a three-way tie: rank 0, ties count as hits
+            [0.2, 0.5, 0.5],  # tie with one, beaten by one: rank 1
+        ]
+    )
+    # rows 0-2 compare with their own column i; row 3, as the first row of a chunk starting at 2, with column 2
+    np.testing.assert_array_equal(C.ranks_from_distances(dist[:3]), [0, 2, 0])
+    np.testing.assert_array_equal(C.ranks_from_distances(dist[3:], offset=2), [1])
+
+
+def test_ranking_metrics_chunks_and_ties():
+    g = torch.Generator().manual_seed(0)
+    target = torch.randn(300, 50, generator=g)
+    exact = C.ranking_metrics(target, target.clone(), chunk=64)
+    assert exact == {"hits_at_1": 1.0, "mrr": 1.0}
+    same = C.ranking_metrics(target, torch.zeros(300, 50), chunk=7)  # every prediction ties: all hits
+    assert same["hits_at_1"] == 1.0
+    pred = target + 1.5 * torch.randn(300, 50, generator=g)
+    a, b = C.ranking_metrics(target, pred, chunk=300), C.ranking_metrics(target, pred, chunk=13)
+    assert a == b and 0 < a["hits_at_1"] < 1 and a["hits_at_1"] <= a["mrr"] <= 1
+    d = ((target[:, None] - pred[None]) ** 2).sum(-1)  # c-swm's squared distances, in full
+    ranks = (d < d.diagonal()[:, None]).sum(1).double()
+    assert math.isclose(a["hits_at_1"], (ranks == 0).double().mean().item())
+    assert math.isclose(a["mrr"], (1 / (ranks + 1)).mean().item())
+
+
+def test_loss_terms():
+    g = torch.Generator().manual_seed(0)
+    z, z_next, z_pred, h = (torch.randn(8, 5, generator=g) for _ in range(4))
+    perm = torch.tensor([3, 2, 1, 0, 7, 6, 5, 4])
+    loss, terms = C.contrastive_loss(z, z_next, z_pred, h, perm, margin=1.0, beta=0.1, hinge="prediction")
+    torch.testing.assert_close(terms["plsm_reg"], 0.1 * (h**2).sum(-1).mean())
+    torch.testing.assert_close(terms["contrastive_pos"], ((z_pred - z_next) ** 2).sum(-1).mean())
+    torch.testing.assert_close(terms["contrastive_neg"], torch.clamp(1.0 - ((z[perm] - z_pred) ** 2).sum(-1), min=0).mean())
+    torch.testing.assert_close(loss, sum(terms.values()))
+    _, state = C.contrastive_loss(z, z_next, z_pred, h, perm, 1.0, 0.1, "state")  # c-swm's code: z_neg vs z_t
+    torch.testing.assert_close(state["contrastive_neg"], torch.clamp(1.0 - ((z[perm] - z) ** 2).sum(-1), min=0).mean())
+    loss_cwm, cwm = C.contrastive_loss(z, z_next, z_pred, None, perm, 1.0, 0.1, "prediction")
+    assert "plsm_reg" not in cwm
+    torch.testing.assert_close(loss_cwm, loss - terms["plsm_reg"])
+
+
+def test_transition_models():
+    z, a = torch.randn(6, 50), torch.randint(0, 36, (6,))
+    plsm = C.Transition(50, 36, 64, plsm=True, query_dim=20)
+    z_pred, h = plsm(z, a)
+    assert z_pred.shape == (6, 50) and h.shape == (6, 20)
+    assert plsm.query[0].in_features == 50 + 36 and plsm.dynamics[0].in_features == 20 + 36  # h = f(z, a), d(h, a)
+    cwm = C.Transition(50, 36, 64, plsm=False, query_dim=20)
+    z_pred, h = cwm(z, a)
+    assert h is None and cwm.query is None and cwm.dynamics[0].in_features == 50 + 36  # the baseline: d(z, a)
+    free = C.Transition(50, 0, 64, plsm=True, query_dim=20)  # action-free: h = f(z), delta = d(h)
+    z_pred, h = free(z, torch.zeros(6, dtype=torch.long))
+    assert free.query[0].in_features == 50 and free.dynamics[0].in_features == 20 and z_pred.shape == (6, 50)
+
+
+@pytest.mark.parametrize(
+    "overrides,message",
+    [
+        (dict(beta=-1.0), "--beta must be >= 0"),
+        (dict(batch_size=0), "--batch-size must be > 0"),
+        (dict(epochs=-3), "--epochs must be > 0"),
+        (dict(horizons=(1, 11)), "--horizons must be in [1, 10]"),
+        (dict(env="dsprites", eval_objects=(2,)), "--eval-objects needs --env shapes or cubes"),
+        (dict(eval_objects=(0,)), "--eval-objects must be in [1, --num-objects=9]"),
+        (dict(dsprites_path="/no/such/file.npz"), "--dsprites-path /no/such/file.npz does not exist"),
+        (dict(env="movi"), "--env movi needs --movi-dir"),
+        (dict(eval_only=True), "--eval-only needs --checkpoint"),
+    ],
+)
+def test_bad_input_gives_one_clear_line(overrides, message):
+    with pytest.raises(SystemExit) as err:
+        C.check_args(C.Args(**overrides))
+    text = str(err.value)
+    assert text.startswith("cwm_plsm.py: error: ") and message in text and "\n" not in text
+
+
+def test_bad_env_is_rejected_with_the_choices(run_script):
+    proc = run_script("cwm_plsm.py", "--env", "atlantis", check=False, timeout=60)
+    assert proc.returncode != 0 and "shapes" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def read_scalars(run_dir):
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {tag: [e.value for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def check_summary(run_dir, env, plsm, horizons=("1", "5", "10")):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for key in ("script", "env", "seed", "plsm", "beta", "global_step", "wall_time_s", "sps", "args", "model", "eval"):
+        assert key in summary
+    assert summary["script"] == "cwm_plsm.py" and summary["env"] == env and summary["plsm"] is plsm
+    assert summary["model"] == ("plsm" if plsm else "cwm")
+    assert sorted(summary["eval"]) == sorted(horizons)
+    for res in summary["eval"].values():
+        assert 0 <= res["hits_at_1"] <= res["mrr"] <= 1
+    assert (run_dir / "hits_at_1.png").stat().st_size > 0
+    return summary
+
+
+@pytest.mark.parametrize("env", ["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing"])
+def test_smoke_every_dataset(env, run_script, tmp_path):
+    run_script("cwm_plsm.py", "--env", env, *TINY, "--run-dir", str(tmp_path))
+    summary = check_summary(tmp_path, env, plsm=True)
+    length = {"pong": 10, "spaceinvaders": 10, "bouncing": 20}.get(env, 100)
+    assert summary["global_step"] == 2 * 4 * length  # epochs x transitions
+    scalars = read_scalars(tmp_path)
+    for tag in (
+        "losses/total",
+        "losses/contrastive_pos",
+        "losses/contrastive_neg",
+        "losses/plsm_reg",
+        "stats/z_norm",
+        "stats/h_norm",
+        "charts/SPS",
+        "eval/hits_at_1_h10",
+        "eval/mrr_h1",
+    ):
+        assert tag in scalars and all(math.isfinite(v) for v in scalars[tag]), tag
+
+
+def test_baseline_has_no_plsm_term(run_script, tmp_path):
+    run_script("cwm_plsm.py", "--env", "shapes", "--no-plsm", *TINY, "--run-dir", str(tmp_path))
+    check_summary(tmp_path, "shapes", plsm=False)
+    scalars = read_scalars(tmp_path)
+    assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/contrastive_pos" in scalars
+
+
+def test_movi_from_exported_frames(run_script, tmp_path):
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    for split, n in (("train", 3), ("validation", 5)):
+        for v in range(n):
+            d = tmp_path / "movi" / split / f"{v:04d}"
+            d.mkdir(parents=True)
+            for i in range(24):
+                Image.fromarray(rng.integers(0, 255, (24, 24, 3), dtype=np.uint8)).save(d / f"{i:02d}.png")
+    run_script(
+        "cwm_plsm.py", "--env", "movi", "--movi-dir", str(tmp_path / "movi"), *TINY[:6], "--run-dir", str(tmp_path / "run")
+    )
+    summary = check_summary(tmp_path / "run", "movi", plsm=True)
+    assert summary["global_step"] == 2 * 3 * 20
+
+
+def test_save_eval_only_and_determinism(run_script, tmp_path):
+    flags = ["--env", "shapes", *TINY, "--encoder", "small", "--hinge", "state"]
+    run_script("cwm_plsm.py", *flags, "--save-model", "--run-dir", str(tmp_path / "a"))
+    run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "b"))
+    a, b = check_summary(tmp_path / "a", "shapes", True), check_summary(tmp_path / "b", "shapes", True)
+    assert a["eval"] == b["eval"]  # the same seed on CPU gives the same numbers
+    run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "a" / "model.pt"), "--eval-episodes", "40",
+               "--run-dir", str(tmp_path / "e"))  # fmt: skip
+    e = check_summary(tmp_path / "e", "shapes", True)
+    assert e["eval"] == a["eval"] and e["args"]["encoder"] == "small"  # the shape came from the checkpoint
+
+
+def test_generalization_evaluations(run_script, tmp_path):
+    run_script("cwm_plsm.py", "--env", "shapes", *TINY, "--eval-objects", "1", "3", "--horizons", "1", "5",
+               "--run-dir", str(tmp_path / "s"))  # fmt: skip
+    s = check_summary(tmp_path / "s", "shapes", True, horizons=("1", "5"))
+    assert sorted(s["eval_objects_1"]) == ["1", "5"] and "eval_objects_3" in s
+    run_script("cwm_plsm.py", "--env", "dsprites", *TINY, "--eval-noise", "0.1", "0.2", "--run-dir", str(tmp_path / "d"))
+    d = check_summary(tmp_path / "d", "dsprites", True)
+    for key in ("eval_noise_0.1", "eval_noise_0.2"):
+        assert all(0 <= d[key][h]["hits_at_1"] <= 1 for h in ("1", "5", "10"))
+    assert d["eval_noise_0.2"] != d["eval"]
+
+
+def test_short_training_learns_shapes(run_script, tmp_path):
+    """A learning check: 40 episodes, 4 epochs of PLSM with the small extractor beat chance (1/200) by far."""
+    run_script("cwm_plsm.py", "--env", "shapes", "--encoder", "small", "--train-episodes", "40", "--epochs", "4",
+               "--batch-size", "128", "--eval-episodes", "200", "--run-dir", str(tmp_path))  # fmt: skip
+    s = check_summary(tmp_path, "shapes", True)
+    assert s["eval"]["1"]["hits_at_1"] > 0.5, s["eval"]
