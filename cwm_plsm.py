@@ -51,8 +51,9 @@ class Args:
     """a model.pt to evaluate with --eval-only"""
 
     # Data arguments
-    env: Literal["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing", "movi"] = "shapes"
-    """the dataset; bouncing is an action-free stand-in for MOVi-E, movi reads exported MOVi-E frames"""
+    env: Literal["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing", "movi", "heart", "wall"] = "shapes"
+    """the dataset; bouncing is an action-free stand-in for MOVi-E, movi reads exported MOVi-E frames; heart and wall
+    are the small worlds of the paper's latent pictures"""
     data_dir: str | None = None
     """dataset cache folder; default $PLSM_DATA_DIR, else ~/.cache/plsm"""
     data_seed: int = 1
@@ -88,6 +89,34 @@ class Args:
     hinge: Literal["prediction", "state", "next"] = "prediction"
     """what the negative is compared with: prediction (Eq. 9), state z_t (c-swm's code), next z_{t+1} (c-swm's paper)"""
 
+    # Model variants (the paper's App. B, C, G, H)
+    arch: Literal["flat", "slots", "hybrid"] = "flat"
+    """flat: one latent vector (CWM / PLSM); slots: C-SWM's object slots and GNN (App. H); hybrid: a parsimonious
+    and a free half of z (App. G)"""
+    bottleneck: Literal["l2", "topk", "z-l2"] = "l2"
+    """PLSM's bottleneck: l2 = beta ||h||^2 (the paper); topk = keep h's --topk largest entries, no penalty; z-l2 =
+    no query network, beta ||z||^2 instead (both App. C ablations)"""
+    topk: int = 15
+    """entries of h kept by --bottleneck topk (App. C: 15)"""
+    dynamics_weight_decay: float = 0.0
+    """Adam weight decay on the dynamics MLP d alone (App. C's control)"""
+    z_l1: float = 0.0
+    """weight of an L1 penalty on z (App. B's latent-norm baseline, with --no-plsm)"""
+    z_l2: float = 0.0
+    """weight of a squared-L2 penalty on z (App. B's latent-norm baseline, with --no-plsm)"""
+    hybrid_split: float = 0.5
+    """--arch hybrid: the fraction of z that is parsimonious (z1, the first entries)"""
+    extractor: Literal["auto", "small", "medium", "large"] = "auto"
+    """--arch slots: C-SWM's object extractor; auto = c-swm's choice: small for shapes, large for cubes, medium for
+    Atari, small otherwise"""
+    num_slots: int | None = None
+    """--arch slots: slots K; default: the objects (grid worlds), 3 (Atari, c-swm), 4 (dsprites, bouncing), 5"""
+    slot_dim: int | None = None
+    """--arch slots: latent size per slot; default 2, and 4 for Atari (c-swm)"""
+    copy_action: bool | None = None
+    """--arch slots: give every slot the whole action (c-swm's --copy-action); default on except where the action
+    names its slot (grid worlds: a // 4, dsprites: a // 8)"""
+
     # PLSM specific arguments
     plsm: bool = True
     """PLSM dynamics z' = z + d(f(z, a), a) with beta * ||h||^2; --no-plsm is the CWM baseline z' = z + d(z, a)"""
@@ -118,9 +147,54 @@ DATA_DEFAULTS = {
     "dsprites": (1000, 100, 10000, 100),
     "bouncing": (1000, 20, 1000, 100),
     "movi": (None, 20, None, 100),
+    "heart": (1000, 20, 1000, 100),
+    "wall": (1000, 20, 1000, 100),
 }
 EVAL_LENGTH = 10
-SHAPING_ARGS = ("env", "num_objects", "encoder", "small_maps", "hidden_dim", "latent_dim", "plsm", "query_dim")
+SHAPING_ARGS = (
+    "env",
+    "num_objects",
+    "encoder",
+    "small_maps",
+    "hidden_dim",
+    "latent_dim",
+    "plsm",
+    "query_dim",
+    "arch",
+    "bottleneck",
+    "topk",
+    "hybrid_split",
+    "extractor",
+    "num_slots",
+    "slot_dim",
+    "copy_action",
+)
+
+
+def resolve_defaults(args: Args) -> Args:
+    """Fill the per-dataset defaults of the slot model, so that a saved model records concrete values."""
+    atari = args.env in ("pong", "spaceinvaders")
+    if args.extractor == "auto":
+        args.extractor = {"shapes": "small", "cubes": "large"}.get(args.env, "medium" if atari else "small")
+    if args.num_slots is None:
+        args.num_slots = args.num_objects if args.env in ("shapes", "cubes") else 3 if atari else 4
+    if args.slot_dim is None:
+        args.slot_dim = 4 if atari else 2
+    if args.copy_action is None:
+        args.copy_action = args.env not in ("shapes", "cubes", "dsprites")
+    return args
+
+
+def model_name(args: Args) -> str:
+    """The ``model`` of summary.json: cwm, plsm, cswm, cswm-plsm, hybrid, or an ablation's name."""
+    if args.arch == "slots":
+        return "cswm-plsm" if args.plsm else "cswm"
+    if args.arch == "hybrid":
+        return "hybrid"
+    if not args.plsm:
+        return "cwm" + ("-l1" if args.z_l1 else "") + ("-l2" if args.z_l2 else "")
+    name = {"l2": "plsm", "topk": "plsm-topk", "z-l2": "plsm-noquery"}[args.bottleneck]
+    return name + ("-wd" if args.dynamics_weight_decay else "") + ("-l1" if args.z_l1 else "") + ("-l2" if args.z_l2 else "")
 
 
 def check_args(args: Args) -> None:
@@ -151,6 +225,20 @@ def check_args(args: Args) -> None:
             f"--env movi needs --movi-dir with train/ and validation/ folders of exported MOVi-E frames "
             f"(got {args.movi_dir}); without MOVi-E, use --env bouncing, its action-free stand-in"
         )
+    for name in ("dynamics_weight_decay", "z_l1", "z_l2"):
+        if getattr(args, name) < 0:
+            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if not 1 <= args.topk <= args.query_dim:
+        problems.append(f"--topk must be in [1, --query-dim={args.query_dim}], got {args.topk}")
+    if args.arch == "hybrid" and not args.plsm:
+        problems.append("--arch hybrid is PLSM on half of z; its baseline is --arch flat --no-plsm")
+    if args.arch == "hybrid" and not 0 < round(args.hybrid_split * args.latent_dim) < args.latent_dim:
+        problems.append(f"--hybrid-split must leave both halves of z non-empty, got {args.hybrid_split}")
+    if args.arch == "slots" and args.bottleneck != "l2":
+        problems.append("--bottleneck topk / z-l2 are flat-model ablations; use --arch flat")
+    for name in ("num_slots", "slot_dim"):
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
+            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
         problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
     if problems:
@@ -171,8 +259,8 @@ def load_split(args: Args, split: str, present_objects: int | None = None) -> da
         return datasets.atari(args.env, **kw)
     if args.env == "dsprites":
         return datasets.dsprites(dsprites_path=args.dsprites_path, **kw)
-    if args.env == "bouncing":
-        return datasets.bouncing(**kw)
+    if args.env in ("bouncing", "heart", "wall"):
+        return getattr(datasets, args.env)(**kw)
     data = datasets.movi(args.movi_dir, "train" if split == "train" else "validation", kw["episode_length"],
                          data_dir=args.data_dir)  # fmt: skip
     n = args.train_episodes if split == "train" else args.eval_episodes
@@ -206,9 +294,7 @@ class Encoder(nn.Module):
                 nn.Conv2d(32, 32, 3), nn.ReLU(),
             )  # fmt: skip
         else:  # c-swm's small object extractor: one 10x10 patch per grid cell
-            self.cnn = nn.Sequential(
-                nn.Conv2d(c, 32, 10, stride=10), nn.BatchNorm2d(32), nn.ReLU(), nn.Conv2d(32, small_maps, 1), nn.Sigmoid()
-            )
+            self.cnn = object_extractor("small", c, small_maps)
         with torch.no_grad():
             n = self.cnn(torch.zeros(1, *obs_shape)).numel()
         self.mlp = mlp(n, latent_dim, hidden)
@@ -217,41 +303,172 @@ class Encoder(nn.Module):
         return self.mlp(self.cnn(obs.float() / 255.0).flatten(1))
 
 
-class Transition(nn.Module):
-    """Residual latent dynamics. Returns the predicted next latent and the query h (None for the baseline)."""
+def one_hot(a: torch.Tensor, num_actions: int, like: torch.Tensor) -> torch.Tensor:
+    """One-hot actions; an empty vector for action-free data (num_actions = 0)."""
+    return F.one_hot(a, num_actions).to(like.dtype) if num_actions else like.new_zeros(len(a), 0)
 
-    def __init__(self, latent_dim: int, num_actions: int, hidden: int, plsm: bool, query_dim: int):
+
+def keep_topk(h: torch.Tensor, k: int) -> torch.Tensor:
+    """App. C's top-k bottleneck: keep each row's k entries of largest magnitude, zero the rest."""
+    return h * torch.zeros_like(h).scatter_(-1, h.abs().topk(k, dim=-1).indices, 1.0)
+
+
+class Transition(nn.Module):
+    """Residual dynamics on a flat latent. Returns the predicted next latent and the query h (None without one).
+
+    flat + --no-plsm (CWM):   z' = z + d(z, a)
+    flat + --plsm (PLSM):     h = f(z, a), z' = z + d(h, a); --bottleneck topk keeps h's top-k entries
+    --bottleneck z-l2:        no query network, z' = z + d(z, a), the penalty falls on z (an ablation)
+    hybrid (App. G):          h = f(z, a), z1' = z1 + d2(h, a), z2' = z2 + d1(z1, z2, a)
+    """
+
+    def __init__(self, latent_dim, num_actions, hidden, plsm, query_dim, bottleneck="l2", topk=15, hybrid_split=None):
         super().__init__()
         self.num_actions = num_actions  # 0 for action-free data: h = f(z), delta = d(h)
-        if plsm:
+        self.topk = topk if bottleneck == "topk" else None
+        self.query, self.free_dynamics = None, None
+        n1 = latent_dim if hybrid_split is None else round(hybrid_split * latent_dim)
+        if hybrid_split is not None:  # PLSM: the hybrid's unconstrained half, which never sees h
+            self.free_dynamics = mlp(latent_dim + num_actions, latent_dim - n1, hidden)  # PLSM: d1(z1, z2, a)
+        if plsm and bottleneck != "z-l2":
             self.query = mlp(latent_dim + num_actions, query_dim, hidden)  # PLSM: query network h = f(z, a)
-            self.dynamics = mlp(query_dim + num_actions, latent_dim, hidden)  # PLSM: delta = d(h, a)
+            self.dynamics = mlp(query_dim + num_actions, n1, hidden)  # PLSM: delta = d(h, a)
         else:
-            self.query = None
             self.dynamics = mlp(latent_dim + num_actions, latent_dim, hidden)  # delta = d(z, a)
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        a = F.one_hot(a, self.num_actions).to(z.dtype) if self.num_actions else z.new_zeros(len(z), 0)
+        za = torch.cat([z, one_hot(a, self.num_actions, z)], dim=-1)
         if self.query is None:
-            return z + self.dynamics(torch.cat([z, a], dim=-1)), None
-        h = self.query(torch.cat([z, a], dim=-1))  # PLSM: h = f(z, a)
-        return z + self.dynamics(torch.cat([h, a], dim=-1)), h  # PLSM: z' = z + d(h, a)
+            return z + self.dynamics(za), None
+        h = self.query(za)  # PLSM: h = f(z, a)
+        if self.topk is not None:
+            h = keep_topk(h, self.topk)  # PLSM: App. C's alternative bottleneck
+        delta = self.dynamics(torch.cat([h, za[:, z.shape[1] :]], dim=-1))  # PLSM: delta = d(h, a)
+        if self.free_dynamics is not None:
+            delta = torch.cat([delta, self.free_dynamics(za)], dim=-1)  # PLSM: hybrid, [z1 + d2(h, a), z2 + d1(z, a)]
+        return z + delta, h
 
 
-def contrastive_loss(z, z_next, z_pred, h, neg_idx, margin: float, beta: float, hinge: str):
-    """Eq. 9 plus the PLSM term: ||z' - z_pred||^2 + max(0, margin - ||z_neg - anchor||^2) + beta ||h||^2.
+def object_extractor(kind: str, channels: int, num_slots: int) -> nn.Sequential:
+    """C-SWM's object extractors: one sigmoid feature map per slot."""
+    if kind == "small":  # one 10x10 patch per grid cell: 50x50 -> 5x5
+        layers = [nn.Conv2d(channels, 32, 10, stride=10), nn.BatchNorm2d(32), nn.ReLU(), nn.Conv2d(32, num_slots, 1)]
+    elif kind == "medium":  # 50x50 -> 10x10
+        layers = [nn.Conv2d(channels, 32, 9, padding=4), nn.BatchNorm2d(32), nn.LeakyReLU()]
+        layers.append(nn.Conv2d(32, num_slots, 5, stride=5))
+    else:  # large: full resolution
+        layers = []
+        for c in (channels, 32, 32):
+            layers += [nn.Conv2d(c, 32, 3, padding=1), nn.BatchNorm2d(32), nn.ReLU()]
+        layers.append(nn.Conv2d(32, num_slots, 3, padding=1))
+    return nn.Sequential(*layers, nn.Sigmoid())
+
+
+class SlotEncoder(nn.Module):
+    """C-SWM's encoder: an object extractor, then one MLP shared across slots, from each map to a slot latent."""
+
+    def __init__(self, obs_shape: tuple, extractor: str, num_slots: int, slot_dim: int, hidden: int):
+        super().__init__()
+        self.cnn = object_extractor(extractor, obs_shape[0], num_slots)
+        with torch.no_grad():
+            hw = self.cnn(torch.zeros(1, *obs_shape))[0, 0].numel()
+        self.mlp = mlp(hw, slot_dim, hidden)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.mlp(self.cnn(obs.float() / 255.0).flatten(2))  # (B, K, D)
+
+
+class SlotTransition(nn.Module):
+    """C-SWM's transition GNN on a fully connected graph of slots, with PLSM's query per slot (App. H).
+
+    C-SWM:  m_k = sum_{j != k} edge(z_k, z_j),  z_k' = z_k + node(z_k, m_k, a_k)
+    PLSM:   h_k = f(z_k, m_k, a_k),              z_k' = z_k + d(h_k, a_k),  with beta * ||h||^2 over all slots
+    The query replaces the node MLP's input: it sees what the node MLP saw, and the update sees only h_k and a_k.
+    a_k is slot k's part of the one-hot action (grid worlds: object a // 4), or the whole action with copy_action.
+    With one slot there are no edges and the messages are zero (c-swm's code crashes there).
+    """
+
+    def __init__(self, slot_dim, num_actions, num_slots, hidden, plsm, copy_action):
+        super().__init__()
+        self.num_slots, self.copy_action, self.num_actions = num_slots, copy_action, num_actions
+        self.slot_actions = num_actions if copy_action else num_actions // num_slots
+        self.edge = mlp(2 * slot_dim, hidden, hidden)
+        node_in = slot_dim + hidden + self.slot_actions
+        self.query = mlp(node_in, slot_dim, hidden) if plsm else None  # PLSM: h_k = f(z_k, m_k, a_k), |h_k| = |z_k|
+        self.dynamics = mlp(slot_dim + self.slot_actions, slot_dim, hidden) if plsm else mlp(node_in, slot_dim, hidden)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        B, K, D = z.shape
+        a = one_hot(a, self.num_actions, z)
+        a = a[:, None].expand(B, K, -1) if self.copy_action else a.view(B, K, self.slot_actions)
+        pairs = torch.cat([z[:, :, None].expand(B, K, K, D), z[:, None].expand(B, K, K, D)], dim=-1)
+        not_self = 1.0 - torch.eye(K, device=z.device, dtype=z.dtype)
+        messages = (self.edge(pairs) * not_self[None, :, :, None]).sum(dim=2)
+        x = torch.cat([z, messages, a], dim=-1)
+        if self.query is None:
+            return z + self.dynamics(x), None
+        h = self.query(x)  # PLSM: h_k = f(z_k, m_k, a_k)
+        return z + self.dynamics(torch.cat([h, a], dim=-1)), h  # PLSM: z_k' = z_k + d(h_k, a_k)
+
+
+def contrastive_loss(z, z_next, z_pred, neg_idx, margin: float, hinge: str, energy_scale: float = 1.0) -> dict:
+    """Eq. 9's terms: ||z' - z_pred||^2 and max(0, margin - ||z_neg - anchor||^2).
 
     The negatives are the batch's z_t under one random permutation ``neg_idx`` (as c-swm draws them). ``hinge``
     picks the anchor: ``prediction`` (Eq. 9), ``state`` z_t (c-swm's code), ``next`` z_{t+1} (c-swm's paper).
-    Squared norms are summed over latent dimensions and averaged over the batch.
+    Squared norms are summed over the latent (all slots) and averaged over the batch, times ``energy_scale``
+    (1 for flat latents; c-swm's 0.5 / sigma^2 / K with sigma = 0.5 for K slots).
     """
-    positive = (z_pred - z_next).pow(2).sum(-1).mean()
+
+    def energy(x):
+        return energy_scale * x.pow(2).flatten(1).sum(-1)
+
     anchor = {"prediction": z_pred, "state": z, "next": z_next}[hinge]
-    negative = F.relu(margin - (z[neg_idx] - anchor).pow(2).sum(-1)).mean()
-    terms = {"contrastive_pos": positive, "contrastive_neg": negative}
-    if h is not None:
-        terms["plsm_reg"] = beta * h.pow(2).sum(-1).mean()  # PLSM: information bottleneck on the query
-    return sum(terms.values()), terms
+    return {
+        "contrastive_pos": energy(z_pred - z_next).mean(),
+        "contrastive_neg": F.relu(margin - energy(z[neg_idx] - anchor)).mean(),
+    }
+
+
+def regularizers(z: torch.Tensor, h: torch.Tensor | None, args: Args) -> dict:
+    """The penalty terms: PLSM's beta ||h||^2 (or its ablations) and the latent-norm baselines on z."""
+    terms = {}
+    if args.plsm and h is not None and args.bottleneck == "l2":
+        terms["plsm_reg"] = args.beta * h.pow(2).flatten(1).sum(-1).mean()  # PLSM: information bottleneck on h
+    if args.plsm and args.bottleneck == "z-l2":
+        terms["plsm_reg"] = args.beta * z.pow(2).flatten(1).sum(-1).mean()  # PLSM: ablation, the penalty on z
+    if args.z_l1:
+        terms["z_l1"] = args.z_l1 * z.abs().flatten(1).sum(-1).mean()
+    if args.z_l2:
+        terms["z_l2"] = args.z_l2 * z.pow(2).flatten(1).sum(-1).mean()
+    return terms
+
+
+def build_model(args: Args, obs_shape: tuple, num_actions: int, device: torch.device):
+    """The encoder and transition model that ``args`` describe."""
+    if args.arch == "slots":
+        if not args.copy_action and (num_actions == 0 or num_actions % args.num_slots):
+            raise SystemExit(f"cwm_plsm.py: error: {num_actions} actions do not split over {args.num_slots} slots; "
+                             "pass --copy-action or set --num-slots")  # fmt: skip
+        encoder = SlotEncoder(obs_shape, args.extractor, args.num_slots, args.slot_dim, args.hidden_dim)
+        transition = SlotTransition(args.slot_dim, num_actions, args.num_slots, args.hidden_dim, args.plsm, args.copy_action)
+    else:
+        encoder = Encoder(obs_shape, args.encoder, args.small_maps, args.hidden_dim, args.latent_dim)
+        split = args.hybrid_split if args.arch == "hybrid" else None
+        transition = Transition(args.latent_dim, num_actions, args.hidden_dim, args.plsm, args.query_dim, args.bottleneck,
+                                args.topk, split)  # fmt: skip
+    return encoder.to(device), transition.to(device)
+
+
+def load_model(path: str | Path, device: torch.device):
+    """Rebuild the model saved by --save-model: (encoder, transition, checkpoint dict)."""
+    ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    fields = Args.__dataclass_fields__
+    args = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items() if k in fields})
+    encoder, transition = build_model(args, tuple(ckpt["obs_shape"]), ckpt["num_actions"], device)
+    encoder.load_state_dict(ckpt["encoder"])
+    transition.load_state_dict(ckpt["transition"])
+    return encoder, transition, ckpt
 
 
 def ranks_from_distances(dist: torch.Tensor, offset: int = 0) -> torch.Tensor:
@@ -277,7 +494,7 @@ def ranking_metrics(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> dic
 
 
 @torch.no_grad()
-def encode(encoder: Encoder, obs: np.ndarray, device: torch.device, batch: int = 1000) -> torch.Tensor:
+def encode(encoder: nn.Module, obs: np.ndarray, device: torch.device, batch: int = 1000) -> torch.Tensor:
     return torch.cat([encoder(torch.from_numpy(obs[i : i + batch]).to(device)) for i in range(0, len(obs), batch)])
 
 
@@ -292,7 +509,7 @@ def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chu
         pred, _ = transition(pred, actions[:, t])
         if t + 1 in horizons:
             target = encode(encoder, data.observations(t + 1), device)
-            results[str(t + 1)] = ranking_metrics(target, pred, chunk)
+            results[str(t + 1)] = ranking_metrics(target.flatten(1), pred.flatten(1), chunk)
     encoder.train(), transition.train()
     return results
 
@@ -328,6 +545,7 @@ if __name__ == "__main__":
         ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
         for k in SHAPING_ARGS:
             setattr(args, k, ckpt["args"][k])
+    args = resolve_defaults(args)
     epochs = args.epochs or DATA_DEFAULTS[args.env][3]
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -352,10 +570,9 @@ if __name__ == "__main__":
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"cwm_plsm.py: error: {err}") from None
     obs_shape, num_actions = eval_data.obs_shape, eval_data.num_actions
-    encoder = Encoder(obs_shape, args.encoder, args.small_maps, args.hidden_dim, args.latent_dim).to(device)
-    transition = Transition(args.latent_dim, num_actions, args.hidden_dim, args.plsm, args.query_dim).to(device)
-    model_name = "plsm" if args.plsm else "cwm"
-    print(f"{model_name} on {args.env}: obs {obs_shape}, {num_actions} actions, device {device}, run dir {run_dir}")
+    encoder, transition = build_model(args, obs_shape, num_actions, device)
+    model = model_name(args)
+    print(f"{model} on {args.env}: obs {obs_shape}, {num_actions} actions, device {device}, run dir {run_dir}")
 
     global_step, start_time = 0, time.time()
     if args.eval_only:
@@ -366,8 +583,12 @@ if __name__ == "__main__":
         transition.load_state_dict(ckpt["transition"])
         global_step = ckpt["global_step"]
     else:
-        params = list(encoder.parameters()) + list(transition.parameters())
-        optimizer = torch.optim.Adam(params, lr=args.learning_rate)
+        decayed = {id(p) for p in transition.dynamics.parameters()}
+        params = [p for p in [*encoder.parameters(), *transition.parameters()] if id(p) not in decayed]
+        groups = [{"params": params}, {"params": list(transition.dynamics.parameters()),
+                                       "weight_decay": args.dynamics_weight_decay}]  # fmt: skip
+        optimizer = torch.optim.Adam(groups, lr=args.learning_rate)
+        energy_scale = 2.0 / args.num_slots if args.arch == "slots" else 1.0  # c-swm: 0.5 / sigma^2, mean over slots
         frames = torch.from_numpy(train.frames).to(device)  # uint8; shapes' 100k transitions are 0.76 GB
         actions = torch.from_numpy(train.actions).to(device)
         E, T = train.actions.shape
@@ -384,16 +605,18 @@ if __name__ == "__main__":
                 z, z_next = encoder(obs).chunk(2)
                 z_pred, h = transition(z, actions[e, t])
                 neg_idx = torch.randperm(len(idx), device=device)
-                loss, terms = contrastive_loss(z, z_next, z_pred, h, neg_idx, args.margin, args.beta, args.hinge)
+                terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
+                terms.update(regularizers(z, h, args))
+                loss = sum(terms.values())
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
                 global_step += len(idx)
                 step += 1
 
-                terms = {"total": loss, **terms, "z_norm": z.detach().norm(dim=-1).mean()}
+                terms = {"total": loss, **terms, "z_norm": z.detach().flatten(1).norm(dim=-1).mean()}
                 if h is not None:
-                    terms["h_norm"] = h.detach().norm(dim=-1).mean()  # PLSM: how much the query still carries
+                    terms["h_norm"] = h.detach().flatten(1).norm(dim=-1).mean()  # PLSM: how much the query still carries
                 sums = {k: v.detach() + (sums[k] if sums else 0) for k, v in terms.items()}
                 count += 1
                 if step % args.log_freq == 0 or i + args.batch_size >= n:
@@ -433,7 +656,7 @@ if __name__ == "__main__":
             print(f"{name:<20} {h:>7} {100 * res[h]['hits_at_1']:>7.2f}% {100 * res[h]['mrr']:>7.2f}%")
     summary = {
         "script": "cwm_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
-        "model": model_name, "global_step": global_step, "wall_time_s": time.time() - start_time,
+        "model": model, "global_step": global_step, "wall_time_s": time.time() - start_time,
         "sps": global_step / train_time if not args.eval_only else 0.0, "args": asdict(args), **evals,
     }  # fmt: skip
     write_json(run_dir / "summary.json", summary)

@@ -602,3 +602,84 @@ def movi(movi_dir, split="train", episode_length=20, size=64, data_dir=None) -> 
         return Episodes(frames, np.zeros((len(videos), episode_length), dtype=np.int64), 0, stack)
 
     return cached(f"movi-{split}", params, build, data_dir)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Small worlds for the latent pictures: a heart on an open grid (fig:demo), a dot beside a wall (fig:regularization)
+# ---------------------------------------------------------------------------------------------------------------
+
+MOVES9 = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)])  # 8 moves and a stay (action 4)
+
+
+def _agent_grid(num_episodes, episode_length, grid, moves, blocked, seed):
+    """A single agent on a ``grid`` x ``grid`` board; a move off the board or into a ``blocked`` cell is a no-op."""
+    rng = np.random.default_rng(seed)
+    free = np.argwhere(~blocked)
+    pos = free[rng.integers(0, len(free), num_episodes)]
+    actions = rng.integers(0, len(moves), (num_episodes, episode_length))
+    positions = np.empty((num_episodes, episode_length + 1, 2), dtype=np.int64)
+    positions[:, 0] = pos
+    for t in range(episode_length):
+        target = pos + moves[actions[:, t]]
+        inside = np.all((target >= 0) & (target < grid), axis=1)
+        ok = inside.copy()
+        ok[inside] = ~blocked[target[inside, 0], target[inside, 1]]
+        pos = np.where(ok[:, None], target, pos)
+        positions[:, t + 1] = pos
+    return positions, actions
+
+
+def heart(num_episodes=1000, episode_length=20, grid=12, cell=4, seed=1, data_dir=None) -> Episodes:
+    """One heart sprite on an open ``grid`` x ``grid`` board (the paper's fig:demo), ``grid * cell`` px square.
+
+    9 actions: ``MOVES9[a]`` moves the heart one cell in one of 8 directions, or stays (``a = 4``); a move off
+    the board is a stay. So a transition changes the position in exactly one of 9 ways.
+    """
+    params = dict(num_episodes=num_episodes, episode_length=episode_length, grid=grid, cell=cell, seed=seed)
+
+    def build():
+        positions, actions = _agent_grid(num_episodes, episode_length, grid, MOVES9, np.zeros((grid, grid), bool), seed)
+        c = (np.arange(3 * cell) - (3 * cell - 1) / 2) / (1.1 * cell)  # the heart spans 3 cells, centred on its cell
+        y, x = np.meshgrid(c, c, indexing="ij")
+        hx, hy = x, -y + 0.125
+        sprite = (hx**2 + hy**2 - 1) ** 3 - hx**2 * hy**3 <= 0
+        size, pad = grid * cell, cell
+        canvas = np.zeros((num_episodes, episode_length + 1, size + 2 * pad, size + 2 * pad), dtype=np.uint8)
+        k = np.arange(3 * cell)
+        e_i, t_i = np.meshgrid(np.arange(num_episodes), np.arange(episode_length + 1), indexing="ij")
+        rows = (positions[..., 0] * cell)[..., None, None] + k[:, None]
+        cols = (positions[..., 1] * cell)[..., None, None] + k[None, :]
+        canvas[e_i[..., None, None], t_i[..., None, None], rows, cols] = sprite * 255
+        frames = canvas[:, :, pad : pad + size, pad : pad + size]
+        frames = np.stack([frames, frames // 4, frames // 2], axis=2)  # a red heart
+        return Episodes(np.ascontiguousarray(frames), actions, len(MOVES9), 1, positions[:, :, None].astype(np.float32))
+
+    return cached("heart", params, build, data_dir)
+
+
+def wall_mask(grid: int) -> np.ndarray:
+    """The wall: the middle column, leaving two cells open at the top and at the bottom to walk around it."""
+    blocked = np.zeros((grid, grid), dtype=bool)
+    blocked[2 : grid - 2, grid // 2] = True
+    return blocked
+
+
+def wall(num_episodes=1000, episode_length=20, grid=10, cell=4, seed=1, data_dir=None) -> Episodes:
+    """A dot moving up, right, down or left on a ``grid`` x ``grid`` board with a wall in the middle (fig:regularization).
+
+    A move into the wall or off the board is a no-op. The wall is drawn grey, the dot white.
+    """
+    params = dict(num_episodes=num_episodes, episode_length=episode_length, grid=grid, cell=cell, seed=seed)
+
+    def build():
+        blocked = wall_mask(grid)
+        positions, actions = _agent_grid(num_episodes, episode_length, grid, DIRECTIONS, blocked, seed)
+        board = np.where(blocked, 96, 0).astype(np.uint8)
+        cells = np.broadcast_to(board, (num_episodes, episode_length + 1, grid, grid)).copy()
+        e_i, t_i = np.meshgrid(np.arange(num_episodes), np.arange(episode_length + 1), indexing="ij")
+        cells[e_i, t_i, positions[..., 0], positions[..., 1]] = 255
+        frames = cells.repeat(cell, axis=2).repeat(cell, axis=3)
+        frames = np.repeat(frames[:, :, None], 3, axis=2)
+        return Episodes(np.ascontiguousarray(frames), actions, 4, 1, positions[:, :, None].astype(np.float32))
+
+    return cached("wall", params, build, data_dir)

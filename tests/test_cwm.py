@@ -45,16 +45,26 @@ def test_loss_terms():
     g = torch.Generator().manual_seed(0)
     z, z_next, z_pred, h = (torch.randn(8, 5, generator=g) for _ in range(4))
     perm = torch.tensor([3, 2, 1, 0, 7, 6, 5, 4])
-    loss, terms = C.contrastive_loss(z, z_next, z_pred, h, perm, margin=1.0, beta=0.1, hinge="prediction")
-    torch.testing.assert_close(terms["plsm_reg"], 0.1 * (h**2).sum(-1).mean())
+    terms = C.contrastive_loss(z, z_next, z_pred, perm, margin=1.0, hinge="prediction")
     torch.testing.assert_close(terms["contrastive_pos"], ((z_pred - z_next) ** 2).sum(-1).mean())
     torch.testing.assert_close(terms["contrastive_neg"], torch.clamp(1.0 - ((z[perm] - z_pred) ** 2).sum(-1), min=0).mean())
-    torch.testing.assert_close(loss, sum(terms.values()))
-    _, state = C.contrastive_loss(z, z_next, z_pred, h, perm, 1.0, 0.1, "state")  # c-swm's code: z_neg vs z_t
+    state = C.contrastive_loss(z, z_next, z_pred, perm, 1.0, "state")  # c-swm's code: z_neg against z_t
     torch.testing.assert_close(state["contrastive_neg"], torch.clamp(1.0 - ((z[perm] - z) ** 2).sum(-1), min=0).mean())
-    loss_cwm, cwm = C.contrastive_loss(z, z_next, z_pred, None, perm, 1.0, 0.1, "prediction")
-    assert "plsm_reg" not in cwm
-    torch.testing.assert_close(loss_cwm, loss - terms["plsm_reg"])
+    nxt = C.contrastive_loss(z, z_next, z_pred, perm, 1.0, "next")  # c-swm's paper: against z_{t+1}
+    torch.testing.assert_close(nxt["contrastive_neg"], torch.clamp(1.0 - ((z[perm] - z_next) ** 2).sum(-1), min=0).mean())
+    scaled = C.contrastive_loss(z, z_next, z_pred, perm, 1.0, "prediction", energy_scale=2.0 / 9)  # c-swm slots
+    torch.testing.assert_close(scaled["contrastive_pos"], 2.0 / 9 * terms["contrastive_pos"])
+
+    plsm = C.regularizers(z, h, C.Args(beta=0.1))
+    assert list(plsm) == ["plsm_reg"]
+    torch.testing.assert_close(plsm["plsm_reg"], 0.1 * (h**2).sum(-1).mean())  # beta * mean ||h||^2
+    assert C.regularizers(z, None, C.Args(plsm=False)) == {}  # --no-plsm: no PLSM term at all
+    assert C.regularizers(z, h, C.Args(bottleneck="topk")) == {}  # top-k replaces the penalty
+    noquery = C.regularizers(z, None, C.Args(bottleneck="z-l2", beta=0.5))  # ablation: the penalty falls on z
+    torch.testing.assert_close(noquery["plsm_reg"], 0.5 * (z**2).sum(-1).mean())
+    norms = C.regularizers(z, None, C.Args(plsm=False, z_l1=0.2, z_l2=0.3))  # App. B's latent-norm baselines
+    torch.testing.assert_close(norms["z_l1"], 0.2 * z.abs().sum(-1).mean())
+    torch.testing.assert_close(norms["z_l2"], 0.3 * (z**2).sum(-1).mean())
 
 
 def test_transition_models():
@@ -69,6 +79,60 @@ def test_transition_models():
     free = C.Transition(50, 0, 64, plsm=True, query_dim=20)  # action-free: h = f(z), delta = d(h)
     z_pred, h = free(z, torch.zeros(6, dtype=torch.long))
     assert free.query[0].in_features == 50 and free.dynamics[0].in_features == 20 and z_pred.shape == (6, 50)
+    noquery = C.Transition(50, 36, 64, plsm=True, query_dim=20, bottleneck="z-l2")
+    assert noquery.query is None and noquery(z, a)[1] is None
+
+
+def test_topk_keeps_exactly_k():
+    h = torch.randn(32, 50)
+    kept = C.keep_topk(h, 15)
+    assert ((kept != 0).sum(-1) == 15).all()
+    assert (kept.abs().min(-1).values == 0).all() and torch.equal(kept[kept != 0], h[kept != 0])
+    smallest_kept = torch.where(kept != 0, h.abs(), torch.inf).min(-1).values
+    largest_dropped = torch.where(kept == 0, h.abs(), -torch.inf).max(-1).values
+    assert (smallest_kept >= largest_dropped).all()
+    model = C.Transition(50, 4, 32, plsm=True, query_dim=50, bottleneck="topk", topk=15)
+    _, h = model(torch.randn(5, 50), torch.randint(0, 4, (5,)))
+    assert ((h != 0).sum(-1) == 15).all()
+
+
+def test_hybrid_free_half_never_sees_h():
+    torch.manual_seed(0)
+    model = C.Transition(50, 6, 32, plsm=True, query_dim=50, hybrid_split=0.5)
+    z, a = torch.randn(4, 50, requires_grad=True), torch.randint(0, 6, (4,))
+    z_pred, h = model(z, a)
+    assert z_pred.shape == (4, 50) and model.dynamics[-1].out_features == 25 and model.free_dynamics[-1].out_features == 25
+    (g,) = torch.autograd.grad(z_pred[:, 25:].sum(), h, allow_unused=True, retain_graph=True)
+    assert g is None or not g.any()  # z2' = z2 + d1(z1, z2, a): no path from h
+    (g,) = torch.autograd.grad(z_pred[:, :25].sum(), h)
+    assert g.abs().sum() > 0  # z1' = z1 + d2(h, a)
+    for p in model.query.parameters():  # another query changes z1' only
+        p.data.normal_()
+    z_pred2, _ = model(z, a)
+    torch.testing.assert_close(z_pred2[:, 25:], z_pred[:, 25:])
+    assert not torch.allclose(z_pred2[:, :25], z_pred[:, :25])
+
+
+def test_slot_gnn():
+    z = torch.randn(3, 9, 2)
+    a = torch.tensor([0, 13, 35])  # object 0 up, object 3 right, object 8 left
+    gnn = C.SlotTransition(2, 36, 9, 32, plsm=True, copy_action=False)
+    z_pred, h = gnn(z, a)
+    assert z_pred.shape == (3, 9, 2) and h.shape == (3, 9, 2)
+    assert gnn.query[0].in_features == 2 + 32 + 4 and gnn.dynamics[0].in_features == 2 + 4  # f(z_k, m_k, a_k), d(h_k, a_k)
+    one = C.SlotTransition(2, 4, 1, 32, plsm=False, copy_action=False)  # K = 1: no edges, zero messages
+    z_pred, h = one(torch.randn(5, 1, 2), torch.randint(0, 4, (5,)))
+    assert z_pred.shape == (5, 1, 2) and h is None and torch.isfinite(z_pred).all()
+    copy = C.SlotTransition(4, 6, 3, 32, plsm=False, copy_action=True)  # Atari: every slot gets the action
+    assert copy.dynamics[0].in_features == 4 + 32 + 6 and copy(torch.randn(2, 3, 4), torch.tensor([1, 5]))[0].shape == (
+        2,
+        3,
+        4,
+    )
+    enc = C.SlotEncoder((3, 50, 50), "large", 9, 2, 32)
+    assert enc(torch.zeros(2, 3, 50, 50, dtype=torch.uint8)).shape == (2, 9, 2)
+    for kind in ("small", "medium"):
+        assert C.SlotEncoder((6, 50, 50), kind, 3, 4, 32)(torch.zeros(2, 6, 50, 50, dtype=torch.uint8)).shape == (2, 3, 4)
 
 
 @pytest.mark.parametrize(
@@ -83,6 +147,11 @@ def test_transition_models():
         (dict(dsprites_path="/no/such/file.npz"), "--dsprites-path /no/such/file.npz does not exist"),
         (dict(env="movi"), "--env movi needs --movi-dir"),
         (dict(eval_only=True), "--eval-only needs --checkpoint"),
+        (dict(arch="hybrid", plsm=False), "--arch hybrid is PLSM on half of z"),
+        (dict(arch="hybrid", hybrid_split=1.0), "--hybrid-split must leave both halves"),
+        (dict(topk=51), "--topk must be in [1, --query-dim=50]"),
+        (dict(z_l1=-0.1), "--z-l1 must be >= 0"),
+        (dict(num_slots=0), "--num-slots must be > 0"),
     ],
 )
 def test_bad_input_gives_one_clear_line(overrides, message):
@@ -104,11 +173,14 @@ def read_scalars(run_dir):
 
 
 def check_summary(run_dir, env, plsm, horizons=("1", "5", "10")):
+    """Assert the CONVENTIONS keys and value ranges of a run's summary.json, and return it."""
     summary = json.loads((run_dir / "summary.json").read_text())
     for key in ("script", "env", "seed", "plsm", "beta", "global_step", "wall_time_s", "sps", "args", "model", "eval"):
         assert key in summary
     assert summary["script"] == "cwm_plsm.py" and summary["env"] == env and summary["plsm"] is plsm
-    assert summary["model"] == ("plsm" if plsm else "cwm")
+    assert summary["model"] == C.model_name(
+        C.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in summary["args"].items()})
+    )
     assert sorted(summary["eval"]) == sorted(horizons)
     for res in summary["eval"].values():
         assert 0 <= res["hits_at_1"] <= res["mrr"] <= 1
@@ -159,6 +231,41 @@ def test_movi_from_exported_frames(run_script, tmp_path):
     )
     summary = check_summary(tmp_path / "run", "movi", plsm=True)
     assert summary["global_step"] == 2 * 3 * 20
+
+
+VARIANTS = {
+    "cswm": ["--arch", "slots", "--no-plsm"],
+    "cswm-plsm": ["--arch", "slots"],
+    "hybrid": ["--arch", "hybrid"],
+    "plsm-topk": ["--bottleneck", "topk"],
+    "plsm-noquery": ["--bottleneck", "z-l2"],
+    "plsm-wd": ["--dynamics-weight-decay", "1e-3"],
+    "cwm-l1": ["--no-plsm", "--z-l1", "0.01"],
+    "cwm-l2": ["--no-plsm", "--z-l2", "0.01"],
+}
+
+
+@pytest.mark.parametrize("model", sorted(VARIANTS))
+def test_smoke_every_variant(model, run_script, tmp_path):
+    run_script("cwm_plsm.py", "--env", "shapes", *TINY, *VARIANTS[model], "--run-dir", str(tmp_path))
+    summary = check_summary(tmp_path, "shapes", plsm="--no-plsm" not in VARIANTS[model])
+    assert summary["model"] == model
+    scalars = read_scalars(tmp_path)
+    expected = {"plsm_reg": model in ("cswm-plsm", "hybrid", "plsm-noquery", "plsm-wd"), "z_l1": model == "cwm-l1",
+                "z_l2": model == "cwm-l2"}  # fmt: skip
+    for term, present in expected.items():
+        assert (f"losses/{term}" in scalars) == present, term
+    assert all(math.isfinite(v) for v in scalars["losses/total"])
+
+
+def test_slots_on_atari_with_one_object_grid(run_script, tmp_path):
+    run_script("cwm_plsm.py", "--env", "pong", "--arch", "slots", *TINY, "--run-dir", str(tmp_path / "pong"))
+    s = check_summary(tmp_path / "pong", "pong", plsm=True)
+    assert s["args"]["copy_action"] is True and s["args"]["extractor"] == "medium" and s["args"]["slot_dim"] == 4
+    run_script(
+        "cwm_plsm.py", "--env", "shapes", "--num-objects", "1", "--arch", "slots", *TINY, "--run-dir", str(tmp_path / "k1")
+    )
+    assert check_summary(tmp_path / "k1", "shapes", plsm=True)["args"]["num_slots"] == 1
 
 
 def test_save_eval_only_and_determinism(run_script, tmp_path):

@@ -1,10 +1,14 @@
-"""CPU-scale comparison of PLSM and CWM on shapes and cubes (README's results section).
+"""PLSM against its baseline over datasets and seeds, with a Markdown table of Hits@1 / MRR (mean +- SEM).
 
-Runs cwm_plsm.py with c-swm's small extractor and a reduced epoch budget, 3 seeds per model and dataset, one run
-after another (runs whose summary.json exists are skipped, so a re-launch resumes), then prints Hits@1 and MRR at
-horizons 1, 5 and 10 as mean +- SEM over seeds, as a Markdown table.
+Runs cwm_plsm.py once with --plsm and once with --no-plsm per dataset and seed, one run after another (runs whose
+summary.json exists are skipped, so a re-launch resumes), then prints Hits@1 at horizons 1, 5 and 10 and MRR at
+10 as mean +- SEM over seeds.
 
-    python benchmarks/cwm_cpu_comparison.py --epochs 15 --out runs/cpu_comparison
+    # the README's CPU-scale comparison: c-swm's small extractor, 15 epochs, shapes and cubes, 3 seeds
+    python benchmarks/cwm_compare.py --epochs 15 --out runs/cpu_comparison
+    # the paper's Table 1 (App. H), C-SWM with and without PLSM on cubes 9, 5 seeds, c-swm's settings (a GPU job)
+    python benchmarks/cwm_compare.py --envs cubes --seeds 1 2 3 4 5 --epochs 100 --out runs/cswm_cubes9 \
+        --flags "--arch slots --extractor large --learning-rate 5e-4 --batch-size 1024 --hinge state"
 """
 
 import argparse
@@ -41,7 +45,7 @@ def table(out: Path, envs, seeds) -> str:
 
             minutes = np.mean([r["wall_time_s"] for r in runs]) / 60
             lines.append(
-                f"| {env} | {model} (n={len(runs)}) | "
+                f"| {env} | {runs[0]['model']} (n={len(runs)}) | "
                 + " | ".join(cell(h) for h in (1, 5, 10))
                 + f" | {cell(10, 'mrr')} | {minutes:.1f} |"
             )
@@ -53,6 +57,7 @@ if __name__ == "__main__":
     p.add_argument("--envs", nargs="+", default=["shapes", "cubes"])
     p.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     p.add_argument("--epochs", type=int, default=15)
+    p.add_argument("--flags", default="--encoder small", help="cwm_plsm.py flags for every run")
     p.add_argument("--out", type=Path, default=ROOT / "runs" / "cpu_comparison")
     p.add_argument("--table-only", action="store_true", help="only print the table of finished runs")
     a = p.parse_args()
@@ -63,21 +68,9 @@ if __name__ == "__main__":
                     run_dir = a.out / f"{env}__{model}__{seed}"
                     if (run_dir / "summary.json").exists():
                         continue
-                    cmd = [
-                        sys.executable,
-                        str(ROOT / "cwm_plsm.py"),
-                        "--env",
-                        env,
-                        "--encoder",
-                        "small",
-                        "--epochs",
-                        str(a.epochs),
-                        "--seed",
-                        str(seed),
-                        "--run-dir",
-                        str(run_dir),
-                        "--plsm" if model == "plsm" else "--no-plsm",
-                    ]
+                    flags = ["--env", env, *a.flags.split(), "--epochs", str(a.epochs), "--seed", str(seed)]
+                    cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), *flags, "--run-dir", str(run_dir),
+                           "--plsm" if model == "plsm" else "--no-plsm"]  # fmt: skip
                     print(" ".join(cmd[1:]), flush=True)
                     t = time.time()
                     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
