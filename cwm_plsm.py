@@ -8,7 +8,9 @@ latent predictions ranked against every other eval sample's prediction.
 """
 
 import json
+import math
 import os
+import pickle
 import random
 import time
 from dataclasses import asdict, dataclass
@@ -49,6 +51,13 @@ class Args:
     """only evaluate the model in --checkpoint (no training)"""
     checkpoint: str | None = None
     """a model.pt to evaluate with --eval-only"""
+    checkpoint_freq: int = 0
+    """write the whole training state to {run_dir}/checkpoint.pt every N epochs, atomically (0: never)"""
+    resume: bool = False
+    """continue the run in --run-dir from its checkpoint.pt (the same seed then gives the same numbers)"""
+    skip_nonfinite: bool = False
+    """skip a batch whose loss is not finite (counted in charts/skipped_batches) instead of stopping the run; this
+    checks every step, which costs a host sync per step on a GPU"""
 
     # Data arguments
     env: Literal["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing", "movi", "heart", "wall"] = "shapes"
@@ -151,6 +160,8 @@ DATA_DEFAULTS = {
     "wall": (1000, 20, 1000, 100),
 }
 EVAL_LENGTH = 10
+RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "margin", "hinge", "beta",
+               "dynamics_weight_decay", "z_l1", "z_l2", "dsprites_path", "movi_dir")  # fmt: skip
 SHAPING_ARGS = (
     "env",
     "num_objects",
@@ -239,6 +250,10 @@ def check_args(args: Args) -> None:
     for name in ("num_slots", "slot_dim"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
             problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    if args.checkpoint_freq < 0:
+        problems.append(f"--checkpoint-freq must be >= 0, got {args.checkpoint_freq}")
+    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
+        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
         problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
     if problems:
@@ -490,6 +505,7 @@ def ranking_metrics(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> dic
         dist = torch.cdist(target[i : i + chunk], pred, compute_mode="donot_use_mm_for_euclid_dist")
         ranks.append(ranks_from_distances(dist, offset=i))
     ranks = torch.cat(ranks).double()
+    ranks[torch.isnan(target).any(1) | torch.isnan(pred).any(1)] = len(pred)  # a NaN prediction is a miss, not a tie
     return {"hits_at_1": (ranks == 0).double().mean().item(), "mrr": (1.0 / (ranks + 1)).mean().item()}
 
 
@@ -512,6 +528,55 @@ def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chu
             results[str(t + 1)] = ranking_metrics(target.flatten(1), pred.flatten(1), chunk)
     encoder.train(), transition.train()
     return results
+
+
+def read_checkpoint(path, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        raise SystemExit(
+            f"cwm_plsm.py: error: cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})"
+        ) from None
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
+        raise SystemExit(f"cwm_plsm.py: error: {path} is not a cwm_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    return ckpt
+
+
+def stop_if_nonfinite(means: dict, global_step: int, epoch: int, checkpoint: Path | None) -> None:
+    """Stop with one line naming the first non-finite loss term; the last good checkpoint stays on disk."""
+    bad = [k for k, v in means.items() if not math.isfinite(v)]
+    if bad:
+        term = next((k for k in bad if k != "total" and not k.endswith("_norm")), bad[0])
+        kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
+        raise SystemExit(f"cwm_plsm.py: error: non-finite loss term {term} by global_step {global_step} (epoch {epoch}, "
+                         f"checked every --log-freq steps); {kept}")  # fmt: skip
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def rng_state() -> dict:
+    """Every RNG the run draws from, in types that torch.load(weights_only=True) accepts."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {"python": random.getstate(), "numpy": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached],
+             "torch": torch.get_rng_state()}  # fmt: skip
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy(), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
 
 
 def write_json(path: Path, obj: dict) -> None:
@@ -542,19 +607,33 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
     if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
-        ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=True)
+        ckpt = read_checkpoint(args.checkpoint, ("args", "encoder", "transition", "obs_shape", "num_actions"))
         for k in SHAPING_ARGS:
             setattr(args, k, ckpt["args"][k])
     args = resolve_defaults(args)
     epochs = args.epochs or DATA_DEFAULTS[args.env][3]
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
+    except OSError as err:
+        raise SystemExit(f"cwm_plsm.py: error: cannot write to --run-dir {run_dir}: {err.strerror}") from None
+    resumed = None
+    if args.resume:  # the training state, RNGs included, of the epoch the checkpoint closed
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "encoder", "optimizer", "rng", "epoch"))
+        changed = [f"--{k.replace('_', '-')} {resumed['args'][k]} -> {getattr(args, k)}" for k in (*SHAPING_ARGS, *RESUME_ARGS)
+                   if (list(v) if isinstance(v := getattr(args, k), tuple) else v) != resumed["args"][k]]  # fmt: skip
+        if changed:
+            raise SystemExit(
+                "cwm_plsm.py: error: --resume with arguments that differ from the checkpoint's: " + "; ".join(changed)
+            )
     if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir))
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
 
     # TRY NOT TO MODIFY: seeding
@@ -588,14 +667,24 @@ if __name__ == "__main__":
         groups = [{"params": params}, {"params": list(transition.dynamics.parameters()),
                                        "weight_decay": args.dynamics_weight_decay}]  # fmt: skip
         optimizer = torch.optim.Adam(groups, lr=args.learning_rate)
+        start_epoch, step, skipped, done_before = 1, 0, 0, 0.0
+        if resumed:
+            encoder.load_state_dict(resumed["encoder"])
+            transition.load_state_dict(resumed["transition"])
+            optimizer.load_state_dict(resumed["optimizer"])
+            set_rng_state(resumed["rng"])
+            start_epoch, global_step, step = resumed["epoch"] + 1, resumed["global_step"], resumed["step"]
+            skipped, done_before = resumed["skipped"], resumed["train_time"]
+            print(f"resumed from {run_dir / 'checkpoint.pt'} after epoch {resumed['epoch']} (global_step={global_step})")
+        step_base = global_step
         energy_scale = 2.0 / args.num_slots if args.arch == "slots" else 1.0  # c-swm: 0.5 / sigma^2, mean over slots
         frames = torch.from_numpy(train.frames).to(device)  # uint8; shapes' 100k transitions are 0.76 GB
         actions = torch.from_numpy(train.actions).to(device)
         E, T = train.actions.shape
         n, stack = E * T, train.stack
         print(f"training on {n} transitions ({E} episodes x {T}) for {epochs} epochs, batch {args.batch_size}")
-        step, last_print = 0, time.time()
-        for epoch in range(1, epochs + 1):
+        last_print = time.time()
+        for epoch in range(start_epoch, epochs + 1):
             order = torch.randperm(n, device=device)
             sums, count = None, 0
             for i in range(0, n, args.batch_size):
@@ -608,6 +697,10 @@ if __name__ == "__main__":
                 terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
                 terms.update(regularizers(z, h, args))
                 loss = sum(terms.values())
+                if args.skip_nonfinite and not torch.isfinite(loss):
+                    skipped += 1
+                    writer.add_scalar("charts/skipped_batches", skipped, global_step)  # rare: logged when it happens
+                    continue
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
@@ -622,20 +715,31 @@ if __name__ == "__main__":
                 if step % args.log_freq == 0 or i + args.batch_size >= n:
                     means = {k: (v / count).item() for k, v in sums.items()}  # one host sync per log interval
                     sums, count = None, 0
+                    stop_if_nonfinite(means, global_step, epoch, run_dir / "checkpoint.pt" if args.checkpoint_freq else None)
                     for k, v in means.items():
                         writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
-                    sps = int(global_step / (time.time() - start_time))
+                    sps = int((global_step - step_base) / (time.time() - start_time))
                     writer.add_scalar("charts/SPS", sps, global_step)
                     if time.time() - last_print > 10 or i + args.batch_size >= n:
                         last_print = time.time()
                         terms_str = " ".join(f"{k}={v:.4f}" for k, v in means.items())
                         print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={sps} {terms_str}", flush=True)
+            if args.checkpoint_freq and epoch % args.checkpoint_freq == 0 and epoch < epochs:
+                params = [*encoder.parameters(), *transition.parameters()]
+                if not all(torch.isfinite(p).all() for p in params):
+                    raise SystemExit(f"cwm_plsm.py: error: non-finite parameters after epoch {epoch}; checkpoint not written")
+                save_checkpoint(run_dir / "checkpoint.pt", {
+                    "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
+                    "optimizer": optimizer.state_dict(), "rng": rng_state(), "epoch": epoch, "global_step": global_step,
+                    "step": step, "skipped": skipped, "train_time": done_before + time.time() - start_time,
+                })  # fmt: skip
         if args.save_model:
             torch.save({"args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
                         "obs_shape": list(obs_shape), "num_actions": num_actions, "global_step": global_step},
                        run_dir / "model.pt")  # fmt: skip
             print(f"model saved to {run_dir / 'model.pt'}")
     train_time = time.time() - start_time
+    wall_before = resumed["train_time"] if resumed else 0.0
 
     print(f"evaluating on {eval_data.num_episodes} eval episodes, horizons {list(args.horizons)}")
     evals = {"eval": evaluate(encoder, transition, eval_data, args.horizons, device, args.eval_chunk)}
@@ -656,8 +760,9 @@ if __name__ == "__main__":
             print(f"{name:<20} {h:>7} {100 * res[h]['hits_at_1']:>7.2f}% {100 * res[h]['mrr']:>7.2f}%")
     summary = {
         "script": "cwm_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
-        "model": model, "global_step": global_step, "wall_time_s": time.time() - start_time,
-        "sps": global_step / train_time if not args.eval_only else 0.0, "args": asdict(args), **evals,
+        "model": model, "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
+        "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
+        "args": asdict(args), **evals,
     }  # fmt: skip
     write_json(run_dir / "summary.json", summary)
     plot_hits(run_dir / "hits_at_1.png", evals)

@@ -41,6 +41,14 @@ def test_ranking_metrics_chunks_and_ties():
     assert math.isclose(a["mrr"], (1 / (ranks + 1)).mean().item())
 
 
+def test_nan_predictions_are_misses():
+    target = torch.randn(5, 3)
+    pred = target.clone()
+    pred[2] = float("nan")
+    res = C.ranking_metrics(target, pred, chunk=2)
+    assert res["hits_at_1"] == pytest.approx(0.8)
+
+
 def test_loss_terms():
     g = torch.Generator().manual_seed(0)
     z, z_next, z_pred, h = (torch.randn(8, 5, generator=g) for _ in range(4))
@@ -152,6 +160,8 @@ def test_slot_gnn():
         (dict(topk=51), "--topk must be in [1, --query-dim=50]"),
         (dict(z_l1=-0.1), "--z-l1 must be >= 0"),
         (dict(num_slots=0), "--num-slots must be > 0"),
+        (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
+        (dict(checkpoint_freq=-1), "--checkpoint-freq must be >= 0"),
     ],
 )
 def test_bad_input_gives_one_clear_line(overrides, message):
@@ -298,3 +308,56 @@ def test_short_training_learns_shapes(run_script, tmp_path):
                "--batch-size", "128", "--eval-episodes", "200", "--run-dir", str(tmp_path))  # fmt: skip
     s = check_summary(tmp_path, "shapes", True)
     assert s["eval"]["1"]["hits_at_1"] > 0.5, s["eval"]
+
+
+def test_resume_after_sigkill_gives_the_same_numbers(data_dir, run_script, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT
+
+    flags = ["--env", "shapes", "--encoder", "small", "--train-episodes", "4", "--eval-episodes", "40", "--batch-size", "64",
+             "--hidden-dim", "64", "--epochs", "20"]  # fmt: skip
+    run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "whole"))
+    env = {**os.environ, "PLSM_DATA_DIR": str(data_dir)}
+    cut = tmp_path / "cut"
+    cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), *flags, "--checkpoint-freq", "1", "--run-dir", str(cut)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (cut / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL and not (cut / "summary.json").exists()  # killed mid-run
+    run_script("cwm_plsm.py", *flags, "--checkpoint-freq", "1", "--resume", "--run-dir", str(cut))
+    whole, resumed = (json.loads((d / "summary.json").read_text()) for d in (tmp_path / "whole", cut))
+    assert resumed["eval"] == whole["eval"] and resumed["global_step"] == whole["global_step"]
+    changed = run_script("cwm_plsm.py", *flags, "--learning-rate", "0.01", "--resume", "--run-dir", str(cut), check=False)
+    assert changed.returncode != 0 and "--learning-rate 0.001 -> 0.01" in changed.stderr
+
+
+def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
+    flags = ["--env", "shapes", *TINY, "--learning-rate", "1e30", "--log-freq", "1"]  # diverges within two steps
+    proc = run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "stop"), check=False)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert lines[-1].startswith("cwm_plsm.py: error: non-finite loss term ") and "global_step" in lines[-1]
+    assert not (tmp_path / "stop" / "summary.json").exists()
+    run_script("cwm_plsm.py", *flags, "--skip-nonfinite", "--run-dir", str(tmp_path / "skip"))
+    assert max(read_scalars(tmp_path / "skip")["charts/skipped_batches"]) > 0
+
+
+@pytest.mark.parametrize("kind", ["garbage", "not-a-model"])
+def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
+    bad = tmp_path / "model.pt"
+    if kind == "garbage":
+        bad.write_bytes(b"not a checkpoint")
+    else:
+        torch.save({"weights": torch.zeros(3)}, bad)
+    proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(bad), check=False, timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and str(bad) in proc.stderr.strip().splitlines()[-1]
+    (tmp_path / "file").write_text("")
+    proc = run_script("cwm_plsm.py", "--run-dir", str(tmp_path / "file" / "run"), check=False, timeout=60)
+    assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
