@@ -475,6 +475,14 @@ def build_model(args: Args, obs_shape: tuple, num_actions: int, device: torch.de
     return encoder.to(device), transition.to(device)
 
 
+def make_optimizer(encoder: nn.Module, transition: nn.Module, args: Args) -> torch.optim.Adam:
+    """Adam over every parameter; --dynamics-weight-decay applies to the dynamics MLP d alone (App. C)."""
+    dynamics = list(transition.dynamics.parameters())
+    rest = [p for p in [*encoder.parameters(), *transition.parameters()] if all(p is not q for q in dynamics)]
+    groups = [{"params": rest, "weight_decay": 0.0}, {"params": dynamics, "weight_decay": args.dynamics_weight_decay}]
+    return torch.optim.Adam(groups, lr=args.learning_rate)
+
+
 def load_model(path: str | Path, device: torch.device):
     """Rebuild the model saved by --save-model: (encoder, transition, checkpoint dict)."""
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
@@ -662,11 +670,7 @@ if __name__ == "__main__":
         transition.load_state_dict(ckpt["transition"])
         global_step = ckpt["global_step"]
     else:
-        decayed = {id(p) for p in transition.dynamics.parameters()}
-        params = [p for p in [*encoder.parameters(), *transition.parameters()] if id(p) not in decayed]
-        groups = [{"params": params}, {"params": list(transition.dynamics.parameters()),
-                                       "weight_decay": args.dynamics_weight_decay}]  # fmt: skip
-        optimizer = torch.optim.Adam(groups, lr=args.learning_rate)
+        optimizer = make_optimizer(encoder, transition, args)
         start_epoch, step, skipped, done_before = 1, 0, 0, 0.0
         if resumed:
             encoder.load_state_dict(resumed["encoder"])

@@ -121,6 +121,17 @@ def test_hybrid_free_half_never_sees_h():
     assert not torch.allclose(z_pred2[:, :25], z_pred[:, :25])
 
 
+def test_weight_decay_falls_on_the_dynamics_alone():
+    args = C.Args(dynamics_weight_decay=1e-3, hidden_dim=32)
+    encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
+    opt = C.make_optimizer(encoder, transition, args)
+    rest, dyn = opt.param_groups
+    assert dyn["weight_decay"] == 1e-3 and rest["weight_decay"] == 0.0
+    assert {id(p) for p in dyn["params"]} == {id(p) for p in transition.dynamics.parameters()}
+    n = sum(1 for _ in encoder.parameters()) + sum(1 for _ in transition.parameters())
+    assert len(rest["params"]) + len(dyn["params"]) == n  # every parameter is trained, once
+
+
 def test_slot_gnn():
     z = torch.randn(3, 9, 2)
     a = torch.tensor([0, 13, 35])  # object 0 up, object 3 right, object 8 left
