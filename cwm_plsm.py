@@ -410,7 +410,10 @@ class SlotTransition(nn.Module):
         self.edge = mlp(2 * slot_dim, hidden, hidden)
         node_in = slot_dim + hidden + self.slot_actions
         self.query = mlp(node_in, slot_dim, hidden) if plsm else None  # PLSM: h_k = f(z_k, m_k, a_k), |h_k| = |z_k|
-        self.dynamics = mlp(slot_dim + self.slot_actions, slot_dim, hidden) if plsm else mlp(node_in, slot_dim, hidden)
+        if plsm:
+            self.dynamics = mlp(slot_dim + self.slot_actions, slot_dim, hidden)  # PLSM: d(h_k, a_k) is the node update
+        else:
+            self.dynamics = mlp(node_in, slot_dim, hidden)  # C-SWM's node MLP on (z_k, m_k, a_k)
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         B, K, D = z.shape
