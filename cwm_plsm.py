@@ -486,12 +486,16 @@ def make_optimizer(encoder: nn.Module, transition: nn.Module, args: Args) -> tor
     return torch.optim.Adam(groups, lr=args.learning_rate)
 
 
+def args_from_dict(saved: dict) -> Args:
+    """The Args a model.pt or summary.json recorded (JSON turns tuples into lists)."""
+    fields = Args.__dataclass_fields__
+    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields})
+
+
 def load_model(path: str | Path, device: torch.device):
     """Rebuild the model saved by --save-model: (encoder, transition, checkpoint dict)."""
-    ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    fields = Args.__dataclass_fields__
-    args = Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items() if k in fields})
-    encoder, transition = build_model(args, tuple(ckpt["obs_shape"]), ckpt["num_actions"], device)
+    ckpt = read_checkpoint(path, ("args", "encoder", "transition", "obs_shape", "num_actions"))
+    encoder, transition = build_model(args_from_dict(ckpt["args"]), tuple(ckpt["obs_shape"]), ckpt["num_actions"], device)
     encoder.load_state_dict(ckpt["encoder"])
     transition.load_state_dict(ckpt["transition"])
     return encoder, transition, ckpt
@@ -665,6 +669,7 @@ if __name__ == "__main__":
     print(f"{model} on {args.env}: obs {obs_shape}, {num_actions} actions, device {device}, run dir {run_dir}")
 
     global_step, start_time = 0, time.time()
+    wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
     if args.eval_only:
         if tuple(ckpt["obs_shape"]) != obs_shape or ckpt["num_actions"] != num_actions:
             raise SystemExit(f"cwm_plsm.py: error: checkpoint was trained on obs {ckpt['obs_shape']} with "
@@ -674,14 +679,14 @@ if __name__ == "__main__":
         global_step = ckpt["global_step"]
     else:
         optimizer = make_optimizer(encoder, transition, args)
-        start_epoch, step, skipped, done_before = 1, 0, 0, 0.0
+        start_epoch, step, skipped = 1, 0, 0
         if resumed:
             encoder.load_state_dict(resumed["encoder"])
             transition.load_state_dict(resumed["transition"])
             optimizer.load_state_dict(resumed["optimizer"])
             set_rng_state(resumed["rng"])
             start_epoch, global_step, step = resumed["epoch"] + 1, resumed["global_step"], resumed["step"]
-            skipped, done_before = resumed["skipped"], resumed["train_time"]
+            skipped = resumed["skipped"]
             print(f"resumed from {run_dir / 'checkpoint.pt'} after epoch {resumed['epoch']} (global_step={global_step})")
         step_base = global_step
         energy_scale = 2.0 / args.num_slots if args.arch == "slots" else 1.0  # c-swm: 0.5 / sigma^2, mean over slots
@@ -738,7 +743,7 @@ if __name__ == "__main__":
                 save_checkpoint(run_dir / "checkpoint.pt", {
                     "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
                     "optimizer": optimizer.state_dict(), "rng": rng_state(), "epoch": epoch, "global_step": global_step,
-                    "step": step, "skipped": skipped, "train_time": done_before + time.time() - start_time,
+                    "step": step, "skipped": skipped, "train_time": wall_before + time.time() - start_time,
                 })  # fmt: skip
         if args.save_model:
             torch.save({"args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
@@ -746,7 +751,6 @@ if __name__ == "__main__":
                        run_dir / "model.pt")  # fmt: skip
             print(f"model saved to {run_dir / 'model.pt'}")
     train_time = time.time() - start_time
-    wall_before = resumed["train_time"] if resumed else 0.0
 
     print(f"evaluating on {eval_data.num_episodes} eval episodes, horizons {list(args.horizons)}")
     evals = {"eval": evaluate(encoder, transition, eval_data, args.horizons, device, args.eval_chunk)}

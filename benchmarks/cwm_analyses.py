@@ -63,9 +63,7 @@ def latents(encoder, transition, obs: np.ndarray, actions: np.ndarray):
 
 
 def eval_data(ckpt: dict, episodes: int) -> D.Episodes:
-    args = C.Args(
-        **{k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["args"].items() if k in C.Args.__dataclass_fields__}
-    )
+    args = C.args_from_dict(ckpt["args"])
     args.eval_episodes = episodes
     return C.load_split(args, "eval")
 

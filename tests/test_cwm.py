@@ -199,9 +199,7 @@ def check_summary(run_dir, env, plsm, horizons=("1", "5", "10")):
     for key in ("script", "env", "seed", "plsm", "beta", "global_step", "wall_time_s", "sps", "args", "model", "eval"):
         assert key in summary
     assert summary["script"] == "cwm_plsm.py" and summary["env"] == env and summary["plsm"] is plsm
-    assert summary["model"] == C.model_name(
-        C.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in summary["args"].items()})
-    )
+    assert summary["model"] == C.model_name(C.args_from_dict(summary["args"]))
     assert sorted(summary["eval"]) == sorted(horizons)
     for res in summary["eval"].values():
         assert 0 <= res["hits_at_1"] <= res["mrr"] <= 1
