@@ -683,3 +683,166 @@ def wall(num_episodes=1000, episode_length=20, grid=10, cell=4, seed=1, data_dir
         return Episodes(np.ascontiguousarray(frames), actions, 4, 1, positions[:, :, None].astype(np.float32))
 
     return cached("wall", params, build, data_dir)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Background videos for distracting DeepMind Control (repo_plsm.py; docs: docs/repo_plsm.md#backgrounds)
+# ---------------------------------------------------------------------------------------------------------------
+# A background source is a list of grayscale uint8 videos, each of shape (T, H, W). repo_plsm.py pastes one frame
+# per agent step into the pixels that MuJoCo's segmentation rendering marks as skybox or floor. The sources:
+# procedural (generated here, deterministic, cached), davis (a DAVIS 2017 JPEGImages/480p folder, the paper's
+# setting) and folder (any folder of videos or image sequences). Nothing is downloaded.
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".gif")
+# The 30 DAVIS 2017 validation videos (the Distracting Control Suite's "val" list); the other 60 are "train".
+DAVIS17_VAL = (
+    "bike-packing", "blackswan", "bmx-trees", "breakdance", "camel", "car-roundabout", "car-shadow", "cows",
+    "dance-twirl", "dog", "dogs-jump", "drift-chicane", "drift-straight", "goat", "gold-fish", "horsejump-high",
+    "india", "judo", "kite-surf", "lab-coat", "libby", "loading", "mbike-trick", "motocross-jump",
+    "paragliding-launch", "parkour", "pigs", "scooter-black", "shooting", "soapbox",
+)  # fmt: skip
+
+
+def _smooth_noise(rng: np.random.Generator, shape: tuple[int, int], exponent: float) -> np.ndarray:
+    """A natural-looking texture: white noise shaped to a 1/f^exponent power spectrum, scaled to [0, 1]."""
+    fy, fx = np.fft.fftfreq(shape[0])[:, None], np.fft.rfftfreq(shape[1])[None, :]
+    f = np.sqrt(fx**2 + fy**2)
+    f[0, 0] = 1.0
+    spectrum = (rng.standard_normal(f.shape) + 1j * rng.standard_normal(f.shape)) / f**exponent
+    spectrum[0, 0] = 0.0
+    tex = np.fft.irfft2(spectrum, s=shape)
+    return (tex - tex.min()) / (tex.max() - tex.min() + 1e-8)
+
+
+def procedural_video(num_frames: int, size: int, rng: np.random.Generator) -> np.ndarray:
+    """One grayscale video: a drifting 1/f texture (camera pan with a slow zoom-like wobble) under 3-5 textured
+    ellipses that move on their own smooth random paths, with slowly varying brightness. uint8 ``(T, size, size)``."""
+    big = 2 * size
+    ground = _smooth_noise(rng, (big * 2, big * 2), rng.uniform(1.2, 2.0))
+    vel = rng.uniform(-1.5, 1.5, size=2) * size / 64
+    start = rng.uniform(0, big, size=2)
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32)
+    num_objects = int(rng.integers(3, 6))
+    objects = []
+    for _ in range(num_objects):
+        tex = _smooth_noise(rng, (size, size), rng.uniform(0.8, 1.6))
+        objects.append(dict(tex=tex, pos=rng.uniform(0, size, 2), vel=rng.normal(0, 1.0, 2) * size / 64,
+                            radii=rng.uniform(0.08, 0.22, 2) * size, angle=rng.uniform(0, np.pi),
+                            spin=rng.normal(0, 0.05), gain=rng.uniform(0.4, 1.0)))  # fmt: skip
+    phase = rng.uniform(0, 2 * np.pi, 2)
+    frames = np.empty((num_frames, size, size), dtype=np.uint8)
+    for t in range(num_frames):
+        oy, ox = (start + vel * t + 6 * np.sin(0.03 * t + phase)) % big
+        iy, ix = int(oy), int(ox)
+        frame = ground[iy : iy + size, ix : ix + size].copy()
+        for ob in objects:
+            ob["vel"] = 0.95 * ob["vel"] + rng.normal(0, 0.25, 2) * size / 64  # a smooth random path
+            ob["pos"] = (ob["pos"] + ob["vel"]) % size
+            ob["angle"] += ob["spin"]
+            dy, dx = yy - ob["pos"][0], xx - ob["pos"][1]
+            dy, dx = (dy + size / 2) % size - size / 2, (dx + size / 2) % size - size / 2  # wrap around the edges
+            c, s = np.cos(ob["angle"]), np.sin(ob["angle"])
+            inside = ((c * dx + s * dy) / ob["radii"][1]) ** 2 + ((-s * dx + c * dy) / ob["radii"][0]) ** 2 <= 1
+            frame[inside] = ob["gain"] * ob["tex"][inside]
+        brightness = 0.75 + 0.25 * np.sin(0.02 * t + phase[1])
+        frames[t] = np.clip(255 * brightness * frame, 0, 255).astype(np.uint8)
+    return frames
+
+
+def procedural_videos(num_videos=20, num_frames=500, size=64, seed=0, data_dir=None) -> list[np.ndarray]:
+    """``num_videos`` procedural grayscale videos, deterministic given ``seed``, cached like the datasets."""
+
+    def build() -> Episodes:
+        rng = np.random.default_rng(seed)
+        frames = np.stack([procedural_video(num_frames, size, rng) for _ in range(num_videos)])[:, :, None]
+        return Episodes(frames, np.zeros((num_videos, num_frames - 1), np.int64), 0, 1)
+
+    params = dict(num_videos=num_videos, num_frames=num_frames, size=size, seed=seed)
+    data = cached("backgrounds-procedural", params, build, data_dir)
+    return list(data.frames[:, :, 0])
+
+
+def _to_gray(image: np.ndarray, size: int) -> np.ndarray:
+    import cv2
+
+    if image.ndim == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def read_video(path: str | Path, size: int = 64, max_frames: int = 1000) -> np.ndarray:
+    """A video file or a folder of image frames (sorted by name) as grayscale uint8 ``(T, size, size)``."""
+    import cv2
+
+    path = Path(path)
+    frames = []
+    if path.is_dir():
+        for f in sorted(p for p in path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)[:max_frames]:
+            image = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+            if image is not None:
+                frames.append(_to_gray(image, size))
+    else:
+        cap = cv2.VideoCapture(str(path))
+        while len(frames) < max_frames:
+            ok, image = cap.read()
+            if not ok:
+                break
+            frames.append(_to_gray(image, size))
+        cap.release()
+    if not frames:
+        raise ValueError(f"{path} holds no readable frames")
+    return np.stack(frames)
+
+
+def video_folder(path: str | Path, size: int = 64, max_frames: int = 1000, images_only: bool = False) -> dict:
+    """Every video in ``path``: its sub-folders of images (DAVIS's layout) and, unless ``images_only``, its video
+    files. Returns ``{name: (T, size, size) uint8}`` in sorted order. A missing or empty folder is a clear error."""
+    path = Path(path)
+    what = "sub-folders of JPEG frames (DAVIS 2017 JPEGImages/480p)" if images_only else (
+        f"video files ({', '.join(VIDEO_SUFFIXES)}) or sub-folders of image frames"
+    )  # fmt: skip
+    if not path.is_dir():
+        raise FileNotFoundError(f"background directory {path} does not exist; it should hold {what}")
+    has_images = lambda p: p.is_dir() and any(q.suffix.lower() in IMAGE_SUFFIXES for q in p.iterdir())
+    entries = [p for p in sorted(path.iterdir()) if has_images(p)]
+    if not images_only:
+        entries += [p for p in sorted(path.iterdir()) if p.is_file() and p.suffix.lower() in VIDEO_SUFFIXES]
+    if not entries:
+        raise FileNotFoundError(f"background directory {path} holds no videos; it should hold {what}")
+    videos = {}
+    for p in sorted(entries):
+        try:
+            videos[p.stem if p.is_file() else p.name] = read_video(p, size, max_frames)
+        except ValueError as err:
+            print(f"skipping background video: {err}", file=sys.stderr)
+    if not videos:
+        raise FileNotFoundError(f"background directory {path}: none of its {len(entries)} videos could be read")
+    return videos
+
+
+def split_videos(videos: dict, eval_names: tuple = ()) -> tuple[list, list]:
+    """Disjoint train and eval videos: those named in ``eval_names`` (e.g. DAVIS17_VAL) go to eval when any are
+    present; otherwise the last quarter in sorted order (at least one). A single video serves both."""
+    names = sorted(videos)
+    held = [n for n in names if n in eval_names] if len(set(names) - set(eval_names)) else []
+    if not held:
+        held = names[len(names) - max(1, len(names) // 4) :] if len(names) >= 2 else []
+    train = [videos[n] for n in names if n not in held]
+    return train, ([videos[n] for n in held] if held else train)
+
+
+def background_videos(source: str, directory=None, size=64, num_videos=20, num_frames=500, seed=0, data_dir=None):
+    """(train videos, eval videos) for ``--background``: none, procedural, davis or folder."""
+    if source == "none":
+        return [], []
+    if source == "procedural":
+        videos = procedural_videos(num_videos, num_frames, size, seed, data_dir)
+        return split_videos({f"{i:04d}": v for i, v in enumerate(videos)})
+    if directory is None:
+        raise FileNotFoundError(f"--background {source} needs --background-dir")
+    if source == "davis":
+        return split_videos(video_folder(directory, size, num_frames, images_only=True), DAVIS17_VAL)
+    if source == "folder":
+        return split_videos(video_folder(directory, size, num_frames))
+    raise ValueError(f"unknown background source {source!r}; choose none, procedural, davis or folder")

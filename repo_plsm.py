@@ -1,0 +1,881 @@
+# docs and experiment results can be found at docs/repo_plsm.md
+"""RePo (Zhu et al. 2023) with a PLSM-updated GRU (Saanum, Dayan & Schulz 2024, Sec. 3.2 and App. J.5), on
+DeepMind Control from 64x64 pixels with distracting grayscale video backgrounds.
+
+RePo:  b' = GRU(elu(W [s, a]), b)                      model loss = reward NLL + lambda (KL - 3)   (--no-plsm)
+PLSM:  h = f(s, a),  b' = GRU(elu(W [h, a]), b)        model loss = reward NLL + lambda (KL - 3) + beta ||h||^2
+b is the deterministic belief (200), s the Gaussian stochastic state (30), lambda a Lagrange multiplier trained by
+dual gradient steps so that the balanced KL stays at 3 nats. The actor and value learn in imagination (horizon 15,
+lambda-returns, dynamics backprop), as in zchuning/repo's Dreamer base.
+"""
+
+import json
+import math
+import os
+import pickle
+import random
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.distributions import Normal, kl_divergence
+from torch.utils.tensorboard import SummaryWriter
+
+import datasets
+
+# Headless rendering through Mesa (llvmpipe) unless the user chose a backend; dm_control is imported after this.
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+os.environ.setdefault("GALLIUM_DRIVER", "llvmpipe")
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, the DMC tasks and the background sampling)"""
+    torch_deterministic: bool = True
+    """if toggled, sets `torch.backends.cudnn.deterministic=True` (and turns cuDNN's autotuner off)"""
+    cuda: bool = True
+    """if toggled, cuda will be used when available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "plsm"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """write the first episode of every evaluation, composited frames included, to {run_dir}/videos/"""
+    run_dir: str | None = None
+    """where outputs go; default runs/{env}__{exp_name}__{seed}__{unix_time}"""
+    save_model: bool = False
+    """save {run_dir}/model.pt at the end (and evaluate from it)"""
+    eval_only: bool = False
+    """only evaluate the model in --checkpoint (no training)"""
+    checkpoint: str | None = None
+    """a model.pt to evaluate with --eval-only"""
+    checkpoint_freq: int = 0
+    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at the next episode end,
+    atomically (0: never)"""
+    checkpoint_buffer: bool = True
+    """include the replay buffer in checkpoint.pt (about 6 GB at 500k transitions); without it a resumed run
+    refills the buffer with the current policy before training again, so it no longer matches an unbroken run"""
+    resume: bool = False
+    """continue the run in --run-dir from its checkpoint.pt"""
+    skip_nonfinite: bool = False
+    """skip a gradient step whose loss is not finite (counted in charts/skipped_batches) instead of stopping; this
+    checks every step, one host sync each"""
+
+    # Environment arguments
+    env: str = "walker-run"
+    """the DMC task, DOMAIN-TASK (e.g. cartpole-swingup, cup-catch, finger-turn_hard)"""
+    action_repeat: int = 2
+    """env steps per agent decision (PLSM App. J.5: 2 on every task)"""
+    episode_length: int = 1000
+    """env steps per episode (DMC's time limit is 1000)"""
+    background: Literal["procedural", "davis", "folder", "none"] = "procedural"
+    """distracting background videos: procedural (generated offline by datasets.py), davis (the paper's DAVIS
+    2017), folder (any folder of videos or image sequences), none (plain DMC)"""
+    background_dir: str | None = None
+    """--background davis: a DAVIS 2017 JPEGImages/480p folder; --background folder: a folder of videos"""
+    num_videos: int = 20
+    """--background procedural: videos generated (a quarter of them held out for evaluation)"""
+    video_frames: int = 500
+    """frames per background video (procedural length; the cap for davis and folder videos)"""
+    data_dir: str | None = None
+    """cache folder of the procedural videos; default $PLSM_DATA_DIR, else ~/.cache/plsm"""
+
+    # Algorithm specific arguments
+    total_timesteps: int = 1_000_000
+    """total env steps, prefill included"""
+    learning_starts: int = 10_000
+    """env steps of uniform random actions before the first update (RePo's prefill: 5000 x action repeat)"""
+    buffer_size: int = 500_000
+    """replay capacity in agent steps (transitions)"""
+    train_every: int = 1000
+    """env steps between training phases (RePo: every 500 agent steps x action repeat)"""
+    train_steps: int = 100
+    """gradient steps per training phase"""
+    batch_size: int = 50
+    """sequences per batch"""
+    chunk_length: int = 50
+    """steps per sequence"""
+    horizon: int = 15
+    """imagination horizon (14 imagined states, as zchuning/repo)"""
+    gamma: float = 0.99
+    """discount"""
+    gae_lambda: float = 0.95
+    """lambda of the lambda-returns"""
+    model_lr: float = 3e-4
+    """world-model learning rate (encoder, RSSM, reward head, probe decoder)"""
+    actor_lr: float = 8e-5
+    """actor learning rate"""
+    value_lr: float = 8e-5
+    """value learning rate"""
+    grad_clip: float = 100.0
+    """gradient norm clip of each optimiser"""
+    action_entropy: float = 3e-4
+    """weight of the action entropy bonus in the actor loss"""
+    target_kl: float = 3.0
+    """the KL constraint, in nats"""
+    kl_balance: float = 5 / 6
+    """weight of KL(sg(post) || prior); 1 - it on KL(post || sg(prior)) (RePo: prior_train_steps 5 -> 5/6)"""
+    init_lagrange: float = 1e-5
+    """initial Lagrange multiplier of the KL constraint"""
+    lagrange_lr: float = 1e-4
+    """Adam learning rate of the log multiplier's dual steps"""
+    deter_size: int = 200
+    """deterministic belief (GRU) size"""
+    stoch_size: int = 30
+    """stochastic state size"""
+    hidden_size: int = 200
+    """hidden units of the RSSM, reward, value and actor MLPs"""
+    probe_decoder: bool = False
+    """also train RePo's probe image decoder on detached features (no gradient reaches the model; figures only)"""
+    eval_freq: int = 10_000
+    """env steps between evaluations (RePo: every 5000 agent steps); 0: only at the end"""
+    eval_episodes: int = 15
+    """episodes per evaluation (the paper: 15), with the policy's mode"""
+
+    # PLSM specific arguments
+    plsm: bool = True
+    """PLSM: the GRU input is built from a query h = f(s, a) with beta * ||h||^2; --no-plsm is the original RePo"""
+    beta: float = 1e-7
+    """weight of the PLSM regulariser beta * ||h||^2 (the paper: 1e-7 on every task)"""
+    query_dim: int = 30
+    """|h|, the query network's output size"""
+    query_sees_belief: bool = False
+    """let the query also see the deterministic belief, h = f(b, s, a); default h = f(s, a)"""
+
+
+SHAPING_ARGS = ("env", "action_repeat", "deter_size", "stoch_size", "hidden_size", "probe_decoder", "plsm", "query_dim",
+                "query_sees_belief")  # fmt: skip
+RESUME_ARGS = ("seed", "episode_length", "background", "background_dir", "num_videos", "video_frames", "learning_starts",
+               "buffer_size", "train_every", "train_steps", "batch_size", "chunk_length", "horizon", "gamma", "gae_lambda",
+               "model_lr", "actor_lr", "value_lr", "grad_clip", "action_entropy", "target_kl", "kl_balance", "init_lagrange",
+               "lagrange_lr", "beta", "eval_freq", "eval_episodes", "checkpoint_buffer")  # fmt: skip
+MODEL_KEYS = ("args", "world_model", "actor", "value", "action_dim", "global_step")
+STATE_KEYS = ("args", "world_model", "actor", "value", "optimizers", "log_lagrange", "rng", "global_step")
+
+
+def parse_env(name: str) -> tuple[str, str]:
+    """DOMAIN-TASK split at the first '-', cup an alias of ball_in_cup; finger-turn-hard matches finger-turn_hard."""
+    from dm_control import suite
+
+    domain, _, task = name.partition("-")
+    domain = {"cup": "ball_in_cup"}.get(domain, domain)
+    for candidate in (task, task.replace("-", "_")):
+        if (domain, candidate) in suite.ALL_TASKS:
+            return domain, candidate
+    valid = ", ".join(f"{d}-{t}" for d, t in suite.ALL_TASKS)
+    raise ValueError(f"unknown --env {name!r}; choose one of: {valid}")
+
+
+def check_args(args: Args) -> None:
+    """Stop with one clear line on bad input, before any work is done."""
+    problems = []
+    if not args.eval_only:
+        try:
+            parse_env(args.env)
+        except ValueError as err:
+            problems.append(str(err))
+    if args.beta < 0:
+        problems.append(f"--beta must be >= 0, got {args.beta}")
+    positive = ("action_repeat", "episode_length", "num_videos", "video_frames", "total_timesteps", "buffer_size",
+                "train_every", "train_steps", "batch_size", "chunk_length", "horizon", "model_lr", "actor_lr", "value_lr",
+                "grad_clip", "target_kl", "init_lagrange", "lagrange_lr", "deter_size", "stoch_size", "hidden_size",
+                "eval_episodes", "query_dim")  # fmt: skip
+    for name in positive:
+        if getattr(args, name) <= 0:
+            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ("learning_starts", "eval_freq", "checkpoint_freq", "action_entropy"):
+        if getattr(args, name) < 0:
+            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.horizon < 3:
+        problems.append(f"--horizon must be >= 3 (lambda-returns need two imagined steps), got {args.horizon}")
+    if not 0 <= args.kl_balance <= 1:
+        problems.append(f"--kl-balance must be in [0, 1], got {args.kl_balance}")
+    if not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
+        problems.append(f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma}, {args.gae_lambda}")
+    if not args.eval_only and args.learning_starts // args.action_repeat <= args.chunk_length:
+        problems.append(f"--learning-starts must exceed --chunk-length x --action-repeat = "
+                        f"{args.chunk_length * args.action_repeat} env steps, so a first batch can be sampled")  # fmt: skip
+    if args.buffer_size <= args.chunk_length:
+        problems.append(f"--buffer-size must exceed --chunk-length, got {args.buffer_size}")
+    if args.background in ("davis", "folder"):
+        expected = "a DAVIS 2017 JPEGImages/480p folder" if args.background == "davis" else "a folder of videos"
+        if args.background_dir is None or not Path(args.background_dir).is_dir():
+            problems.append(f"--background {args.background} needs --background-dir pointing to {expected}, "
+                            f"got {args.background_dir}")  # fmt: skip
+    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
+        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
+    if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
+        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
+    if problems:
+        raise SystemExit("repo_plsm.py: error: " + "; ".join(problems))
+
+
+# TRY NOT TO MODIFY: the environment
+def background_mask(seg: np.ndarray, is_background: np.ndarray) -> np.ndarray:
+    """Background pixels from MuJoCo's segmentation render (ids, object types): the skybox (id -1) and the floor
+    planes. ``is_background`` has one entry per geom plus a last True entry that id -1 indexes."""
+    ids, types = seg[..., 0], seg[..., 1]
+    return is_background[ids] & ((types == 5) | (ids == -1))  # 5 = mjOBJ_GEOM
+
+
+def composite(rgb: np.ndarray, mask: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """Paste the grayscale video frame into the background pixels of an (H, W, 3) render."""
+    out = rgb.copy()
+    out[mask] = frame[mask][:, None]
+    return out
+
+
+class DistractingDMC:
+    """A DMC task from 64x64 pixels (camera 2 for quadruped, else 0; actions in [-1, 1]), with action repeat, a step
+    limit, and a grayscale video background: a random video and start frame per episode, one frame per agent step.
+    Rendering happens once per agent step, after the last repeat. Observations are uint8 (3, 64, 64)."""
+
+    def __init__(self, name: str, seed: int, videos: list, action_repeat: int, episode_length: int, size: int = 64):
+        import mujoco
+        from dm_control import suite
+
+        domain, task = parse_env(name)
+        self.env = suite.load(domain, task, task_kwargs={"random": seed})
+        self.camera = 2 if domain == "quadruped" else 0
+        spec = self.env.action_spec()
+        self.low, self.high, self.action_dim = spec.minimum, spec.maximum, spec.shape[0]
+        self.videos, self.repeat, self.limit, self.size = videos, action_repeat, episode_length, size
+        self.bg_rng = np.random.default_rng(seed)
+        model = self.env.physics.model
+        self.is_background = np.append(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE, True)
+        self.video, self.frame, self.t = None, 0, 0
+
+    def render(self, plain: bool = False) -> np.ndarray:
+        rgb = self.env.physics.render(self.size, self.size, camera_id=self.camera)
+        if plain or not self.videos:
+            return rgb
+        seg = self.env.physics.render(self.size, self.size, camera_id=self.camera, segmentation=True)
+        return composite(rgb, background_mask(seg, self.is_background), self.video[self.frame % len(self.video)])
+
+    def reset(self) -> np.ndarray:
+        if self.videos:  # PLSM App. J.5: a background video sampled at random per episode
+            self.video = self.videos[self.bg_rng.integers(len(self.videos))]
+            self.frame = int(self.bg_rng.integers(len(self.video)))
+        self.env.reset()
+        self.t = 0
+        return np.ascontiguousarray(self.render().transpose(2, 0, 1))
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, int]:
+        """One agent step: (obs, summed reward, episode over, env steps taken)."""
+        action = self.low + (np.clip(action, -1, 1) + 1) * 0.5 * (self.high - self.low)
+        reward, start = 0.0, self.t
+        for _ in range(self.repeat):
+            ts = self.env.step(action)
+            reward += ts.reward or 0.0
+            self.t += 1
+            if ts.last() or self.t >= self.limit:
+                break
+        self.frame += 1
+        obs = np.ascontiguousarray(self.render().transpose(2, 0, 1))
+        return obs, reward, ts.last() or self.t >= self.limit, self.t - start
+
+    def rng_state(self) -> dict:
+        """The task's RandomState (initial states) and the background sampler, to restore at an episode boundary."""
+        kind, keys, pos, has_gauss, cached = self.env.task.random.get_state()
+        return {"task": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached], "bg": self.bg_rng.bit_generator.state}
+
+    def set_rng_state(self, state: dict) -> None:
+        kind, keys, pos, has_gauss, cached = state["task"]
+        self.env.task.random.set_state((kind, keys.numpy(), pos, has_gauss, cached))
+        self.bg_rng.bit_generator.state = state["bg"]
+
+
+class SequenceBuffer:
+    """RePo's SequenceReplayBuffer: rows (o_t, a_t, r_t, done_t); chunks may cross episode ends (done masks them)."""
+
+    def __init__(self, capacity: int, obs_shape: tuple, action_dim: int):
+        self.obs = np.zeros((capacity, *obs_shape), np.uint8)
+        self.actions = np.zeros((capacity, action_dim), np.float32)
+        self.rewards = np.zeros(capacity, np.float32)
+        self.dones = np.zeros(capacity, np.float32)
+        self.capacity, self.pos, self.full = capacity, 0, False
+
+    def __len__(self) -> int:
+        return self.capacity if self.full else self.pos
+
+    def add(self, obs, action, reward, done):
+        self.obs[self.pos], self.actions[self.pos], self.rewards[self.pos], self.dones[self.pos] = obs, action, reward, done
+        self.pos = (self.pos + 1) % self.capacity
+        self.full = self.full or self.pos == 0
+
+    def sample(self, batch_size: int, length: int) -> tuple:
+        """(obs, actions, rewards, dones), time-major (length, batch, ...); never across the write position."""
+        starts = np.random.randint(0, len(self) - length, size=batch_size)
+        idx = (starts[None] + np.arange(length)[:, None]) + (self.pos if self.full else 0)
+        idx %= len(self)
+        return self.obs[idx], self.actions[idx], self.rewards[idx], self.dones[idx]
+
+    def state_dict(self) -> dict:
+        n = len(self)
+        return {"obs": torch.from_numpy(self.obs[:n].copy()), "actions": torch.from_numpy(self.actions[:n].copy()),
+                "rewards": torch.from_numpy(self.rewards[:n].copy()), "dones": torch.from_numpy(self.dones[:n].copy()),
+                "pos": self.pos, "full": self.full}  # fmt: skip
+
+    def load_state_dict(self, state: dict) -> None:
+        n = len(state["obs"])
+        self.obs[:n], self.actions[:n] = state["obs"].numpy(), state["actions"].numpy()
+        self.rewards[:n], self.dones[:n] = state["rewards"].numpy(), state["dones"].numpy()
+        self.pos, self.full = state["pos"], state["full"]
+
+
+# ALGO LOGIC: initialize agent here:
+def mlp(inp: int, hidden: int, layers: int, out: int) -> nn.Sequential:
+    """``layers`` hidden Linear-ELU layers of ``hidden`` units, then a linear output (RePo's dense heads)."""
+    mods, d = [], inp
+    for _ in range(layers):
+        mods += [nn.Linear(d, hidden), nn.ELU()]
+        d = hidden
+    return nn.Sequential(*mods, nn.Linear(d, out))
+
+
+class Encoder(nn.Module):
+    """Dreamer's 4-conv encoder: 4x4 kernels, stride 2, 32/64/128/256 channels, ReLU; 3x64x64 -> 1024."""
+
+    def __init__(self):
+        super().__init__()
+        self.convs = nn.Sequential(
+            nn.Conv2d(3, 32, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(64, 128, 4, stride=2), nn.ReLU(),
+            nn.Conv2d(128, 256, 4, stride=2), nn.ReLU(),
+        )  # fmt: skip
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.convs(obs).flatten(1)
+
+
+class Decoder(nn.Module):
+    """Dreamer's deconv decoder, used by RePo only as a probe on detached features (--probe-decoder)."""
+
+    def __init__(self, feat_dim: int):
+        super().__init__()
+        self.fc = nn.Linear(feat_dim, 1024)
+        self.deconvs = nn.Sequential(
+            nn.ConvTranspose2d(1024, 128, 5, stride=2), nn.ReLU(),
+            nn.ConvTranspose2d(128, 64, 5, stride=2), nn.ReLU(),
+            nn.ConvTranspose2d(64, 32, 6, stride=2), nn.ReLU(),
+            nn.ConvTranspose2d(32, 3, 6, stride=2),
+        )  # fmt: skip
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.deconvs(self.fc(feat)[:, :, None, None])
+
+
+class RSSM(nn.Module):
+    """RePo's Gaussian TransitionModel (rssm.py): GRU belief, prior p(s|b), posterior q(s|b, embed), min std 0.1.
+
+    RePo:  b' = GRU(elu(W [s, a]), b)
+    PLSM:  h = f(s, a) (or f(b, s, a) with --query-sees-belief),  b' = GRU(elu(W [h, a]), b)
+    """
+
+    def __init__(self, action_dim: int, deter: int, stoch: int, hidden: int, embed: int, plsm: bool, query_dim: int,
+                 query_sees_belief: bool):  # fmt: skip
+        super().__init__()
+        self.stoch, self.query_sees_belief, self.query = stoch, query_sees_belief, None
+        if plsm:
+            query_in = stoch + action_dim + (deter if query_sees_belief else 0)  # PLSM: the query's input
+            self.query = mlp(query_in, hidden, 1, query_dim)  # PLSM: query network h = f(s, a)
+            self.fc_input = nn.Linear(query_dim + action_dim, deter)  # PLSM: the GRU input is built from (h, a)
+        else:
+            self.fc_input = nn.Linear(stoch + action_dim, deter)
+        self.gru = nn.GRUCell(deter, deter)
+        self.fc_prior = nn.Sequential(nn.Linear(deter, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+        self.fc_posterior = nn.Sequential(nn.Linear(deter + embed, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+
+    def belief_step(self, belief, state, action) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The deterministic update (RePo's compute_belief); returns the new belief and the query h (None in RePo)."""
+        if self.query is None:
+            return self.gru(F.elu(self.fc_input(torch.cat([state, action], -1))), belief), None
+        query_in = [belief, state, action] if self.query_sees_belief else [state, action]  # PLSM
+        h = self.query(torch.cat(query_in, -1))  # PLSM: h = f(s, a)
+        return self.gru(F.elu(self.fc_input(torch.cat([h, action], -1))), belief), h  # PLSM: GRU(elu(W [h, a]), b)
+
+    @staticmethod
+    def gaussian(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std = out.chunk(2, -1)
+        return mean, F.softplus(std) + 0.1
+
+    def observe(self, embeds, actions, nonterms, belief, state) -> dict:
+        """Filter a sequence: b_{t+1} from (b_t, s_t masked by nonterm_t, a_t), s_{t+1} ~ q(. | b_{t+1}, e_{t+1}).
+        Inputs are time-major (T, B, .): embeds of o_1..o_T, actions and nonterms of steps 0..T-1."""
+        out = {k: [] for k in ("belief", "state", "prior_mean", "prior_std", "post_mean", "post_std", "h")}
+        for t in range(actions.shape[0]):
+            belief, h = self.belief_step(belief, state * nonterms[t], actions[t])
+            prior_mean, prior_std = self.gaussian(self.fc_prior(belief))
+            post_mean, post_std = self.gaussian(self.fc_posterior(torch.cat([belief, embeds[t]], -1)))
+            state = post_mean + post_std * torch.randn_like(post_mean)
+            for k, v in zip(out, (belief, state, prior_mean, prior_std, post_mean, post_std, h)):
+                out[k].append(v)
+        return {k: torch.stack(v) if v[0] is not None else None for k, v in out.items()}
+
+    def imagine(self, belief, state, actor: "Actor", horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """horizon - 1 prior steps under the actor (RePo's imagine); the policy sees detached inputs."""
+        beliefs, states = [], []
+        for _ in range(horizon - 1):
+            action = actor.sample(torch.cat([belief, state], -1).detach())
+            belief, _ = self.belief_step(belief, state, action)  # PLSM: imagination takes the same (query) path
+            mean, std = self.gaussian(self.fc_prior(belief))
+            state = mean + std * torch.randn_like(mean)
+            beliefs.append(belief)
+            states.append(state)
+        return torch.stack(beliefs), torch.stack(states)
+
+
+class WorldModel(nn.Module):
+    """Everything the model optimiser trains: encoder, RSSM, reward head, and the optional probe decoder."""
+
+    def __init__(self, args: Args, action_dim: int):
+        super().__init__()
+        feat = args.deter_size + args.stoch_size
+        self.encoder = Encoder()
+        self.rssm = RSSM(action_dim, args.deter_size, args.stoch_size, args.hidden_size, 1024, args.plsm, args.query_dim,
+                         args.query_sees_belief)  # fmt: skip
+        self.reward = mlp(feat, args.hidden_size, 3, 1)
+        self.decoder = Decoder(feat) if args.probe_decoder else None
+
+
+class Actor(nn.Module):
+    """RePo's tanh-Normal actor: 4 x hidden ELU, mean 5 tanh(mu / 5), std softplus(.) + 0.1."""
+
+    def __init__(self, feat_dim: int, hidden: int, action_dim: int):
+        super().__init__()
+        self.net = mlp(feat_dim, hidden, 4, 2 * action_dim)
+
+    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std = self.net(feat).chunk(2, -1)
+        return 5 * torch.tanh(mean / 5), F.softplus(std) + 0.1
+
+    def sample(self, feat: torch.Tensor) -> torch.Tensor:
+        mean, std = self(feat)
+        return torch.tanh(mean + std * torch.randn_like(mean))
+
+    def mode(self, feat: torch.Tensor, samples: int = 100) -> torch.Tensor:
+        """RePo's SampleDist.mode: the most likely of 100 samples (used for evaluation)."""
+        mean, std = self(feat)
+        x = mean + std * torch.randn(samples, *mean.shape, device=mean.device)
+        best = tanh_normal_log_prob(x, mean, std).argmax(0)  # (B,)
+        return torch.tanh(x.gather(0, best[None, :, None].expand(1, *mean.shape))[0])
+
+
+def tanh_normal_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """log pi(tanh(x)) of the pre-tanh sample x, with RePo's TanhBijector log-det 2 (log 2 - x - softplus(-2x))."""
+    return (Normal(mean, std).log_prob(x) - 2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))).sum(-1)
+
+
+def preprocess(obs: torch.Tensor) -> torch.Tensor:
+    """uint8 pixels to [-1, 1]."""
+    return obs.float() / 127.5 - 1.0
+
+
+def lambda_return(reward, value, discount, bootstrap, lam: float) -> torch.Tensor:
+    """Dreamer's lambda-return (time-major): R_t = r_t + d_t ((1 - lam) v_{t+1} + lam R_{t+1}), R_T = bootstrap."""
+    next_values = torch.cat([value[1:], bootstrap[None]], 0)
+    inputs = reward + discount * next_values * (1 - lam)
+    last, returns = bootstrap, []
+    for t in reversed(range(len(inputs))):
+        last = inputs[t] + discount[t] * lam * last
+        returns.append(last)
+    return torch.stack(returns[::-1])
+
+
+def balanced_kl(post_mean, post_std, prior_mean, prior_std, alpha: float) -> torch.Tensor:
+    """alpha KL(sg(post) || prior) + (1 - alpha) KL(post || sg(prior)), summed over the state, averaged over (T, B)."""
+    kl_prior = kl_divergence(Normal(post_mean.detach(), post_std.detach()), Normal(prior_mean, prior_std)).sum(-1).mean()
+    kl_post = kl_divergence(Normal(post_mean, post_std), Normal(prior_mean.detach(), prior_std.detach())).sum(-1).mean()
+    return alpha * kl_prior + (1 - alpha) * kl_post
+
+
+def dual_step(log_lagrange: torch.Tensor, optimizer: torch.optim.Optimizer, kl_violation: torch.Tensor) -> torch.Tensor:
+    """RePo's dual update: descend -log(lambda) sg(KL - target), so lambda grows while KL > target, shrinks below."""
+    loss = -log_lagrange * kl_violation.detach()
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+    return loss.detach()
+
+
+def model_losses(wm: WorldModel, log_lagrange, obs, actions, rewards, dones, args: Args) -> tuple[dict, dict, tuple]:
+    """RePo's train_dynamics: reward NLL + lambda (KL - target) [+ probe] [+ PLSM's beta ||h||^2]; no reconstruction
+    gradient reaches the model. Returns (loss terms, stats, detached (beliefs, states) to start imagination from)."""
+    T, B = actions.shape[:2]
+    x = preprocess(obs[1:].flatten(0, 1))
+    embeds = wm.encoder(x).view(T - 1, B, -1)  # o_0's embedding is never used by RePo's observe
+    nonterms = (1.0 - dones)[..., None]
+    zeros = actions.new_zeros
+    post = wm.rssm.observe(embeds, actions[:-1], nonterms[:-1], zeros(B, args.deter_size), zeros(B, args.stoch_size))
+    feat = torch.cat([post["belief"], post["state"]], -1)
+    reward_pred = wm.reward(feat).squeeze(-1)
+    mask = nonterms[:-1, :, 0]
+    terms = {"reward_loss": (-Normal(reward_pred, 1.0).log_prob(rewards[:-1]) * mask).mean()}
+    kl = balanced_kl(post["post_mean"], post["post_std"], post["prior_mean"], post["prior_std"], args.kl_balance)
+    terms["kl_loss"] = log_lagrange.exp().detach() * (kl - args.target_kl)
+    stats = {"kl_div": kl.detach(), "z_norm": post["state"].detach().norm(dim=-1).mean()}
+    if wm.decoder is not None:  # a probe: trained on detached features, its gradient stops there
+        recon = wm.decoder(feat.detach().flatten(0, 1))
+        terms["probe_obs_loss"] = -Normal(recon, 1.0).log_prob(x).sum((1, 2, 3)).mean()
+    if post["h"] is not None:
+        terms["plsm_reg"] = args.beta * post["h"].pow(2).sum(-1).mean()  # PLSM: beta * ||h||^2
+        stats["h_norm"] = post["h"].detach().norm(dim=-1).mean()  # PLSM: how much the query still carries
+    return terms, stats, (post["belief"].detach().flatten(0, 1), post["state"].detach().flatten(0, 1))
+
+
+def behaviour_losses(wm: WorldModel, actor: Actor, value: nn.Module, belief, state, args: Args) -> dict:
+    """RePo's train_actor_critic: imagine horizon - 1 steps, lambda-returns from the reward and value heads, the
+    actor by dynamics backprop with an entropy bonus (100-sample estimate), the value by regression on sg(returns)."""
+    imag_belief, imag_state = wm.rssm.imagine(belief, state, actor, args.horizon)
+    feat = torch.cat([imag_belief, imag_state], -1)
+    reward_pred = wm.reward(feat).squeeze(-1)
+    value_pred = value(feat).squeeze(-1)
+    discount = args.gamma * torch.ones_like(reward_pred[:-1])
+    returns = lambda_return(reward_pred[:-1], value_pred[:-1], discount, value_pred[-1], args.gae_lambda)
+    mean, std = actor(feat.flatten(0, 1))
+    x = mean + std * torch.randn(100, *mean.shape, device=mean.device)
+    entropy = -tanh_normal_log_prob(x, mean, std).mean()
+    actor_loss = -returns.mean() - args.action_entropy * entropy
+    value_loss = -Normal(value(feat[:-1].detach()).squeeze(-1), 1.0).log_prob(returns.detach()).mean()
+    return {"actor_loss": actor_loss, "value_loss": value_loss, "action_entropy": entropy.detach()}
+
+
+@torch.no_grad()
+def act(wm: WorldModel, actor: Actor, latent: tuple, obs: np.ndarray, device, explore: bool) -> tuple:
+    """Filter one observation into (belief, state) and pick an action: a policy sample, or its mode for evaluation."""
+    belief, state, action = latent
+    embed = wm.encoder(preprocess(torch.from_numpy(obs).to(device)[None]))
+    belief, _ = wm.rssm.belief_step(belief, state, action)
+    mean, std = wm.rssm.gaussian(wm.rssm.fc_posterior(torch.cat([belief, embed], -1)))
+    state = mean + std * torch.randn_like(mean)
+    feat = torch.cat([belief, state], -1)
+    action = actor.sample(feat) if explore else actor.mode(feat)
+    return belief, state, action
+
+
+def initial_latent(args: Args, action_dim: int, device) -> tuple:
+    return (torch.zeros(1, args.deter_size, device=device), torch.zeros(1, args.stoch_size, device=device),
+            torch.zeros(1, action_dim, device=device))  # fmt: skip
+
+
+def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_path: Path | None = None) -> list[float]:
+    """--eval-episodes episodes with the policy's mode; optionally write the first one's frames as a video."""
+    returns = []
+    for episode in range(args.eval_episodes):
+        obs, done, total, latent, frames = env.reset(), False, 0.0, initial_latent(args, env.action_dim, device), []
+        while not done:
+            if video_path is not None and episode == 0:
+                frames.append(obs.transpose(1, 2, 0))
+            latent = act(wm, actor, latent, obs, device, explore=False)
+            obs, reward, done, _ = env.step(latent[2][0].cpu().numpy())
+            total += reward
+        returns.append(total)
+        if frames:
+            write_video(video_path, frames)
+    return returns
+
+
+def write_video(path: Path, frames: list) -> None:
+    """An mp4 of the observations (upscaled 4x, nearest), so the distraction can be seen."""
+    import cv2
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25, (4 * w, 4 * h))
+    for f in frames:
+        out.write(cv2.resize(f[:, :, ::-1], (4 * w, 4 * h), interpolation=cv2.INTER_NEAREST))
+    out.release()
+
+
+def args_from_dict(saved: dict) -> Args:
+    fields = Args.__dataclass_fields__
+    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields})
+
+
+def read_checkpoint(path, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
+        raise SystemExit(
+            f"repo_plsm.py: error: cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})"
+        ) from None
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
+        raise SystemExit(f"repo_plsm.py: error: {path} is not a repo_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    return ckpt
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def rng_state() -> dict:
+    """Every global RNG the run draws from, in types that torch.load(weights_only=True) accepts."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {"python": random.getstate(), "numpy": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached],
+             "torch": torch.get_rng_state()}  # fmt: skip
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy(), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def stop_if_nonfinite(means: dict, global_step: int, checkpoint: Path | None) -> None:
+    """Stop with one line naming the first non-finite loss term; the last good checkpoint stays on disk."""
+    bad = [k for k, v in means.items() if not math.isfinite(v)]
+    if bad:
+        kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
+        raise SystemExit(f"repo_plsm.py: error: non-finite loss term {bad[0]} in the training phase ending at "
+                         f"global_step {global_step}; {kept}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
+        ckpt = read_checkpoint(args.checkpoint, MODEL_KEYS)
+        for k in SHAPING_ARGS:
+            setattr(args, k, ckpt["args"][k])
+    run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
+    except OSError as err:
+        raise SystemExit(f"repo_plsm.py: error: cannot write to --run-dir {run_dir}: {err.strerror}") from None
+    resumed = None
+    if args.resume:  # the whole training state of the episode boundary the checkpoint closed
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", STATE_KEYS)
+        changed = [f"--{k.replace('_', '-')} {resumed['args'][k]} -> {getattr(args, k)}"
+                   for k in (*SHAPING_ARGS, *RESUME_ARGS) if getattr(args, k) != resumed["args"][k]]  # fmt: skip
+        if changed:
+            raise SystemExit("repo_plsm.py: error: --resume with arguments that differ from the checkpoint's: "
+                             + "; ".join(changed))  # fmt: skip
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] if resumed else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    torch.backends.cudnn.benchmark = False
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    try:
+        train_videos, eval_videos = datasets.background_videos(args.background, args.background_dir, 64, args.num_videos,
+                                                               args.video_frames, seed=0, data_dir=args.data_dir)  # fmt: skip
+    except (FileNotFoundError, ValueError) as err:
+        raise SystemExit(f"repo_plsm.py: error: {err}") from None
+    env = DistractingDMC(args.env, args.seed, train_videos, args.action_repeat, args.episode_length)
+    eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, args.action_repeat, args.episode_length)
+    action_dim = env.action_dim
+    wm = WorldModel(args, action_dim).to(device)
+    actor = Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)
+    value = mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1).to(device)
+    name = "RePo + PLSM" if args.plsm else "RePo"
+    print(f"{name} on {args.env} ({args.background} backgrounds: {len(train_videos)} train / {len(eval_videos)} eval "
+          f"videos), device {device}, run dir {run_dir}")  # fmt: skip
+
+    global_step, start_time, eval_curve, skipped, last_eval = 0, time.time(), [], 0, (None, None)
+    wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
+    video_dir = run_dir / "videos" if args.capture_video else None
+    if args.eval_only:
+        if ckpt["action_dim"] != action_dim:
+            raise SystemExit(f"repo_plsm.py: error: checkpoint has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
+        wm.load_state_dict(ckpt["world_model"])
+        actor.load_state_dict(ckpt["actor"])
+        value.load_state_dict(ckpt["value"])
+        global_step = ckpt["global_step"]
+    else:
+        model_opt = torch.optim.Adam(wm.parameters(), lr=args.model_lr)
+        actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
+        value_opt = torch.optim.Adam(value.parameters(), lr=args.value_lr)
+        log_lagrange = torch.tensor(math.log(args.init_lagrange), device=device, requires_grad=True)
+        lagrange_opt = torch.optim.Adam([log_lagrange], lr=args.lagrange_lr)
+        optimizers = {"model": model_opt, "actor": actor_opt, "value": value_opt, "lagrange": lagrange_opt}
+        buffer = SequenceBuffer(args.buffer_size, (3, 64, 64), action_dim)
+        refill_until = 0  # a resume without the buffer trains again once it holds a full prefill's worth
+        next_train, next_eval = args.learning_starts, args.eval_freq or math.inf
+        next_ckpt = args.checkpoint_freq or math.inf
+        episode = 0
+        if resumed:
+            wm.load_state_dict(resumed["world_model"])
+            actor.load_state_dict(resumed["actor"])
+            value.load_state_dict(resumed["value"])
+            with torch.no_grad():
+                log_lagrange.copy_(resumed["log_lagrange"])
+            for k, opt in optimizers.items():
+                opt.load_state_dict(resumed["optimizers"][k])
+            if "buffer" in resumed:
+                buffer.load_state_dict(resumed["buffer"])
+            else:
+                refill_until = resumed["global_step"] + args.learning_starts
+            set_rng_state(resumed["rng"])
+            env.set_rng_state(resumed["env_rng"])
+            eval_env.set_rng_state(resumed["eval_env_rng"])
+            global_step, next_train, next_eval = resumed["global_step"], resumed["next_train"], resumed["next_eval"]
+            next_ckpt, eval_curve, skipped = resumed["next_ckpt"], resumed["eval_curve"], resumed["skipped"]
+            episode = resumed["episode"]
+            print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
+        step_base, done, last_print = global_step, True, 0.0
+
+        # TRY NOT TO MODIFY: start the game
+        while global_step < args.total_timesteps:
+            if done:
+                obs, done, episode_return, episode_len = env.reset(), False, 0.0, 0
+                latent = initial_latent(args, action_dim, device)
+            # ALGO LOGIC: put action logic here
+            if global_step < args.learning_starts:
+                action = np.random.uniform(-1, 1, action_dim).astype(np.float32)
+            else:
+                latent = act(wm, actor, latent, obs, device, explore=True)
+                action = latent[2][0].cpu().numpy()
+            next_obs, reward, done, taken = env.step(action)
+            buffer.add(obs, action, reward, float(done))
+            obs, episode_return, episode_len = next_obs, episode_return + reward, episode_len + taken
+            global_step += taken
+            if done:
+                episode += 1
+                writer.add_scalar("charts/episodic_return", episode_return, global_step)
+                writer.add_scalar("charts/episodic_length", episode_len, global_step)
+                sps = int((global_step - step_base) / (time.time() - start_time))
+                writer.add_scalar("charts/SPS", sps, global_step)
+                if time.time() - last_print > 10 or global_step >= args.total_timesteps:
+                    last_print = time.time()
+                    print(f"global_step={global_step} episode={episode} episodic_return={episode_return:.1f} SPS={sps}",
+                          flush=True)  # fmt: skip
+
+            # ALGO LOGIC: training
+            if global_step >= next_train:
+                next_train += args.train_every
+                if global_step >= refill_until:
+                    sums, count = {}, 0
+                    for _ in range(args.train_steps):
+                        batch = buffer.sample(args.batch_size, args.chunk_length)
+                        o, a, r, d = (torch.from_numpy(x).to(device) for x in batch)
+                        terms, stats, (belief, state) = model_losses(wm, log_lagrange, o, a, r, d, args)
+                        model_loss = sum(terms.values())
+                        if args.skip_nonfinite and not torch.isfinite(model_loss):
+                            skipped += 1
+                            writer.add_scalar("charts/skipped_batches", skipped, global_step)  # rare: logged when it happens
+                            continue
+                        model_opt.zero_grad(set_to_none=True)
+                        model_loss.backward()
+                        nn.utils.clip_grad_norm_(wm.parameters(), args.grad_clip)
+                        model_opt.step()
+                        lagrange_loss = dual_step(log_lagrange, lagrange_opt, stats["kl_div"] - args.target_kl)
+                        behaviour = behaviour_losses(wm, actor, value, belief, state, args)  # with the updated model
+                        if args.skip_nonfinite and not all(torch.isfinite(v) for v in behaviour.values()):
+                            skipped += 1
+                            writer.add_scalar("charts/skipped_batches", skipped, global_step)
+                            continue
+                        actor_opt.zero_grad(set_to_none=True)
+                        behaviour["actor_loss"].backward(inputs=list(actor.parameters()))  # the model and value stay frozen
+                        nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip)
+                        actor_opt.step()
+                        value_opt.zero_grad(set_to_none=True)
+                        behaviour["value_loss"].backward()
+                        nn.utils.clip_grad_norm_(value.parameters(), args.grad_clip)
+                        value_opt.step()
+                        logged = {"model_loss": model_loss, **terms, **behaviour, **stats, "lagrange_loss": lagrange_loss,
+                                  "lagrange_multiplier": log_lagrange.detach().exp()}  # fmt: skip
+                        sums = {k: v.detach() + sums.get(k, 0) for k, v in logged.items()}
+                        count += 1
+                    if count:
+                        means = dict(zip(sums, (torch.stack(list(sums.values())) / count).tolist()))  # one sync per phase
+                        stop_if_nonfinite(means, global_step, run_dir / "checkpoint.pt" if args.checkpoint_freq else None)
+                        for k, v in means.items():
+                            writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
+
+            if global_step >= next_eval:
+                next_eval += args.eval_freq
+                path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
+                returns = evaluate(eval_env, wm, actor, args, device, path)
+                last_eval = (global_step, returns)
+                eval_curve.append([global_step, float(np.mean(returns))])
+                writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
+                print(f"global_step={global_step} eval/episodic_return={eval_curve[-1][1]:.1f} over {len(returns)} episodes")
+
+            if done and global_step >= next_ckpt and global_step < args.total_timesteps:  # at episode ends only
+                next_ckpt = (global_step // args.checkpoint_freq + 1) * args.checkpoint_freq
+                params = [*wm.parameters(), *actor.parameters(), *value.parameters()]
+                if not all(torch.isfinite(p).all() for p in params):
+                    raise SystemExit(f"repo_plsm.py: error: non-finite parameters at global_step {global_step}; "
+                                     "checkpoint not written")  # fmt: skip
+                state = {"args": asdict(args), "world_model": wm.state_dict(), "actor": actor.state_dict(),
+                         "value": value.state_dict(), "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+                         "log_lagrange": log_lagrange.detach().cpu(), "rng": rng_state(), "env_rng": env.rng_state(),
+                         "eval_env_rng": eval_env.rng_state(), "global_step": global_step, "next_train": next_train,
+                         "next_eval": next_eval, "next_ckpt": next_ckpt, "eval_curve": eval_curve, "skipped": skipped,
+                         "episode": episode, "train_time": wall_before + time.time() - start_time}  # fmt: skip
+                if args.checkpoint_buffer:
+                    state["buffer"] = buffer.state_dict()
+                save_checkpoint(run_dir / "checkpoint.pt", state)
+
+        if args.save_model:
+            torch.save({"args": asdict(args), "world_model": wm.state_dict(), "actor": actor.state_dict(),
+                        "value": value.state_dict(), "action_dim": action_dim, "global_step": global_step},
+                       run_dir / "model.pt")  # fmt: skip
+            print(f"model saved to {run_dir / 'model.pt'}")
+            loaded = read_checkpoint(run_dir / "model.pt", MODEL_KEYS)  # evaluate what was saved
+            wm.load_state_dict(loaded["world_model"])
+            actor.load_state_dict(loaded["actor"])
+    train_time = time.time() - start_time
+
+    if last_eval[0] == global_step:
+        eval_returns = last_eval[1]  # the periodic evaluation at the last step is the final one
+    else:
+        path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
+        eval_returns = evaluate(eval_env, wm, actor, args, device, path)
+        eval_curve.append([global_step, float(np.mean(eval_returns))])
+        writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
+    summary = {
+        "script": "repo_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
+        "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
+        "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
+        "args": asdict(args), "eval_return_mean": float(np.mean(eval_returns)), "eval_return_std": float(np.std(eval_returns)),
+        "eval_returns": [float(x) for x in eval_returns], "eval_curve": eval_curve, "skipped_batches": skipped,
+        "background": args.background,
+    }  # fmt: skip
+    write_json(run_dir / "summary.json", summary)
+    print(f"eval/episodic_return={summary['eval_return_mean']:.1f} +- {summary['eval_return_std']:.1f} over "
+          f"{len(eval_returns)} episodes; wrote {run_dir / 'summary.json'}")  # fmt: skip
+    writer.close()
+    if args.track:
+        wandb.finish()

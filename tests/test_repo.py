@@ -1,0 +1,347 @@
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import datasets as D
+import repo_plsm as R
+
+# A few hundred env steps: 40-step episodes, prefill 40, 2 gradient steps every 40 env steps, batch 4 x chunk 8, H 3
+TINY = ["--env", "cartpole-swingup", "--total-timesteps", "240", "--learning-starts", "40", "--train-every", "40",
+        "--train-steps", "2", "--batch-size", "4", "--chunk-length", "8", "--horizon", "3", "--episode-length", "40",
+        "--eval-freq", "120", "--eval-episodes", "1", "--buffer-size", "1000", "--num-videos", "4", "--video-frames", "30",
+        "--deter-size", "32", "--stoch-size", "8", "--hidden-size", "32", "--query-dim", "8"]  # fmt: skip
+EVAL_KEYS = ("eval_return_mean", "eval_return_std", "eval_returns", "eval_curve")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """One torch thread per subprocess: tiny models gain nothing from two, and on a shared 2-core machine two threads
+    spin against the other jobs (a smoke run took 75 s instead of 13 s)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("OMP_NUM_THREADS", "1")
+        yield
+    torch.set_num_threads(threads)
+
+
+def tiny_args(**kw) -> R.Args:
+    base = dict(env="cartpole-swingup", learning_starts=40, chunk_length=8, batch_size=4, background="none")
+    return R.Args(**{**base, **kw})
+
+
+def summary(run_dir) -> dict:
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def scalars(run_dir) -> dict:
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {k: [e.value for e in acc.Scalars(k)] for k in acc.Tags()["scalars"]}
+
+
+# ---- environment, backgrounds ----------------------------------------------------------------------------------
+
+
+def test_parse_env():
+    assert R.parse_env("cartpole-swingup") == ("cartpole", "swingup")
+    assert R.parse_env("cup-catch") == ("ball_in_cup", "catch")
+    assert R.parse_env("ball_in_cup-catch") == ("ball_in_cup", "catch")
+    assert R.parse_env("finger-turn_hard") == ("finger", "turn_hard")
+    assert R.parse_env("finger-turn-hard") == ("finger", "turn_hard")
+    assert R.parse_env("point_mass-easy") == ("point_mass", "easy")
+    with pytest.raises(ValueError, match="unknown --env 'walker-fly'; choose one of: .*walker-run"):
+        R.parse_env("walker-fly")
+
+
+def test_composite_replaces_exactly_the_background():
+    value = 77
+    env = R.DistractingDMC("cartpole-swingup", 0, [np.full((5, 64, 64), value, np.uint8)], 2, 1000)
+    obs = env.reset().transpose(1, 2, 0)
+    plain = env.render(plain=True)
+    seg = env.env.physics.render(64, 64, camera_id=0, segmentation=True)
+    mask = R.background_mask(seg, env.is_background)
+    np.testing.assert_array_equal(obs[~mask], plain[~mask])  # the robot's pixels are the plain render
+    changed = (obs != plain).any(-1)
+    assert (obs[changed] == value).all()  # every pixel that differs holds the video's value
+    assert changed.mean() > 0.3 and mask[:20].mean() > 0.9  # the sky (top rows) was replaced: a visible share
+    assert not mask[(seg[..., 0] >= 0) & ~env.is_background[seg[..., 0]]].any()  # no robot geom is background
+
+
+def test_video_sampled_per_episode_and_advances_each_step():
+    # video i shows the value 50 i + frame, so a background pixel tells which video and frame is showing
+    videos = [np.broadcast_to((50 * i + np.arange(40))[:, None, None], (40, 64, 64)).astype(np.uint8) for i in range(4)]
+    env = R.DistractingDMC("cartpole-swingup", 3, videos, 2, 6)
+    starts = []
+    for _ in range(6):
+        obs, done = env.reset(), False
+        values = [int(obs[0, 0, 0])]  # the top-left corner is sky
+        while not done:
+            obs, _, done, taken = env.step(np.zeros(1))
+            values.append(int(obs[0, 0, 0]))
+            assert taken == 2  # action repeat: two env steps per agent step
+        assert env.t == 6 and len(values) == 4  # the episode ends at --episode-length env steps
+        assert len({v // 50 for v in values}) == 1  # one video per episode
+        assert all((a % 50 + 1) % 40 == b % 50 for a, b in zip(values, values[1:]))  # one frame per agent step
+        starts.append(values[0])
+    assert len({v // 50 for v in starts}) > 1 and len(set(starts)) == 6  # sampled anew per episode
+    a, b = (R.DistractingDMC("cartpole-swingup", 3, videos, 2, 6) for _ in range(2))
+    assert [int(a.reset()[0, 0, 0]) for _ in range(4)] == [int(b.reset()[0, 0, 0]) for _ in range(4)]  # seeded
+
+
+def test_env_rng_state_restores_the_next_episode():
+    videos = [np.full((5, 64, 64), v, np.uint8) for v in (30, 60, 90)]
+    env = R.DistractingDMC("cartpole-swingup", 5, videos, 2, 1000)
+    env.reset()
+    state = env.rng_state()
+    first = env.reset()
+    env.set_rng_state(state)
+    np.testing.assert_array_equal(env.reset(), first)  # same initial pose and background
+
+
+def test_procedural_videos_deterministic_and_cached(tmp_path):
+    a = D.procedural_videos(3, 12, 32, seed=4, data_dir=tmp_path / "a")
+    b = D.procedural_videos(3, 12, 32, seed=4, data_dir=tmp_path / "b")
+    c = D.procedural_videos(3, 12, 32, seed=5, data_dir=tmp_path / "a")
+    assert len(a) == 3 and a[0].shape == (12, 32, 32) and a[0].dtype == np.uint8
+    assert all((x == y).all() for x, y in zip(a, b)) and not (a[0] == c[0]).all()
+    assert a[0].std() > 5 and np.abs(np.diff(a[0].astype(int), axis=0)).mean() > 0.5  # textured, and it moves
+    (cache,) = (tmp_path / "b").glob("backgrounds-procedural-*.npz")
+    cache.write_bytes(b"not a zip")  # a corrupt cache is rebuilt
+    assert all((x == y).all() for x, y in zip(a, D.procedural_videos(3, 12, 32, seed=4, data_dir=tmp_path / "b")))
+    train, evals = D.background_videos("procedural", None, 32, 8, 12, seed=4, data_dir=tmp_path / "a")
+    assert len(train) == 6 and len(evals) == 2 and not any((t == e).all() for t in train for e in evals)
+
+
+def test_video_folders(tmp_path):
+    import cv2
+
+    davis = tmp_path / "JPEGImages" / "480p"
+    for name, v in (("blackswan", 50), ("bear", 100), ("boat", 150)):  # blackswan is a DAVIS 2017 val video
+        (davis / name).mkdir(parents=True)
+        for i in range(4):
+            cv2.imwrite(str(davis / name / f"{i:05d}.jpg"), np.full((48, 80, 3), v + i, np.uint8))
+    train, evals = D.background_videos("davis", davis, 64, num_frames=3)
+    assert [v.shape for v in train + evals] == [(3, 64, 64)] * 3
+    assert [int(v[0].mean()) for v in evals] == [50] and sorted(int(v[0].mean()) for v in train) == [100, 150]
+    folder = tmp_path / "videos"
+    folder.mkdir()
+    out = cv2.VideoWriter(str(folder / "clip.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (40, 30))
+    for i in range(6):
+        out.write(np.full((30, 40, 3), 40 * i, np.uint8))
+    out.release()
+    (folder / "seq").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(folder / "seq" / f"{i}.png"), np.full((20, 20), 200, np.uint8))
+    videos = D.video_folder(folder, 64)
+    assert sorted(videos) == ["clip", "seq"] and videos["clip"].shape == (6, 64, 64) and videos["seq"].shape == (3, 64, 64)
+    train, evals = D.background_videos("folder", folder, 64)
+    assert len(train) == len(evals) == 1 and train[0] is not evals[0]  # disjoint
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        D.background_videos("folder", tmp_path / "nope", 64)
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match="holds no videos; it should hold sub-folders of JPEG frames"):
+        D.background_videos("davis", tmp_path / "empty", 64)
+
+
+# ---- the algorithm ---------------------------------------------------------------------------------------------
+
+
+def test_lambda_return_hand_case():
+    r = torch.tensor([[1.0], [2.0], [3.0]])
+    v = torch.tensor([[10.0], [20.0], [30.0]])
+    boot = torch.tensor([40.0])
+    g, lam = 0.5, 0.5
+    d = torch.full_like(r, g)
+    r2 = 3 + g * 40  # R_2 = r_2 + g boot
+    r1 = 2 + g * ((1 - lam) * 30 + lam * r2)
+    r0 = 1 + g * ((1 - lam) * 20 + lam * r1)
+    torch.testing.assert_close(R.lambda_return(r, v, d, boot, lam), torch.tensor([[r0], [r1], [r2]]))
+    mc = R.lambda_return(r, v, d, boot, 1.0)  # lambda 1: the discounted Monte Carlo return
+    assert mc[0].item() == pytest.approx(1 + 0.5 * 2 + 0.25 * 3 + 0.125 * 40)
+
+
+def test_balanced_kl_value_and_gradient_split():
+    pm, ps = torch.zeros(4, 3, requires_grad=True), torch.ones(4, 3)
+    qm, qs = torch.ones(4, 3, requires_grad=True), torch.ones(4, 3)
+    kl = R.balanced_kl(pm, ps, qm, qs, 5 / 6)
+    assert kl.item() == pytest.approx(3 * 0.5)  # KL(N(0,1) || N(1,1)) = 0.5 per dim, summed over 3
+    kl.backward()
+    # the prior gets 5/6 of the gradient, the posterior 1/6: d/dmu 0.5 (mu_post - mu_prior)^2 averaged over 4 rows
+    torch.testing.assert_close(qm.grad, torch.full((4, 3), 5 / 6 * 1 / 4))
+    torch.testing.assert_close(pm.grad, torch.full((4, 3), -1 / 6 * 1 / 4))
+
+
+def test_dual_step_moves_the_multiplier_toward_the_constraint():
+    for violation, direction in ((2.0, 1), (-2.0, -1)):
+        log_lagrange = torch.tensor(math.log(1e-5), requires_grad=True)
+        opt = torch.optim.Adam([log_lagrange], lr=1e-4)
+        before = log_lagrange.item()
+        R.dual_step(log_lagrange, opt, torch.tensor(violation))
+        assert np.sign(log_lagrange.item() - before) == direction  # KL above target: lambda grows; below: shrinks
+
+
+def test_plsm_path_present_or_absent():
+    torch.manual_seed(0)
+    b, s, a = torch.randn(5, 32), torch.randn(5, 8), torch.rand(5, 1)
+    for plsm, sees_belief in ((True, False), (True, True), (False, False)):
+        args = tiny_args(plsm=plsm, query_sees_belief=sees_belief, deter_size=32, stoch_size=8, hidden_size=32, query_dim=6)
+        wm = R.WorldModel(args, 1)
+        _, h = wm.rssm.belief_step(b, s, a)
+        assert (h is not None) == plsm and (wm.rssm.query is not None) == plsm
+        if plsm:
+            assert h.shape == (5, 6) and wm.rssm.query[0].in_features == 8 + 1 + (32 if sees_belief else 0)
+            assert wm.rssm.fc_input.in_features == 6 + 1  # the GRU input is built from (h, a), not (s, a)
+        else:
+            assert wm.rssm.fc_input.in_features == 8 + 1
+        obs = torch.randint(0, 255, (4, 3, 3, 64, 64), dtype=torch.uint8)
+        terms, stats, (bel, st) = R.model_losses(wm, torch.tensor(0.0), obs, torch.rand(4, 3, 1), torch.rand(4, 3),
+                                                 torch.zeros(4, 3), args)  # fmt: skip
+        assert ("plsm_reg" in terms) == plsm and ("h_norm" in stats) == plsm and bel.shape == (9, 32) and st.shape == (9, 8)
+        assert set(terms) >= {"reward_loss", "kl_loss"} and "probe_obs_loss" not in terms
+        if plsm:
+            assert terms["plsm_reg"].item() == pytest.approx(1e-7 * stats["h_norm"].item() ** 2, rel=0.5)
+        losses = R.behaviour_losses(wm, R.Actor(40, 32, 1), R.mlp(40, 32, 3, 1), bel, st, args)
+        assert all(torch.isfinite(v) for v in losses.values())
+
+
+def test_probe_decoder_gets_no_gradient_into_the_model():
+    args = tiny_args(probe_decoder=True, deter_size=16, stoch_size=4, hidden_size=16, query_dim=4)
+    wm = R.WorldModel(args, 1)
+    obs = torch.randint(0, 255, (3, 2, 3, 64, 64), dtype=torch.uint8)
+    terms, _, _ = R.model_losses(wm, torch.tensor(0.0), obs, torch.rand(3, 2, 1), torch.rand(3, 2), torch.zeros(3, 2), args)
+    terms["probe_obs_loss"].backward()
+    assert all(p.grad is None for p in [*wm.encoder.parameters(), *wm.rssm.parameters(), *wm.reward.parameters()])
+    assert all(p.grad is not None for p in wm.decoder.parameters())
+
+
+# ---- bad input -------------------------------------------------------------------------------------------------
+
+BAD_ARGS = [
+    (dict(env="walker-fly"), "unknown --env 'walker-fly'; choose one of"),
+    (dict(beta=-1.0), "--beta must be >= 0"),
+    (dict(batch_size=0), "--batch-size must be > 0"),
+    (dict(batch_size=-3), "--batch-size must be > 0"),
+    (dict(total_timesteps=0), "--total-timesteps must be > 0"),
+    (dict(learning_starts=-1), "--learning-starts must be >= 0"),
+    (dict(checkpoint_freq=-5), "--checkpoint-freq must be >= 0"),
+    (dict(background="davis", background_dir="/nonexistent/davis"), "needs --background-dir pointing to a DAVIS 2017"),
+    (dict(background="folder"), "--background folder needs --background-dir pointing to a folder of videos"),
+    (dict(eval_only=True, checkpoint="/nonexistent/model.pt"), "--eval-only needs --checkpoint"),
+    (dict(resume=True, run_dir="/nonexistent/run"), "--resume needs --run-dir holding a checkpoint.pt"),
+]
+
+
+@pytest.mark.parametrize("kw,message", BAD_ARGS)
+def test_bad_arguments(kw, message):
+    with pytest.raises(SystemExit) as err:
+        R.check_args(tiny_args(**kw))
+    text = str(err.value)
+    assert text.startswith("repo_plsm.py: error: ") and message in text and "\n" not in text
+
+
+def test_corrupt_and_foreign_checkpoints(tmp_path):
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    torch.save({"something": 1}, tmp_path / "other.pt")
+    with pytest.raises(SystemExit, match="cannot read .*bad.pt: corrupt, or not a checkpoint"):
+        R.read_checkpoint(tmp_path / "bad.pt", R.MODEL_KEYS)
+    with pytest.raises(SystemExit, match="is not a repo_plsm.py checkpoint"):
+        R.read_checkpoint(tmp_path / "other.pt", R.MODEL_KEYS)
+
+
+@pytest.mark.parametrize("case", ["corrupt-checkpoint", "unwritable-run-dir"])
+def test_bad_input_end_to_end(run_script, tmp_path, case):
+    if case == "corrupt-checkpoint":
+        (tmp_path / "model.pt").write_bytes(b"\x00" * 64)
+        flags = ["--eval-only", "--checkpoint", str(tmp_path / "model.pt"), "--run-dir", str(tmp_path / "r")]
+    else:
+        (tmp_path / "file").write_text("")
+        flags = [*TINY, "--background", "none", "--run-dir", str(tmp_path / "file" / "run")]
+    proc = run_script("repo_plsm.py", *flags, check=False, timeout=120)
+    lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("repo_plsm.py: error:")]
+    assert proc.returncode != 0 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+
+
+# ---- smoke runs ------------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def plsm_run(run_script, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("repo") / "plsm"
+    run_script("repo_plsm.py", *TINY, "--checkpoint-freq", "80", "--capture-video", "--run-dir", str(run_dir))
+    return run_dir
+
+
+def test_smoke_plsm(plsm_run):
+    s = summary(plsm_run)
+    assert s["script"] == "repo_plsm.py" and s["plsm"] is True and s["beta"] == 1e-7 and s["global_step"] == 240
+    assert {"env", "seed", "wall_time_s", "sps", "args"} <= set(s) and s["sps"] > 0
+    assert len(s["eval_returns"]) == 1 and s["eval_return_mean"] == s["eval_returns"][0] and s["eval_return_std"] == 0
+    assert [step for step, _ in s["eval_curve"]] == [120, 240] and 0 <= s["eval_return_mean"] <= 40
+    tb = scalars(plsm_run)
+    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/reward_loss", "losses/kl_loss",
+                "losses/kl_div", "losses/lagrange_multiplier", "losses/lagrange_loss", "losses/actor_loss",
+                "losses/value_loss", "losses/action_entropy", "losses/plsm_reg", "stats/h_norm", "stats/z_norm",
+                "eval/episodic_return"):  # fmt: skip
+        assert key in tb and all(math.isfinite(v) for v in tb[key]), key
+    assert len(tb["losses/reward_loss"]) == 6  # training phases at 40, 80, ..., 240 env steps
+    assert tb["charts/episodic_length"][0] == 40 and len(tb["charts/episodic_return"]) == 6
+    assert (plsm_run / "checkpoint.pt").is_file() and sorted(p.name for p in (plsm_run / "videos").iterdir()) == [
+        "eval_120.mp4", "eval_240.mp4"]  # fmt: skip
+
+
+def test_same_seed_same_numbers(plsm_run, run_script, tmp_path):
+    run_script("repo_plsm.py", *TINY, "--run-dir", str(tmp_path / "again"))  # no checkpoints: they draw no randomness
+    a, b = summary(plsm_run), summary(tmp_path / "again")
+    assert {k: a[k] for k in EVAL_KEYS} == {k: b[k] for k in EVAL_KEYS}
+
+
+def test_sigkill_then_resume_matches(plsm_run, tmp_path, data_dir):
+    import os
+
+    run_dir = tmp_path / "killed"
+    env = {**os.environ, "PLSM_DATA_DIR": str(data_dir)}
+    cmd = [sys.executable, str(ROOT / "repo_plsm.py"), *TINY, "--checkpoint-freq", "80", "--run-dir", str(run_dir)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not (run_dir / "summary.json").exists(), "the run finished before it could be killed"
+    step = torch.load(run_dir / "checkpoint.pt", weights_only=True)["global_step"]
+    assert 80 <= step < 240
+    out = subprocess.run([*cmd, "--resume"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert f"resumed from {run_dir / 'checkpoint.pt'} at global_step={step}" in out.stdout
+    a, b = summary(plsm_run), summary(run_dir)
+    assert {k: a[k] for k in EVAL_KEYS} == {k: b[k] for k in EVAL_KEYS} and b["global_step"] == 240
+    refused = subprocess.run([*cmd, "--resume", "--no-plsm"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=60)
+    assert refused.returncode != 0 and "differ from the checkpoint's: --plsm True -> False" in refused.stderr
+    assert "Traceback" not in refused.stderr
+
+
+def test_smoke_no_plsm_save_model_and_eval_only(run_script, tmp_path):
+    run_dir = tmp_path / "repo"
+    run_script("repo_plsm.py", *TINY, "--no-plsm", "--save-model", "--background", "none", "--run-dir", str(run_dir))
+    s = summary(run_dir)
+    assert s["plsm"] is False and (run_dir / "model.pt").is_file()
+    tb = scalars(run_dir)
+    assert "losses/reward_loss" in tb and "losses/plsm_reg" not in tb and "stats/h_norm" not in tb
+    rssm = torch.load(run_dir / "model.pt", weights_only=True)["world_model"]
+    assert not any(k.startswith("rssm.query") for k in rssm)
+    eval_dir = tmp_path / "eval"
+    flags = ["--env", "cartpole-swingup", "--background", "none", "--episode-length", "40", "--eval-episodes", "2"]
+    run_script("repo_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), *flags, "--run-dir", str(eval_dir))
+    e = summary(eval_dir)
+    assert e["plsm"] is False and e["global_step"] == 240 and len(e["eval_returns"]) == 2 and e["sps"] == 0.0
+    assert all(0 <= r <= 40 for r in e["eval_returns"]) and e["eval_curve"] == [[240, e["eval_return_mean"]]]
