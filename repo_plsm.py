@@ -479,6 +479,16 @@ def tanh_normal_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor)
     return (Normal(mean, std).log_prob(x) - 2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))).sum(-1)
 
 
+def tanh_normal_entropy(mean: torch.Tensor, std: torch.Tensor, samples: int = 100) -> torch.Tensor:
+    """RePo's SampleDist.entropy, -mean log pi(a) over 100 samples, averaged over states. With x = mean + std eps,
+    log N(x; mean, std) = -eps^2 / 2 - log std - log(2 pi) / 2 exactly, so only the tanh log-det needs the samples."""
+    eps = torch.randn(samples, *mean.shape, device=mean.device)
+    x = mean + std * eps
+    log_det = 2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))
+    gauss = (0.5 * eps.pow(2)).mean(0) + std.log() + 0.5 * math.log(2 * math.pi)
+    return (gauss + log_det.mean(0)).sum(-1).mean()
+
+
 def preprocess(obs: torch.Tensor) -> torch.Tensor:
     """uint8 pixels to [-1, 1]."""
     return obs.float() / 127.5 - 1.0
@@ -545,9 +555,7 @@ def behaviour_losses(wm: WorldModel, actor: Actor, value: nn.Module, belief, sta
     value_pred = value(feat).squeeze(-1)
     discount = args.gamma * torch.ones_like(reward_pred[:-1])
     returns = lambda_return(reward_pred[:-1], value_pred[:-1], discount, value_pred[-1], args.gae_lambda)
-    mean, std = actor(feat.flatten(0, 1))
-    x = mean + std * torch.randn(100, *mean.shape, device=mean.device)
-    entropy = -tanh_normal_log_prob(x, mean, std).mean()
+    entropy = tanh_normal_entropy(*actor(feat.flatten(0, 1)))
     actor_loss = -returns.mean() - args.action_entropy * entropy
     value_loss = -Normal(value(feat[:-1].detach()).squeeze(-1), 1.0).log_prob(returns.detach()).mean()
     return {"actor_loss": actor_loss, "value_loss": value_loss, "action_entropy": entropy.detach()}

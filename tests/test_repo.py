@@ -345,3 +345,14 @@ def test_smoke_no_plsm_save_model_and_eval_only(run_script, tmp_path):
     e = summary(eval_dir)
     assert e["plsm"] is False and e["global_step"] == 240 and len(e["eval_returns"]) == 2 and e["sps"] == 0.0
     assert all(0 <= r <= 40 for r in e["eval_returns"]) and e["eval_curve"] == [[240, e["eval_return_mean"]]]
+
+
+def test_tanh_normal_entropy_matches_the_sample_estimate():
+    torch.manual_seed(0)
+    mean, std = torch.randn(50, 3), torch.rand(50, 3) + 0.1
+    torch.manual_seed(1)
+    fast = R.tanh_normal_entropy(mean, std, samples=100)
+    torch.manual_seed(1)
+    x = mean + std * torch.randn(100, 50, 3)
+    direct = -R.tanh_normal_log_prob(x, mean, std).mean()  # RePo's -mean log pi over the same samples
+    torch.testing.assert_close(fast, direct, rtol=1e-5, atol=1e-5)
