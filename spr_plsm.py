@@ -1,0 +1,795 @@
+# docs and experiment results can be found at docs/spr_plsm.md
+"""SPR (Schwarzer et al. 2021) on Atari 100k, with Parsimonious Latent Space Model dynamics: Saanum, Dayan & Schulz
+(2024), Sec. 3.3 and App. I.
+
+PLSM:  z = f_o(s),  h = f(z, a),  z' = renorm(relu(z + d(h, a))),  loss = C51 + 5 * mean_k(2 - 2cos) + beta * ||h||^2
+SPR:   z = f_o(s),  z' = renorm(relu(T(z, a))),                    loss = C51 + 5 * mean_k(2 - 2cos)  (--no-plsm)
+Settings follow the reference code mila-iqia/spr (scripts/run.py, src/models.py, src/algos.py) with rlpyt's
+'ernbw' config: data-efficient Rainbow (dueling noisy C51, double DQN, n-step 10, PER) plus the SPR loss.
+"""
+
+import copy
+import json
+import math
+import os
+import pickle
+import random
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import ale_py
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+import tyro
+from torch.utils.tensorboard import SummaryWriter
+
+
+@dataclass
+class Args:
+    exp_name: str = os.path.basename(__file__)[: -len(".py")]
+    """the name of this experiment"""
+    seed: int = 1
+    """seed of the experiment (python, numpy, torch, the environments and their action spaces)"""
+    torch_deterministic: bool = True
+    """if toggled, sets `torch.backends.cudnn.deterministic=True`"""
+    cuda: bool = True
+    """if toggled, cuda will be used when available"""
+    track: bool = False
+    """if toggled, this experiment will be tracked with Weights and Biases"""
+    wandb_project_name: str = "plsm"
+    """the wandb's project name"""
+    wandb_entity: str | None = None
+    """the entity (team) of wandb's project"""
+    capture_video: bool = False
+    """whether to record the first episode of the final evaluation to {run_dir}/videos/eval.mp4"""
+    run_dir: str | None = None
+    """where outputs go; default runs/{env}__{exp_name}__{seed}__{unix_time}"""
+    save_model: bool = False
+    """whether to save the model to {run_dir}/model.pt at the end"""
+    eval_only: bool = False
+    """only evaluate the model in --checkpoint (no training)"""
+    checkpoint: str | None = None
+    """a model.pt to evaluate with --eval-only"""
+    checkpoint_freq: int = 0
+    """write the whole training state to {run_dir}/checkpoint.pt every N agent steps, atomically (0: never)"""
+    checkpoint_buffer: bool = True
+    """include the replay buffer in checkpoint.pt (up to 0.7 GB at 100k steps); without it a resumed run starts with
+    an empty buffer, collects --learning-starts steps with its current policy before updating again, and no longer
+    matches an uninterrupted run"""
+    resume: bool = False
+    """continue the run in --run-dir from its checkpoint.pt (the same seed then gives the same numbers on CPU)"""
+    skip_nonfinite: bool = False
+    """skip an update whose loss is not finite (counted in charts/skipped_updates) instead of stopping the run"""
+    log_freq: int = 100
+    """log averaged losses to TensorBoard every N agent steps"""
+
+    # Algorithm specific arguments
+    env: str = "Pong"
+    """the Atari 100k game, e.g. Pong, MsPacman, UpNDown (26 games; see GAMES)"""
+    plsm: bool = True
+    """PLSM dynamics (query net + residual transition + beta*||h||^2); --no-plsm is the original SPR"""
+    beta: float = 5.0
+    """weight of the PLSM term beta * mean(h^2) (not multiplied by the SPR weight)"""
+    query_channels: int = 64
+    """channels of the PLSM query h (C x 7 x 7)"""
+    total_timesteps: int = 100_000
+    """agent steps of training (4 frames each; Atari 100k = 400k frames)"""
+    learning_starts: int = 2000
+    """agent steps of uniformly random actions before the first update (rlpyt min_steps_learn)"""
+    buffer_size: int = 1_000_000
+    """replay capacity in agent steps (the reference's 1e6; only min(this, --total-timesteps) is allocated)"""
+    batch_size: int = 32
+    """the batch size of sample from the replay memory"""
+    updates_per_step: int = 2
+    """gradient updates per agent step (the reference's replay ratio 64 / batch 32)"""
+    learning_rate: float = 1e-4
+    """Adam learning rate"""
+    adam_eps: float = 1.5e-4
+    """Adam epsilon"""
+    gamma: float = 0.99
+    """the discount factor gamma"""
+    n_step: int = 10
+    """n-step return length"""
+    pri_alpha: float = 0.5
+    """prioritized replay exponent alpha"""
+    pri_beta0: float = 0.4
+    """initial prioritized replay importance-sampling exponent, annealed linearly to 1"""
+    pri_beta_steps: int = 100_000
+    """agent step at which the importance-sampling exponent reaches 1"""
+    n_atoms: int = 51
+    """C51 atoms"""
+    v_min: float = -10.0
+    """the return lower bound of C51's support"""
+    v_max: float = 10.0
+    """the return upper bound of C51's support"""
+    hidden_size: int = 256
+    """hidden units of the dueling head's value and advantage streams"""
+    noisy_std: float = 0.5
+    """NoisyNet sigma_0 (the reference's fixed default, commit c80e56a)"""
+    jumps: int = 5
+    """K, the number of steps the transition model predicts"""
+    spr_weight: float = 5.0
+    """weight of the mean over K of the normalized-L2 loss (2 - 2cos); 5 equals the paper's lambda = 2 on -sum cos"""
+    momentum_tau: float = 1.0
+    """rlpyt copy weight of the SPR target encoder (1: hard copy every update, the augmented SPR; paper tau = 0)"""
+    clip_grad_norm: float = 10.0
+    """gradient norm clip, applied separately to the stem (encoder + head) and to the transition model"""
+    eval_episodes: int = 100
+    """episodes of the final evaluation"""
+    eval_freq: int = 0
+    """evaluate every N agent steps during training with --eval-freq-episodes episodes (0: only at the end)"""
+    eval_freq_episodes: int = 10
+    """episodes of each intermediate evaluation"""
+    eval_envs: int = 25
+    """evaluation environments run side by side (one episode each), batched through the network"""
+    eval_max_steps: int = 27_000
+    """agent steps at which an evaluation episode is cut (the reference's 27k = 108k frames)"""
+    eval_epsilon: float = 0.001
+    """epsilon of evaluation actions (noisy nets off)"""
+
+
+# Random and human scores: mila-iqia/spr src/rlpyt_utils.py (Wang et al. 2016)
+GAMES = {
+    "Alien": (227.8, 7127.7), "Amidar": (5.8, 1719.5), "Assault": (222.4, 742.0), "Asterix": (210.0, 8503.3),
+    "BankHeist": (14.2, 753.1), "BattleZone": (2360.0, 37187.5), "Boxing": (0.1, 12.1), "Breakout": (1.7, 30.5),
+    "ChopperCommand": (811.0, 7387.8), "CrazyClimber": (10780.5, 35829.4), "DemonAttack": (152.1, 1971.0),
+    "Freeway": (0.0, 29.6), "Frostbite": (65.2, 4334.7), "Gopher": (257.6, 2412.5), "Hero": (1027.0, 30826.4),
+    "Jamesbond": (29.0, 302.8), "Kangaroo": (52.0, 3035.0), "Krull": (1598.0, 2665.5), "KungFuMaster": (258.5, 22736.3),
+    "MsPacman": (307.3, 6951.6), "Pong": (-20.7, 14.6), "PrivateEye": (24.9, 69571.3), "Qbert": (163.9, 13455.0),
+    "RoadRunner": (11.5, 7845.0), "Seaquest": (68.4, 42054.7), "UpNDown": (533.4, 11693.2),
+}  # fmt: skip
+# Arguments a resumed run must share with its checkpoint (everything that shapes the model, the data or the numbers)
+FREE_ARGS = ("exp_name", "cuda", "track", "wandb_project_name", "wandb_entity", "capture_video", "run_dir", "save_model",
+             "eval_only", "checkpoint", "checkpoint_freq", "checkpoint_buffer", "resume", "skip_nonfinite",
+             "log_freq")  # fmt: skip
+SHAPING_ARGS = ("env", "plsm", "query_channels", "n_atoms", "v_min", "v_max", "hidden_size", "noisy_std")
+EPS = 1e-6
+
+
+def game_name(env: str) -> str | None:
+    """The canonical game name for Pong, pong, ALE/Pong-v5, ...; None if it is not one of the 26."""
+    key = env.removeprefix("ALE/").removesuffix("-v5").replace("_", "").lower()
+    return next((g for g in GAMES if g.lower() == key), None)
+
+
+def human_normalized_score(game: str, score: float) -> float:
+    random_score, human_score = GAMES[game]
+    return (score - random_score) / (human_score - random_score)
+
+
+def check_args(args: Args) -> None:
+    """Stop with one clear line on bad input, before any work is done."""
+    problems = []
+    if not args.eval_only and game_name(args.env) is None:
+        problems.append(f"--env {args.env} is not an Atari 100k game; choose one of {', '.join(GAMES)}")
+    if args.beta < 0:
+        problems.append(f"--beta must be >= 0, got {args.beta}")
+    for name in ("total_timesteps", "batch_size", "buffer_size", "learning_rate", "adam_eps", "n_step", "jumps",
+                 "updates_per_step", "eval_episodes", "eval_freq_episodes", "eval_envs", "eval_max_steps", "log_freq",
+                 "hidden_size", "query_channels", "pri_beta_steps"):  # fmt: skip
+        if getattr(args, name) <= 0:
+            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
+    for name in ("learning_starts", "eval_freq", "checkpoint_freq", "spr_weight", "clip_grad_norm", "noisy_std"):
+        if getattr(args, name) < 0:
+            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.n_atoms < 2 or args.v_min >= args.v_max:
+        problems.append(f"C51 needs --n-atoms >= 2 and --v-min < --v-max, got {args.n_atoms}, {args.v_min}, {args.v_max}")
+    if not 0 < args.gamma <= 1 or not 0 < args.momentum_tau <= 1:
+        problems.append(f"--gamma and --momentum-tau must be in (0, 1], got {args.gamma}, {args.momentum_tau}")
+    if not 0 <= args.eval_epsilon <= 1 or not 0 <= args.pri_alpha or not 0 <= args.pri_beta0 <= 1:
+        problems.append("--eval-epsilon and --pri-beta0 must be in [0, 1] and --pri-alpha >= 0")
+    if args.buffer_size <= max(args.n_step, args.jumps) + 4:
+        problems.append(f"--buffer-size must exceed --n-step / --jumps + 4, got {args.buffer_size}")
+    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
+        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
+    if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
+        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
+    if problems:
+        raise SystemExit("spr_plsm.py: error: " + "; ".join(problems))
+
+
+# ---------------------------------------------------------------- environment
+def make_env(game: str, render: bool = False) -> gym.Env:
+    """ALE v5 without sticky actions, 4-frame skip with a 2-frame max-pool, 84x84 grayscale, up to 30 no-ops.
+    Life loss and reward clipping are applied by the training loop, so evaluation sees full games and raw scores."""
+    gym.register_envs(ale_py)
+    env = gym.make(f"ALE/{game}-v5", frameskip=1, repeat_action_probability=0.0, full_action_space=False,
+                   render_mode="rgb_array" if render else None)  # fmt: skip
+    return gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, terminal_on_life_loss=False,
+                                           grayscale_obs=True, scale_obs=False)  # fmt: skip
+
+
+def env_state(env: gym.Env) -> dict:
+    """Everything that decides the environment's future: ALE state with its RNG, lives, and the numpy generators."""
+    u = env.unwrapped
+    return {"ale": u.ale.cloneState(include_rng=True), "lives": env.lives, "game_over": env.game_over,
+            "np_random": u.np_random.bit_generator.state,
+            "action_space": env.action_space.np_random.bit_generator.state}  # fmt: skip
+
+
+def set_env_state(env: gym.Env, state: dict) -> None:
+    u = env.unwrapped
+    u.ale.restoreState(state["ale"])
+    env.lives, env.game_over = state["lives"], state["game_over"]
+    u.np_random.bit_generator.state = state["np_random"]
+    env.action_space.np_random.bit_generator.state = state["action_space"]
+
+
+def push_frame(stack: np.ndarray, frame: np.ndarray | None) -> np.ndarray:
+    """The 4-frame stack, oldest first; None starts a new stack of zeros (a reset, or a life loss as in rlpyt)."""
+    return np.zeros_like(stack) if frame is None else np.concatenate([stack[1:], frame[None]])
+
+
+class ReplayBuffer:
+    """Prioritized replay of single frames (rlpyt's frame buffer): obs_t is rebuilt from frames t-3..t, zeroed before
+    the start of its life. Stores a_t, sign-clipped r_t, and d_t (life loss, game over or time limit) per step."""
+
+    def __init__(self, capacity: int, alpha: float):
+        self.capacity, self.alpha = capacity, alpha
+        self.frames = np.zeros((capacity, 84, 84), dtype=np.uint8)
+        self.pos = np.zeros(capacity, dtype=np.int8)  # steps since the life started, capped at 3
+        self.actions = np.zeros(capacity, dtype=np.int64)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.dones = np.zeros(capacity, dtype=np.float32)
+        self.priorities = np.zeros(capacity, dtype=np.float64)  # p^alpha
+        self.cursor, self.size = 0, 0
+
+    def add(self, frame, pos, action, reward, done) -> None:
+        i = self.cursor
+        self.frames[i], self.pos[i], self.actions[i], self.rewards[i], self.dones[i] = frame, min(pos, 3), action, reward, done
+        self.priorities[i] = 1.0  # rlpyt's default priority 1 (1^alpha) for new samples
+        self.cursor, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
+
+    def valid_mask(self, horizon: int) -> np.ndarray:
+        """Indices t whose obs t+horizon is stored and whose frame stack was not overwritten."""
+        logical = (np.arange(self.capacity) - (self.cursor - self.size)) % self.capacity
+        lo = 3 if self.size == self.capacity else 0
+        return (logical >= lo) & (logical < self.size - horizon)
+
+    def stacks(self, idx: np.ndarray) -> np.ndarray:
+        back = np.arange(3, -1, -1)
+        frames = self.frames[(idx[..., None] - back) % self.capacity]
+        return frames * (back <= self.pos[idx][..., None])[..., None, None]
+
+    def sample(self, batch_size: int, beta: float, n_step: int, jumps: int, gamma: float) -> dict:
+        p = np.where(self.valid_mask(max(n_step, jumps)), self.priorities, 0.0)
+        cum = np.cumsum(p)
+        idx = np.minimum(np.searchsorted(cum, np.random.random(batch_size) * cum[-1], side="right"), self.capacity - 1)
+        weights = (1.0 / (p[idx] + EPS)) ** beta
+        steps = (idx[:, None] + np.arange(max(n_step, jumps + 1))) % self.capacity
+        r, d = self.rewards[steps[:, :n_step]], self.dones[steps[:, :n_step]]
+        alive = np.cumprod(np.concatenate([np.ones((batch_size, 1)), 1 - d[:, :-1]], 1), 1)  # no done before t+j
+        return {"idx": idx, "obs": self.stacks(steps[:, : jumps + 1]), "next_obs": self.stacks((idx + n_step) % self.capacity),
+                "actions": self.actions[steps[:, : jumps + 1]], "dones": self.dones[steps[:, : jumps + 1]],
+                "returns": (alive * gamma ** np.arange(n_step) * r).sum(1), "done_n": 1 - alive[:, -1] * (1 - d[:, -1]),
+                "weights": weights / weights.max()}  # fmt: skip
+
+    def update_priorities(self, idx: np.ndarray, priorities: np.ndarray) -> None:
+        self.priorities[idx] = priorities**self.alpha
+
+    def state_dict(self) -> dict:
+        n = self.size
+        arrays = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("frames", "pos", "actions", "rewards", "dones",
+                                                                            "priorities")}  # fmt: skip
+        return {**arrays, "cursor": self.cursor, "size": n}
+
+    def load_state_dict(self, state: dict) -> None:
+        for k in ("frames", "pos", "actions", "rewards", "dones", "priorities"):
+            getattr(self, k)[: state["size"]] = state[k].numpy()
+        self.cursor, self.size = state["cursor"], state["size"]
+
+
+# ---------------------------------------------------------------- networks
+def renormalize(x: torch.Tensor) -> torch.Tensor:
+    """Min-max scale each sample over C x H x W to [0, 1] (models.py renormalize)."""
+    flat = x.flatten(1)
+    lo, hi = flat.min(1, keepdim=True).values, flat.max(1, keepdim=True).values
+    return ((flat - lo) / (hi - lo)).view_as(x)
+
+
+def augment(x: torch.Tensor) -> torch.Tensor:
+    """Random shift (replicate-pad 4, random 84x84 crop) then intensity x * (1 + 0.05 clip(N(0,1), -2, 2)), one draw per
+    image (models.py shift + Intensity), in one call for the whole update's images."""
+    n, _, h, w = x.shape
+    padded = F.pad(x.float() / 255.0, (4, 4, 4, 4), mode="replicate")  # ReplicationPad2d(4)
+    offsets = torch.randint(0, 9, (n, 2)).tolist()  # kornia RandomCrop((84, 84)): offsets 0..8
+    x = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offsets)])
+    return x * (1.0 + 0.05 * torch.randn(n, 1, 1, 1, device=x.device).clamp(-2.0, 2.0))
+
+
+def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
+    return x * scale + x.detach() * (1 - scale)
+
+
+class NoisyLinear(nn.Module):
+    """Factorized Gaussian NoisyNet layer (models.py NoisyLinear); noise is resampled by reset_noise() alone."""
+
+    def __init__(self, in_features: int, out_features: int, std_init: float):
+        super().__init__()
+        self.in_features, self.out_features = in_features, out_features
+        bound = 1 / math.sqrt(in_features)
+        self.weight_mu = nn.Parameter(torch.empty(out_features, in_features).uniform_(-bound, bound))
+        self.weight_sigma = nn.Parameter(torch.full((out_features, in_features), std_init / math.sqrt(in_features)))
+        self.bias_mu = nn.Parameter(torch.empty(out_features).uniform_(-bound, bound))
+        self.bias_sigma = nn.Parameter(torch.full((out_features,), std_init / math.sqrt(out_features)))
+        self.register_buffer("weight_epsilon", torch.zeros(out_features, in_features))
+        self.register_buffer("bias_epsilon", torch.zeros(out_features))
+        self.reset_noise()
+
+    @staticmethod
+    def _scale_noise(size: int) -> torch.Tensor:
+        x = torch.randn(size)  # on the CPU generator, as the reference
+        return x.sign() * x.abs().sqrt()
+
+    @torch.no_grad()
+    def reset_noise(self) -> None:
+        eps_in, eps_out = self._scale_noise(self.in_features), self._scale_noise(self.out_features)
+        self.weight_epsilon.copy_(torch.outer(eps_out, eps_in))
+        self.bias_epsilon.copy_(eps_out)
+
+    def forward(self, x: torch.Tensor, noise: bool = True) -> torch.Tensor:
+        if not noise:
+            return F.linear(x, self.weight_mu, self.bias_mu)
+        weight = self.weight_mu + self.weight_sigma * self.weight_epsilon
+        return F.linear(x, weight, self.bias_mu + self.bias_sigma * self.bias_epsilon)
+
+
+class DuelingC51Head(nn.Module):
+    """Dueling distributional head of noisy layers, gradient scaled by 2^-1/2 at its input (models.py
+    DQNDistributionalDuelingHeadModel). project() is SPR's q_l1 projection: the first value and advantage layers."""
+
+    def __init__(self, in_features: int, num_actions: int, n_atoms: int, hidden: int, std: float):
+        super().__init__()
+        self.num_actions, self.n_atoms = num_actions, n_atoms
+        self.value_hidden, self.value_out = NoisyLinear(in_features, hidden, std), NoisyLinear(hidden, n_atoms, std)
+        self.adv_hidden, self.adv_out = NoisyLinear(in_features, hidden, std), NoisyLinear(hidden, num_actions * n_atoms, std)
+        self.noisy = [self.value_hidden, self.value_out, self.adv_hidden, self.adv_out]
+
+    def reset_noise(self) -> None:
+        for layer in self.noisy:
+            layer.reset_noise()
+
+    def forward(self, z: torch.Tensor, noise: bool = True) -> torch.Tensor:
+        x = scale_grad(z.flatten(1), 2**-0.5)
+        value = self.value_out(F.relu(self.value_hidden(x, noise)), noise).view(-1, 1, self.n_atoms)
+        adv = self.adv_out(F.relu(self.adv_hidden(x, noise)), noise).view(-1, self.num_actions, self.n_atoms)
+        return value + adv - adv.mean(1, keepdim=True)  # logits [B, A, atoms]
+
+    def project(self, z: torch.Tensor) -> torch.Tensor:
+        x = z.flatten(1)  # QL1Head: noise off, no ReLU, no gradient scaling
+        return torch.cat([self.value_hidden(x, noise=False), self.adv_hidden(x, noise=False)], -1)
+
+
+class QNetwork(nn.Module):
+    """Nature CNN (32/64/64, 8/4/3, strides 4/2/1) with renormalized 64x7x7 output, then the dueling C51 head."""
+
+    def __init__(self, num_actions: int, args: Args):
+        super().__init__()
+        self.encoder = nn.Sequential(nn.Conv2d(4, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
+                                     nn.Conv2d(64, 64, 3, 1), nn.ReLU())  # fmt: skip
+        self.head = DuelingC51Head(64 * 7 * 7, num_actions, args.n_atoms, args.hidden_size, args.noisy_std)
+
+    def latent(self, x: torch.Tensor) -> torch.Tensor:
+        return renormalize(self.encoder(x))
+
+    def forward(self, x: torch.Tensor, noise: bool = True) -> torch.Tensor:
+        return self.head(self.latent(x), noise)
+
+
+def conv_block(inp: int, out: int, hidden: int = 64) -> nn.Sequential:
+    """Conv3x3 -> ReLU -> BatchNorm -> Conv3x3, the reference TransitionModel with 0 residual blocks."""
+    conv = lambda i, o: nn.Conv2d(i, o, 3, padding=1)
+    return nn.Sequential(conv(inp, hidden), nn.ReLU(), nn.BatchNorm2d(hidden), conv(hidden, out))
+
+
+class TransitionModel(nn.Module):
+    """SPR: z' = renorm(relu(T([z, onehot(a)]))), non-residual (--residual-tm 0). The action one-hot is broadcast
+    over the 7x7 map (models.py TransitionModel)."""
+
+    def __init__(self, num_actions: int, plsm: bool, query_channels: int, channels: int = 64):
+        super().__init__()
+        self.num_actions, self.plsm = num_actions, plsm
+        self.query = conv_block(channels + num_actions, query_channels) if plsm else None  # PLSM: h = f(z, a)
+        self.network = conv_block((query_channels if plsm else channels) + num_actions, channels)  # PLSM: d(h, a)
+
+    def forward(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        onehot = F.one_hot(a, self.num_actions).to(z.dtype)[:, :, None, None].expand(-1, -1, *z.shape[-2:])
+        if not self.plsm:
+            return renormalize(F.relu(self.network(torch.cat([z, onehot], 1)))), None
+        h = self.query(torch.cat([z, onehot], 1))  # PLSM: the query
+        delta = self.network(torch.cat([h, onehot], 1))  # PLSM: the change depends on z only through h
+        return renormalize(F.relu(z + delta)), h  # PLSM: residual z' = z + d(h, a), then SPR's ReLU + renormalize
+
+
+class SPRModel(nn.Module):
+    def __init__(self, num_actions: int, args: Args):
+        super().__init__()
+        self.qnet = QNetwork(num_actions, args)
+        self.transition = TransitionModel(num_actions, args.plsm, args.query_channels)
+        self.predictor = nn.Linear(2 * args.hidden_size, 2 * args.hidden_size)  # --final-classifier linear
+
+
+# ---------------------------------------------------------------- losses
+def project_distribution(next_p, returns, done_n, gamma_n: float, support: torch.Tensor) -> torch.Tensor:
+    """C51 projection of r^(n) + gamma^n z onto the support (algos.py dist_rl_loss): [B, P'] -> [B, P]."""
+    delta_z = (support[-1] - support[0]) / (len(support) - 1)
+    next_z = (returns[:, None] + gamma_n * (1 - done_n)[:, None] * support[None]).clamp(support[0], support[-1])
+    coeffs = (1 - (next_z[:, None, :] - support[None, :, None]).abs() / delta_z).clamp(0, 1)  # [B, P, P']
+    return (coeffs * next_p[:, None, :]).sum(-1)
+
+
+def spr_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Normalized L2 = 2 - 2cos per prediction (models.py spr_loss, eps 1e-3)."""
+    return (F.normalize(pred, dim=-1, eps=1e-3) - F.normalize(target, dim=-1, eps=1e-3)).pow(2).sum(-1)
+
+
+def rollout(transition: TransitionModel, z: torch.Tensor, actions: torch.Tensor):
+    """K predicted latents z_{t+1..t+K} from z_t and a_t..a_{t+K-1}: [B, K, C, 7, 7], and the queries h (PLSM)."""
+    latents, queries = [], []
+    for j in range(actions.shape[1]):
+        z, h = transition(z, actions[:, j])
+        latents.append(z)
+        queries.append(h)
+    return torch.stack(latents, 1), None if queries[0] is None else torch.stack(queries, 1)
+
+
+def compute_losses(model: SPRModel, target_q: QNetwork, spr_target: QNetwork, batch: dict, args: Args, support):
+    """One update's loss terms (algos.py loss): C51 cross-entropy, SPR and the PLSM term, each weighted and averaged
+    with the PER importance weights; also the KL priorities, latent norms and the unweighted SPR loss per step."""
+    B, K = batch["obs"].shape[0], args.jumps
+    b = torch.arange(B, device=support.device)
+    # one augmentation call: online obs_t, obs_{t+n} for the double-DQN online and target passes, obs_{t+1..t+K}
+    x = augment(torch.cat([batch["obs"][:, 0], batch["next_obs"], batch["next_obs"], batch["obs"][:, 1:].flatten(0, 1)]))
+    x0, x_next_online, x_next_target, x_future = x[:B], x[B : 2 * B], x[2 * B : 3 * B], x[3 * B :]
+    z0 = model.qnet.latent(x0)
+    log_p = F.log_softmax(model.qnet.head(z0), -1)[b, batch["actions"][:, 0]]
+    with torch.no_grad():
+        next_a = (F.softmax(model.qnet(x_next_online), -1) @ support).argmax(-1)
+        next_p = F.softmax(target_q(x_next_target), -1)[b, next_a]
+        target_p = project_distribution(next_p, batch["returns"], batch["done_n"], args.gamma**args.n_step, support)
+        target_latents = spr_target.latent(x_future)  # one target-encoder pass over all K frames
+        targets = spr_target.head.project(target_latents).view(B, K, -1)
+    ce = -(target_p * log_p).sum(-1)
+    tp = target_p.clamp(EPS, 1)
+    kl = (tp * (tp.log() - log_p.detach())).sum(-1).clamp(EPS, 1 / EPS)
+
+    latents, h = rollout(model.transition, z0, batch["actions"][:, :K])
+    preds = model.predictor(model.qnet.head.project(latents.flatten(0, 1))).view(B, K, -1)
+    nonterminal = 1 - torch.sign(torch.cumsum(batch["dones"], 1))[:, 1 : K + 1]  # cut at the first done (life loss)
+    spr_k = spr_loss(preds, targets) * nonterminal  # [B, K]
+    w = batch["weights"]
+    terms = {"td": (ce * w).mean(), "spr": args.spr_weight * (spr_k.mean(1) * w).mean()}
+    if h is not None:  # PLSM: beta * mean over C x 7 x 7, over K (masked as SPR) and over the batch (IS-weighted)
+        terms["plsm_reg"] = args.beta * ((h.pow(2).mean((2, 3, 4)) * nonterminal).mean(1) * w).mean()  # PLSM:
+    stats = {"z_norm": z0.detach().flatten(1).norm(dim=1).mean()}
+    if h is not None:
+        stats["h_norm"] = h.detach().flatten(2).norm(dim=-1).mean()  # PLSM: how much the query still carries
+    per_step = {f"spr_step{k + 1}": v for k, v in enumerate(spr_k.detach().mean(0))}
+    return terms, stats, per_step, kl
+
+
+def copy_into(targets: list, sources: list, tau: float) -> None:
+    """rlpyt update_state_dict: tau 1 is a hard copy, else target = tau * online + (1 - tau) * target."""
+    with torch.no_grad():
+        if tau == 1:
+            torch._foreach_copy_(targets, sources)
+        else:
+            torch._foreach_lerp_(targets, sources, tau)
+
+
+# ---------------------------------------------------------------- evaluation, checkpoints, outputs
+@torch.no_grad()
+def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, device, video: Path | None = None) -> list:
+    """Full games, raw scores, noise off, epsilon 0.001, cut at --eval-max-steps; one episode per environment, seeded
+    by the episode index, so the numbers do not depend on the training state of the RNGs."""
+    returns = []
+    for start in range(0, episodes, args.eval_envs):
+        n = min(args.eval_envs, episodes - start)
+        envs = [make_env(game, render=video is not None and start + i == 0) for i in range(n)]
+        rngs = [np.random.default_rng([args.seed, 7, start + i]) for i in range(n)]
+        first = [e.reset(seed=args.seed + 10_000 + start + i)[0] for i, e in enumerate(envs)]
+        stacks = [push_frame(np.zeros((4, 84, 84), np.uint8), f) for f in first]
+        score, alive, frames = np.zeros(n), np.ones(n, bool), []
+        for _ in range(args.eval_max_steps):
+            active = np.flatnonzero(alive)
+            obs = torch.from_numpy(np.stack([stacks[i] for i in active])).to(device).float() / 255.0
+            greedy = (F.softmax(qnet(obs, noise=False), -1) @ support).argmax(-1).cpu().numpy()
+            for i, a in zip(active, greedy):
+                if rngs[i].random() < args.eval_epsilon:
+                    a = rngs[i].integers(envs[i].action_space.n)
+                frame, r, term, trunc, _ = envs[i].step(int(a))
+                stacks[i], score[i] = push_frame(stacks[i], frame), score[i] + r
+                if video is not None and start + i == 0:
+                    frames.append(envs[i].render())
+                alive[i] = not (term or trunc)
+            if not alive.any():
+                break
+        if frames:
+            import cv2
+
+            video.parent.mkdir(parents=True, exist_ok=True)
+            out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 15, frames[0].shape[1::-1])
+            for f in frames:
+                out.write(f[..., ::-1])
+            out.release()
+        for e in envs:
+            e.close()
+        returns.extend(score.tolist())
+    return returns
+
+
+def read_checkpoint(path, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as err:
+        why = f"corrupt, or not a checkpoint ({type(err).__name__})"
+        raise SystemExit(f"spr_plsm.py: error: cannot read {path}: {why}") from None
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
+        raise SystemExit(f"spr_plsm.py: error: {path} is not a spr_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    return ckpt
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def to_bytes_tensor(obj) -> torch.Tensor:
+    return torch.frombuffer(bytearray(pickle.dumps(obj)), dtype=torch.uint8)
+
+
+def rng_state() -> dict:
+    """Every global RNG the run draws from, in types that torch.load(weights_only=True) accepts."""
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    state = {"python": random.getstate(), "numpy": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached],
+             "torch": torch.get_rng_state()}  # fmt: skip
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    kind, keys, pos, has_gauss, cached = state["numpy"]
+    np.random.set_state((kind, keys.numpy(), pos, has_gauss, cached))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def write_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def stop_nonfinite(values: dict, global_step: int, checkpoint: Path | None) -> None:
+    term = next(k for k, v in values.items() if not math.isfinite(v))
+    kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
+    raise SystemExit(f"spr_plsm.py: error: non-finite loss term {term} at global_step {global_step}; {kept}")
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
+        ckpt = read_checkpoint(args.checkpoint, ("args", "model", "num_actions", "global_step"))
+        for k in SHAPING_ARGS:
+            setattr(args, k, ckpt["args"][k])
+    game = game_name(args.env)
+    run_dir = Path(args.run_dir or f"runs/{game}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
+    except OSError as err:
+        raise SystemExit(f"spr_plsm.py: error: cannot write to --run-dir {run_dir}: {err.strerror}") from None
+    resumed = None
+    if args.resume:
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "model", "optimizer", "rng", "env", "global_step"))
+        changed = [f"--{k.replace('_', '-')} {resumed['args'][k]} -> {v}" for k, v in asdict(args).items()
+                   if k not in FREE_ARGS and resumed["args"].get(k) != v]  # fmt: skip
+        if changed:
+            raise SystemExit(
+                f"spr_plsm.py: error: --resume with arguments that differ from the checkpoint's: {'; '.join(changed)}"
+            )
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)  # fmt: skip
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+
+    # TRY NOT TO MODIFY: seeding
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+
+    env = make_env(game)
+    num_actions = int(env.action_space.n)
+    model = SPRModel(num_actions, args).to(device)
+    support = torch.linspace(args.v_min, args.v_max, args.n_atoms, device=device)
+    print(f"{'SPR+PLSM' if args.plsm else 'SPR'} on {game}: {num_actions} actions, device {device}, run dir {run_dir}")
+
+    global_step, start_time, wall_before, eval_curve = 0, time.time(), 0.0, []
+    if args.eval_only:
+        if ckpt["num_actions"] != num_actions:
+            raise SystemExit(f"spr_plsm.py: error: {args.checkpoint} has {ckpt['num_actions']} actions, {game} {num_actions}")
+        model.load_state_dict(ckpt["model"])
+        global_step = ckpt["global_step"]
+    else:
+        target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
+        for p in (*target_q.parameters(), *spr_target.parameters()):
+            p.requires_grad_(False)
+        q_pairs = (list(target_q.state_dict().values()), list(model.qnet.state_dict().values()))
+        spr_names = [
+            k
+            for k in model.qnet.state_dict()
+            if k.startswith("encoder.") or k.endswith(("hidden.weight_mu", "hidden.bias_mu"))
+        ]
+        spr_pairs = ([spr_target.state_dict()[k] for k in spr_names], [model.qnet.state_dict()[k] for k in spr_names])
+        optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+        stem = [*model.qnet.parameters()]
+        dynamics = [*model.transition.parameters()]
+        buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), args.pri_alpha)
+
+        env.action_space.seed(args.seed)
+        frame, info = env.reset(seed=args.seed)
+        stack, lives = push_frame(np.zeros((4, 84, 84), np.uint8), frame), info["lives"]
+        life_pos, ep_return, ep_length, last_return, skipped, updates = 0, 0.0, 0, float("nan"), 0, 0
+        sums, count = {}, 0
+        if resumed:
+            model.load_state_dict(resumed["model"])
+            target_q.load_state_dict(resumed["target_q"])
+            spr_target.load_state_dict(resumed["spr_target"])
+            optimizer.load_state_dict(resumed["optimizer"])
+            if "buffer" in resumed:
+                buffer.load_state_dict(resumed["buffer"])
+            set_rng_state(resumed["rng"])
+            loop = pickle.loads(resumed["env"].numpy().tobytes())
+            set_env_state(env, loop["env"])
+            names = (
+                "stack",
+                "lives",
+                "life_pos",
+                "ep_return",
+                "ep_length",
+                "last_return",
+                "skipped",
+                "updates",
+                "sums",
+                "count",
+            )
+            stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count = (loop[k] for k in names)
+            global_step, wall_before, eval_curve = resumed["global_step"], resumed["train_time"], resumed["eval_curve"]
+            print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}"
+                  + ("" if "buffer" in resumed else " with an empty replay buffer (--no-checkpoint-buffer)"))  # fmt: skip
+        step_base, last_print = global_step, time.time()
+        checkpoint_path = run_dir / "checkpoint.pt" if args.checkpoint_freq else None
+
+        while global_step < args.total_timesteps:
+            # ALGO LOGIC: uniformly random actions before learning starts, then NoisyNets (epsilon 0)
+            if global_step < args.learning_starts:
+                action = env.action_space.sample()
+            else:
+                with torch.no_grad():
+                    obs = torch.from_numpy(stack).to(device)[None].float() / 255.0
+                    action = int((F.softmax(model.qnet(obs), -1) @ support).argmax())
+            frame, reward, terminated, truncated, info = env.step(action)
+            life_lost = info["lives"] < lives and not terminated
+            lives, ep_return, ep_length = info["lives"], ep_return + reward, ep_length + 1
+            done = terminated or truncated or life_lost  # training: terminal on life loss
+            buffer.add(stack[-1], life_pos, action, np.sign(reward), float(done))
+            global_step += 1
+            if terminated or truncated:
+                writer.add_scalar("charts/episodic_return", ep_return, global_step)
+                writer.add_scalar("charts/episodic_length", ep_length, global_step)
+                last_return, ep_return, ep_length = ep_return, 0.0, 0
+                frame, info = env.reset()
+                lives = info["lives"]
+            stack = push_frame(stack, None) if done else stack
+            stack, life_pos = push_frame(stack, frame), 0 if done else life_pos + 1
+
+            ready = global_step >= args.learning_starts and buffer.size >= args.learning_starts
+            if ready and buffer.valid_mask(max(args.n_step, args.jumps)).any():
+                prog = (global_step - args.learning_starts) / max(1, args.pri_beta_steps - args.learning_starts)
+                prog = min(1.0, max(0.0, prog))
+                beta_is = args.pri_beta0 + (1 - args.pri_beta0) * prog
+                for _ in range(args.updates_per_step):
+                    np_batch = buffer.sample(args.batch_size, beta_is, args.n_step, args.jumps, args.gamma)
+                    batch = {k: torch.from_numpy(v).to(device) for k, v in np_batch.items() if k != "idx"}
+                    for k in ("returns", "done_n", "dones", "weights"):
+                        batch[k] = batch[k].float()
+                    model.qnet.head.reset_noise()
+                    terms, stats, per_step, kl = compute_losses(model, target_q, spr_target, batch, args, support)
+                    loss = sum(terms.values())
+                    logged = {"total": loss, **terms, **stats, **per_step}
+                    host = torch.cat([kl, torch.stack(list(logged.values())).detach()]).cpu().numpy()  # one transfer
+                    values = dict(zip(logged, host[args.batch_size :].tolist()))
+                    if not np.isfinite(host).all():
+                        if not args.skip_nonfinite:
+                            kl_sum = float(host[: args.batch_size].sum())
+                            named = {**{k: values[k] for k in terms}, "td_priority": kl_sum, **values}
+                            stop_nonfinite(named, global_step, checkpoint_path)
+                        skipped += 1
+                        writer.add_scalar("charts/skipped_updates", skipped, global_step)  # rare: logged when it happens
+                        continue
+                    copy_into(*spr_pairs, args.momentum_tau)  # the SPR target follows the pre-step weights (do_spr_loss)
+                    optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(stem, args.clip_grad_norm)
+                    nn.utils.clip_grad_norm_(dynamics, args.clip_grad_norm)
+                    optimizer.step()
+                    buffer.update_priorities(np_batch["idx"], host[: args.batch_size])
+                    copy_into(*q_pairs, 1.0)  # target network copied every update, noise buffers included
+                    updates += 1
+                    sums = {k: v + sums.get(k, 0.0) for k, v in values.items()}
+                    count += 1
+
+            if global_step % args.log_freq == 0 or global_step == args.total_timesteps:
+                sps = int((global_step - step_base) / (time.time() - start_time))
+                writer.add_scalar("charts/SPS", sps, global_step)
+                for k, v in sums.items():
+                    writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v / count, global_step)
+                if time.time() - last_print > 10 or global_step == args.total_timesteps:
+                    last_print = time.time()
+                    terms_str = " ".join(f"{k}={v / count:.4f}" for k, v in sums.items() if "step" not in k)
+                    print(f"global_step={global_step} SPS={sps} episodic_return={last_return} {terms_str}", flush=True)
+                sums, count = {}, 0
+            if args.eval_freq and global_step % args.eval_freq == 0 and global_step < args.total_timesteps:
+                returns = evaluate(model.qnet, game, args, args.eval_freq_episodes, support, device)
+                eval_curve.append([global_step, float(np.mean(returns))])
+                writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
+                print(f"eval at global_step={global_step}: {eval_curve[-1][1]:.2f} over {len(returns)} episodes", flush=True)
+            if args.checkpoint_freq and global_step % args.checkpoint_freq == 0 and global_step < args.total_timesteps:
+                if not all(torch.isfinite(p).all() for p in model.parameters()):
+                    raise SystemExit(
+                        f"spr_plsm.py: error: non-finite parameters at global_step {global_step}; no checkpoint written"
+                    )
+                loop = {"env": env_state(env), "stack": stack, "lives": lives, "life_pos": life_pos, "ep_return": ep_return,
+                        "ep_length": ep_length, "last_return": last_return, "skipped": skipped, "updates": updates,
+                        "sums": sums, "count": count}  # fmt: skip
+                state = {"args": asdict(args), "model": model.state_dict(), "target_q": target_q.state_dict(),
+                         "spr_target": spr_target.state_dict(), "optimizer": optimizer.state_dict(), "rng": rng_state(),
+                         "env": to_bytes_tensor(loop), "global_step": global_step, "eval_curve": eval_curve,
+                         "train_time": wall_before + time.time() - start_time}  # fmt: skip
+                if args.checkpoint_buffer:
+                    state["buffer"] = buffer.state_dict()
+                save_checkpoint(run_dir / "checkpoint.pt", state)
+        if args.save_model:
+            torch.save({"args": asdict(args), "model": model.state_dict(), "num_actions": num_actions,
+                        "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
+            print(f"model saved to {run_dir / 'model.pt'}")
+    env.close()
+    train_time = time.time() - start_time
+
+    print(f"evaluating over {args.eval_episodes} episodes (cut at {args.eval_max_steps} steps)", flush=True)
+    video = run_dir / "videos" / "eval.mp4" if args.capture_video else None
+    returns = evaluate(model.qnet, game, args, args.eval_episodes, support, device, video)
+    mean_return = float(np.mean(returns))
+    eval_curve.append([global_step, mean_return])
+    writer.add_scalar("eval/episodic_return", mean_return, global_step)
+    hns = human_normalized_score(game, mean_return)
+    print(f"{game}: eval return {mean_return:.2f} +- {np.std(returns):.2f} over {len(returns)} episodes, HNS {hns:.3f}")
+    summary = {
+        "script": "spr_plsm.py", "env": game, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
+        "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
+        "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
+        "args": asdict(args), "eval_return_mean": mean_return, "eval_return_std": float(np.std(returns)),
+        "eval_returns": returns, "eval_curve": eval_curve, "human_normalized_score": hns,
+    }  # fmt: skip
+    write_json(run_dir / "summary.json", summary)
+    print(f"wrote {run_dir / 'summary.json'}")
+    writer.close()
+    if args.track:
+        wandb.finish()

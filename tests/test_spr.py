@@ -1,0 +1,333 @@
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+import spr_plsm as S
+
+# Breakout: seed 1's first random episode ends at step 133, before learning starts at 140, so every run logs one
+# episode; it also has lives, so life-loss terminals are exercised. One update at batch 8 takes about 0.1 s.
+TINY = ["--env", "Breakout", "--total-timesteps", "180", "--learning-starts", "140", "--buffer-size", "250", "--batch-size",
+        "8", "--eval-episodes", "2", "--eval-envs", "2", "--eval-max-steps", "60", "--log-freq", "20"]  # fmt: skip
+
+
+@pytest.fixture(autouse=True)
+def one_thread(monkeypatch):
+    """The CI box has 2 shared cores: torch's second thread mostly waits on them and makes each update ~5x slower."""
+    monkeypatch.setenv("OMP_NUM_THREADS", "1")
+
+
+def read_scalars(run_dir):
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {tag: [(e.step, e.value) for e in acc.Scalars(tag)] for tag in acc.Tags()["scalars"]}
+
+
+def check_summary(run_dir, plsm, env="Breakout"):
+    """Assert the CONVENTIONS keys and value ranges of a run's summary.json, and return it."""
+    s = json.loads((run_dir / "summary.json").read_text())
+    for key in ("script", "env", "seed", "plsm", "beta", "global_step", "wall_time_s", "sps", "args", "eval_return_mean",
+                "eval_return_std", "eval_returns", "eval_curve", "human_normalized_score"):  # fmt: skip
+        assert key in s, key
+    assert s["script"] == "spr_plsm.py" and s["env"] == env and s["plsm"] is plsm
+    assert len(s["eval_returns"]) == s["args"]["eval_episodes"] and s["eval_curve"][-1] == [
+        s["global_step"],
+        s["eval_return_mean"],
+    ]
+    assert math.isclose(s["human_normalized_score"], S.human_normalized_score(env, s["eval_return_mean"]))
+    return s
+
+
+# ---------------------------------------------------------------- units
+def test_c51_projection_by_hand():
+    support = torch.linspace(-2, 2, 5)  # atoms -2 -1 0 1 2, spacing 1
+    next_p = torch.tensor([[0.0, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0, 1.0], [0.2, 0.2, 0.2, 0.2, 0.2]])
+    returns, done_n = torch.tensor([0.5, 0.0, 1.3]), torch.tensor([0.0, 0.0, 1.0])
+    got = S.project_distribution(next_p, returns, done_n, 0.5, support)
+    # row 0: 0.5 + 0.5 * 0 = 0.5 -> half on atom 0, half on atom 1
+    # row 1: 0 + 0.5 * 2 = 1 -> all on atom 1
+    # row 2: terminal, 1.3 for every atom -> 0.7 on atom 1, 0.3 on atom 2
+    want = torch.tensor([[0, 0, 0.5, 0.5, 0], [0, 0, 0, 1.0, 0], [0, 0, 0, 0.7, 0.3]])
+    torch.testing.assert_close(got, want)
+    clipped = S.project_distribution(torch.tensor([[0, 0, 0, 0, 1.0]]), torch.tensor([5.0]), torch.tensor([0.0]), 0.9, support)
+    torch.testing.assert_close(clipped, torch.tensor([[0, 0, 0, 0, 1.0]]))  # beyond v_max: clamped to the last atom
+
+
+def test_noisy_linear_resamples_only_on_reset():
+    torch.manual_seed(0)
+    layer = S.NoisyLinear(6, 3, std_init=0.5)
+    x = torch.randn(4, 6)
+    a, b = layer(x), layer(x)
+    torch.testing.assert_close(a, b)  # the noise is fixed between resets
+    eps = layer.weight_epsilon.clone()
+    layer.reset_noise()
+    assert not torch.equal(eps, layer.weight_epsilon) and not torch.allclose(layer(x), a)
+    torch.testing.assert_close(
+        layer.weight_epsilon, torch.outer(layer.bias_epsilon, layer.weight_epsilon[0] / layer.bias_epsilon[0])
+    )
+    torch.testing.assert_close(layer(x, noise=False), x @ layer.weight_mu.T + layer.bias_mu)  # eval: the means alone
+    assert torch.allclose(layer.weight_sigma, torch.full((3, 6), 0.5 / math.sqrt(6)))
+
+
+def test_shift_augmentation_keeps_shape_and_values():
+    torch.manual_seed(0)
+    x = torch.randint(1, 256, (5, 4, 84, 84), dtype=torch.uint8)
+    out = S.augment(x)
+    assert out.shape == (5, 4, 84, 84) and out.dtype == torch.float32
+    padded = torch.nn.functional.pad(x.float() / 255, (4, 4, 4, 4), mode="replicate")
+    crops = padded.unfold(2, 84, 1).unfold(3, 84, 1)  # [N, C, 9, 9, 84, 84]: every shift of the padded image
+    ratio = out[:, :, None, None] / crops.permute(0, 1, 2, 3, 4, 5)
+    spread = (ratio.amax((1, 4, 5)) - ratio.amin((1, 4, 5))).flatten(1)  # [N, 81]: 0 where out = scale * crop
+    assert ((spread < 1e-5).sum(1) == 1).all()  # exactly one shift of the replicate-padded image per sample ...
+    scale = ratio.flatten(2, 3)[torch.arange(5), :, spread.argmin(1)].mean((1, 2, 3))
+    assert ((scale >= 0.9 - 1e-6) & (scale <= 1.1 + 1e-6)).all()  # ... times one intensity 1 + 0.05 clip(N(0,1), -2, 2)
+
+
+def test_spr_loss_is_zero_for_identical_features_and_scale_free():
+    pred = torch.randn(4, 5, 512)
+    torch.testing.assert_close(S.spr_loss(pred, pred.clone()), torch.zeros(4, 5))
+    torch.testing.assert_close(S.spr_loss(pred, 3 * pred), torch.zeros(4, 5), atol=1e-6, rtol=0)
+    torch.testing.assert_close(S.spr_loss(pred, -pred), torch.full((4, 5), 4.0))  # 2 - 2cos with cos = -1
+
+
+def make_batch(num_actions=4, B=3, K=5, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return {"obs": torch.randint(0, 256, (B, K + 1, 4, 84, 84), generator=g, dtype=torch.uint8),
+            "next_obs": torch.randint(0, 256, (B, 4, 84, 84), generator=g, dtype=torch.uint8),
+            "actions": torch.randint(0, num_actions, (B, K + 1), generator=g), "returns": torch.rand(B, generator=g),
+            "done_n": torch.zeros(B), "dones": torch.zeros(B, K + 1), "weights": torch.rand(B, generator=g) + 0.5}  # fmt: skip
+
+
+@pytest.mark.parametrize("plsm", [True, False])
+def test_plsm_term_present_only_with_the_flag(plsm):
+    torch.manual_seed(0)
+    args = S.Args(plsm=plsm, beta=0.7, hidden_size=32)
+    model = S.SPRModel(4, args)
+    support = torch.linspace(-10, 10, 51)
+    batch = make_batch()
+    terms, stats, per_step, kl = S.compute_losses(model, model.qnet, model.qnet, batch, args, support)
+    assert sorted(terms) == (["plsm_reg", "spr", "td"] if plsm else ["spr", "td"])
+    assert ("h_norm" in stats) is plsm and len(per_step) == 5 and kl.shape == (3,) and (kl > 0).all()
+    assert model.transition.plsm is plsm and (model.transition.query is not None) is plsm
+    if plsm:  # beta * mean over (C, 7, 7) and K of h^2, IS-weighted over the batch
+        z = model.qnet.latent(torch.rand(3, 4, 84, 84))
+        _, h = S.rollout(model.transition, z, batch["actions"][:, :5])
+        assert h.shape == (3, 5, args.query_channels, 7, 7)
+        torch.manual_seed(1)
+        terms, *_ = S.compute_losses(model, model.qnet, model.qnet, batch, args, support)
+        torch.manual_seed(1)
+        x = S.augment(torch.cat([batch["obs"][:, 0], batch["next_obs"], batch["next_obs"], batch["obs"][:, 1:].flatten(0, 1)]))
+        _, h = S.rollout(model.transition, model.qnet.latent(x[:3]), batch["actions"][:, :5])
+        want = 0.7 * (h.pow(2).mean((2, 3, 4)).mean(1) * batch["weights"]).mean()
+        torch.testing.assert_close(terms["plsm_reg"], want)
+
+
+def test_spr_loss_masked_after_a_done():
+    torch.manual_seed(0)
+    args = S.Args(plsm=False, hidden_size=32)
+    model = S.SPRModel(4, args)
+    batch = make_batch()
+    batch["dones"][:, 0] = 1  # every episode ends at t: nothing after it is predicted (the reference cumsum mask)
+    terms, _, per_step, _ = S.compute_losses(model, model.qnet, model.qnet, batch, args, torch.linspace(-10, 10, 51))
+    assert terms["spr"] == 0 and all(v == 0 for v in per_step.values())
+
+
+def test_transition_residual_form():
+    torch.manual_seed(0)
+    z = S.renormalize(torch.rand(2, 64, 7, 7))
+    a = torch.tensor([0, 3])
+    plsm = S.TransitionModel(4, plsm=True, query_channels=16)
+    assert plsm.query[0].in_channels == 64 + 4 and plsm.network[0].in_channels == 16 + 4  # h = f(z, a); d(h, a)
+    torch.nn.init.zeros_(plsm.network[-1].weight)
+    torch.nn.init.zeros_(plsm.network[-1].bias)
+    z_next, h = plsm(z, a)
+    torch.testing.assert_close(z_next, z)  # d = 0: z' = renorm(relu(z + 0)) = z, so the model is residual
+    assert h.shape == (2, 16, 7, 7)
+    base = S.TransitionModel(4, plsm=False, query_channels=16)
+    assert base.query is None and base.network[0].in_channels == 64 + 4
+    torch.nn.init.zeros_(base.network[-1].weight)
+    with torch.no_grad():
+        base.network[-1].bias.copy_(torch.arange(64.0))
+    z_next, h = base(z, a)
+    z_other, _ = base(S.renormalize(torch.rand(2, 64, 7, 7)), a)
+    assert h is None and torch.equal(z_next, z_other)  # SPR: non-residual, z' = T(z, a) forgets z when T ignores it
+    onehot_only = S.TransitionModel(4, plsm=False, query_channels=16)
+    z1, _ = onehot_only(z, torch.tensor([0, 0]))
+    z2, _ = onehot_only(z, torch.tensor([1, 1]))
+    assert not torch.allclose(z1, z2)  # the action plane reaches the output
+
+
+def test_human_normalized_score_and_game_names():
+    assert len(S.GAMES) == 26
+    assert S.GAMES["Pong"] == (-20.7, 14.6) and S.GAMES["UpNDown"] == (533.4, 11693.2)
+    assert S.human_normalized_score("Pong", 14.6) == pytest.approx(1.0)
+    assert S.human_normalized_score("Pong", -20.7) == pytest.approx(0.0)
+    assert S.human_normalized_score("Boxing", 35.7) == pytest.approx((35.7 - 0.1) / 12.0)
+    # the fact sheet's SPR (rliable) mean HNS over the 26 games
+    rliable = {"Alien": 841.9, "Amidar": 179.7, "Assault": 565.6, "Asterix": 962.5, "BankHeist": 345.4, "BattleZone": 14834.1,
+               "Boxing": 35.7, "Breakout": 19.6, "ChopperCommand": 946.3, "CrazyClimber": 36700.5, "DemonAttack": 517.6,
+               "Freeway": 19.3, "Frostbite": 1170.7, "Gopher": 660.6, "Hero": 5858.6, "Jamesbond": 366.5, "Kangaroo": 3617.4,
+               "Krull": 3681.6, "KungFuMaster": 14783.2, "MsPacman": 1318.4, "Pong": -5.4, "PrivateEye": 86.0, "Qbert": 866.3,
+               "RoadRunner": 12213.1, "Seaquest": 558.1, "UpNDown": 10859.2}  # fmt: skip
+    assert np.mean([S.human_normalized_score(g, v) for g, v in rliable.items()]) == pytest.approx(0.616, abs=5e-4)
+    assert S.game_name("pong") == S.game_name("ALE/Pong-v5") == "Pong" and S.game_name("Atlantis") is None
+
+
+def test_replay_n_step_returns_stacks_and_priorities():
+    np.random.seed(0)
+    buf = S.ReplayBuffer(40, alpha=0.5)
+    life = 0
+    for t in range(30):  # a life loss (done) after step 12
+        buf.add(np.full((84, 84), t, np.uint8), life, t % 3, 1.0 if t % 2 else 0.0, float(t == 12))
+        life = 0 if t == 12 else life + 1
+    gamma, n = 0.5, 4
+    valid = buf.valid_mask(n)
+    assert valid[: 30 - n].all() and not valid[30 - n :].any()
+    buf.priorities[:] = 0
+    buf.priorities[[10, 20]] = [1.0, 4.0]  # p^alpha
+    batch = buf.sample(2000, beta=0.5, n_step=n, jumps=2, gamma=gamma)
+    assert set(batch["idx"]) == {10, 20} and abs((batch["idx"] == 20).mean() - 0.8) < 0.05
+    w = dict(zip(batch["idx"], batch["weights"]))
+    assert w[10] == pytest.approx(1.0) and w[20] == pytest.approx((1 / 4) ** 0.5, rel=1e-4)  # (1/p)^beta / max
+    i10, i20 = np.flatnonzero(batch["idx"] == 10)[0], np.flatnonzero(batch["idx"] == 20)[0]
+    # t=10: r10=0, r11=1, r12=0 (done at 12: cut after it) -> 0.5; done within n
+    assert batch["returns"][i10] == pytest.approx(0 + 0.5 * 1 + 0.25 * 0) and batch["done_n"][i10] == 1
+    assert batch["returns"][i20] == pytest.approx(0 + 0.5 + 0 + 0.125) and batch["done_n"][i20] == 0
+    np.testing.assert_array_equal(batch["obs"][i20, 0, :, 0, 0], [17, 18, 19, 20])  # stacked frames, oldest first
+    np.testing.assert_array_equal(batch["obs"][i10, 2, :, 0, 0], [9, 10, 11, 12])
+    assert list(batch["next_obs"][i10, :, 0, 0]) == [0, 0, 13, 14]  # obs 14 after the life lost at 12: zeros before 13
+    np.testing.assert_array_equal(batch["actions"][i20], [20 % 3, 21 % 3, 22 % 3])
+    buf.update_priorities(np.array([10]), np.array([9.0]))
+    assert buf.priorities[10] == pytest.approx(3.0)  # stored as p^alpha
+
+
+def test_replay_wraps_around():
+    buf = S.ReplayBuffer(10, alpha=0.5)
+    for t in range(23):
+        buf.add(np.full((84, 84), t, np.uint8), t, 0, 0.0, 0.0)
+    assert buf.size == 10 and buf.cursor == 3
+    valid = np.flatnonzero(buf.valid_mask(2))  # logical 3..7 -> steps 16..20 -> slots 6..9, 0
+    assert sorted(valid) == [0, 6, 7, 8, 9]
+    np.testing.assert_array_equal(buf.stacks(np.array([0]))[0, :, 0, 0], [17, 18, 19, 20])
+
+
+@pytest.mark.parametrize(
+    "overrides,message",
+    [
+        (dict(env="Atlantis"), "--env Atlantis is not an Atari 100k game; choose one of Alien, Amidar"),
+        (dict(beta=-1.0), "--beta must be >= 0"),
+        (dict(batch_size=0), "--batch-size must be > 0"),
+        (dict(batch_size=-4), "--batch-size must be > 0"),
+        (dict(total_timesteps=0), "--total-timesteps must be > 0"),
+        (dict(total_timesteps=-5), "--total-timesteps must be > 0"),
+        (dict(learning_starts=-1), "--learning-starts must be >= 0"),
+        (dict(eval_episodes=0), "--eval-episodes must be > 0"),
+        (dict(buffer_size=8), "--buffer-size must exceed"),
+        (dict(v_min=10.0), "C51 needs --n-atoms >= 2 and --v-min < --v-max"),
+        (dict(gamma=1.5), "--gamma and --momentum-tau must be in (0, 1]"),
+        (dict(checkpoint_freq=-1), "--checkpoint-freq must be >= 0"),
+        (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt"),
+        (dict(eval_only=True, checkpoint="/no/such/model.pt"), "--eval-only needs --checkpoint pointing to a model.pt"),
+        (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
+        (dict(resume=True), "--resume needs --run-dir holding a checkpoint.pt"),
+    ],
+)
+def test_bad_input_gives_one_clear_line(overrides, message):
+    with pytest.raises(SystemExit) as err:
+        S.check_args(S.Args(**overrides))
+    text = str(err.value)
+    assert text.startswith("spr_plsm.py: error: ") and message in text and "\n" not in text
+
+
+def test_bad_env_and_run_dir_from_the_command_line(run_script, tmp_path):
+    proc = run_script("spr_plsm.py", "--env", "Atlantis", check=False, timeout=60)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and "MsPacman" in last and "Atlantis" in last
+    (tmp_path / "file").write_text("")
+    proc = run_script("spr_plsm.py", "--run-dir", str(tmp_path / "file" / "run"), check=False, timeout=60)
+    assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize("kind", ["garbage", "not-a-model"])
+def test_corrupt_checkpoint_gives_one_clear_line(kind, run_script, tmp_path):
+    bad = tmp_path / "model.pt"
+    if kind == "garbage":
+        bad.write_bytes(b"not a checkpoint")
+    else:
+        torch.save({"weights": torch.zeros(3)}, bad)
+    proc = run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(bad), check=False, timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and str(bad) in proc.stderr.strip().splitlines()[-1]
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"\x00" * 64)
+    proc = run_script("spr_plsm.py", *TINY, "--resume", "--run-dir", str(tmp_path / "run"), check=False, timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and "cannot read" in proc.stderr
+
+
+# ---------------------------------------------------------------- runs
+def test_smoke_plsm_and_resume_after_sigkill_gives_the_same_numbers(run_script, tmp_path):
+    flags = [*TINY, "--checkpoint-freq", "160", "--eval-freq", "150", "--eval-freq-episodes", "1"]
+    whole = tmp_path / "whole"
+    run_script("spr_plsm.py", *flags, "--run-dir", str(whole))
+    s = check_summary(whole, plsm=True)
+    assert s["global_step"] == 180 and [step for step, _ in s["eval_curve"]] == [150, 180]
+    scalars = read_scalars(whole)
+    for tag in ("losses/total", "losses/td", "losses/spr", "losses/plsm_reg", "losses/spr_step1", "losses/spr_step5",
+                "stats/z_norm", "stats/h_norm", "charts/SPS", "charts/episodic_return", "charts/episodic_length",
+                "eval/episodic_return"):  # fmt: skip
+        assert tag in scalars and all(math.isfinite(v) for _, v in scalars[tag]), tag
+    assert scalars["charts/episodic_length"][0] == (133, 133.0)
+    assert (whole / "checkpoint.pt").is_file()
+
+    cut = tmp_path / "cut"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, str(ROOT / "spr_plsm.py"), *flags, "--run-dir", str(cut)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (cut / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait() == -signal.SIGKILL and not (cut / "summary.json").exists()  # killed after step 160, mid-run
+    run_script("spr_plsm.py", *flags, "--resume", "--run-dir", str(cut))
+    r = check_summary(cut, plsm=True)
+    assert r["eval_returns"] == s["eval_returns"] and r["eval_curve"] == s["eval_curve"] and r["global_step"] == 180
+    resumed = read_scalars(cut)
+    for tag in ("losses/td", "losses/spr", "losses/plsm_reg"):  # the same training, not only the same eval numbers
+        assert resumed[tag] == scalars[tag], tag
+    changed = run_script("spr_plsm.py", *flags, "--beta", "1", "--resume", "--run-dir", str(cut), check=False)
+    assert changed.returncode != 0 and "--beta 5.0 -> 1.0" in changed.stderr and "Traceback" not in changed.stderr
+
+
+def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
+    flags = [*TINY, "--no-plsm", "--total-timesteps", "160", "--eval-max-steps", "120"]
+    run_script("spr_plsm.py", *flags, "--save-model", "--run-dir", str(tmp_path / "a"))
+    run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "b"))
+    a, b = check_summary(tmp_path / "a", plsm=False), check_summary(tmp_path / "b", plsm=False)
+    assert a["eval_returns"] == b["eval_returns"] and a["eval_curve"] == b["eval_curve"]  # same seed, same numbers
+    assert read_scalars(tmp_path / "a")["losses/td"] == read_scalars(tmp_path / "b")["losses/td"]
+    scalars = read_scalars(tmp_path / "a")
+    assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/spr" in scalars
+    run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "a" / "model.pt"), "--eval-episodes", "2",
+               "--eval-envs", "2", "--eval-max-steps", "120", "--run-dir", str(tmp_path / "e"))  # fmt: skip
+    e = check_summary(tmp_path / "e", plsm=False)
+    assert e["eval_returns"] == a["eval_returns"] and e["global_step"] == 160  # the shape came from the checkpoint
+
+
+def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
+    flags = [*TINY, "--total-timesteps", "150", "--learning-rate", "1e30"]  # Adam at lr 1e30 diverges at once
+    proc = run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "stop"), check=False)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert lines[-1].startswith("spr_plsm.py: error: non-finite loss term ") and "global_step 140" in lines[-1]
+    assert not (tmp_path / "stop" / "summary.json").exists()
+    run_script("spr_plsm.py", *flags, "--skip-nonfinite", "--run-dir", str(tmp_path / "skip"))
+    skipped = read_scalars(tmp_path / "skip")["charts/skipped_updates"]
+    assert skipped[-1][1] > 0
