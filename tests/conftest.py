@@ -20,7 +20,8 @@ def run_script(data_dir):
     """Run a script as a user would, with the session's data cache; fail with its output if it fails."""
 
     def run(script: str, *flags: str, check: bool = True, timeout: int = 300) -> subprocess.CompletedProcess:
-        env = {**os.environ, "PLSM_DATA_DIR": str(data_dir), "PYTHONUNBUFFERED": "1"}
+        # one intra-op thread: tiny runs gain nothing from two, and two thrash when the cores are shared
+        env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir), "PYTHONUNBUFFERED": "1"}
         proc = subprocess.run([sys.executable, str(ROOT / script), *flags], cwd=ROOT, env=env, capture_output=True,
                               text=True, timeout=timeout)  # fmt: skip
         if check and proc.returncode != 0:

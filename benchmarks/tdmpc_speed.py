@@ -1,0 +1,189 @@
+"""Speed of tdmpc_plsm.py's plan() and update() at the default acrobot-swingup config; prints figures, asserts nothing.
+
+    python benchmarks/tdmpc_speed.py                    # CPU (or the GPU, when there is one), eager
+    python benchmarks/tdmpc_speed.py --compile          # also the torch.compile'd forward passes
+    python benchmarks/tdmpc_speed.py --env humanoid-walk
+
+For --plsm and --no-plsm it prints the median wall time of one plan() (full horizon 5, 512 samples + 25 policy
+trajectories, 6 iterations) and one update() (batch 512, horizon 5), the env steps/s they imply after seeding
+(action repeat / (plan + update)), and the achieved FLOP/s, counted from the layer shapes, next to the fp32 matmul peak
+measured in the same run. A re-statement of the reference's step-by-step structure (separate MLPs, one Q at a time, TD
+targets per step; `reference` rows) runs on the same weights, so the comparison with tdmpc's layout is back to back on
+this machine, and checks that both compute the same values.
+"""
+
+import argparse
+import copy
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import tdmpc_plsm as T  # noqa: E402
+
+
+def mlp_flops(*dims: int) -> int:
+    """Multiply-adds x 2 of one row through Linear layers of these sizes."""
+    return 2 * sum(a * b for a, b in zip(dims, dims[1:]))
+
+
+def count_flops(args: T.Args, obs_dim: int, act_dim: int) -> tuple[float, float]:
+    """(plan, update) FLOPs from the layer shapes; backward = 2 x forward where weights get gradients, 1 x where only
+    the input does (the frozen Q in the policy loss)."""
+    L, M, H, B = args.latent_dim, args.mlp_dim, args.horizon, args.batch_size
+    mlp3 = lambda i, o: mlp_flops(i, M, M, o)  # noqa: E731
+    enc = mlp_flops(obs_dim, args.enc_dim, L)
+    nxt = mlp3(L + act_dim, L) + mlp3(L + act_dim, 1) + (mlp3(L + act_dim, L) if args.plsm else 0)
+    q2, pi = 2 * mlp3(L + act_dim, 1), mlp3(L, act_dim)
+    num_pi = int(args.mixture_coef * args.num_samples)
+    N = args.num_samples + num_pi
+    plan = H * num_pi * (pi + nxt) + args.iterations * N * (H * nxt + pi + q2)
+    model_fwd = B * enc + H * B * (nxt + q2)  # the graph that gets gradients
+    no_grad = 2 * H * B * enc + H * B * (pi + q2)  # target encoder, TD targets
+    pi_fwd = (H + 1) * B * (pi + q2)
+    update = 3 * model_fwd + no_grad + pi_fwd + (H + 1) * B * (2 * pi + q2)
+    return plan, update
+
+
+class Reference:
+    """tdmpc's TOLD and update, step by step, on the weights of a T.TOLD (for timing; plan as T.plan's structure)."""
+
+    def __init__(self, model: T.TOLD):
+        self.m = model
+
+    def _mlp(self, x, heads: T.Heads, g: int):
+        H = heads.hidden
+        y = x @ heads.w1[:, g * H : (g + 1) * H] + heads.b1[g * H : (g + 1) * H]
+        y = torch.tanh(F.layer_norm(y, (H,)) * heads.ln_weight[g] + heads.ln_bias[g]) if heads.ln_tanh else F.elu(y)
+        return F.elu(y @ heads.w2[g] + heads.b2[g]) @ heads.w3[g] + heads.b3[g]
+
+    def next(self, z, a):
+        x = torch.cat([z, a], -1)
+        out, reward = self._mlp(x, self.m._next, 0), self._mlp(x, self.m._next, 1)
+        if not self.m.plsm:
+            return out, reward, None
+        return z + self.m._dynamics(torch.cat([out, a], -1)), reward, out
+
+    def Q(self, z, a):
+        x = torch.cat([z, a], -1)
+        return self._mlp(x, self.m._Q, 0), self._mlp(x, self.m._Q, 1)
+
+
+def reference_value(model, z, actions, args):
+    ref, G, discount = Reference(model), 0, 1
+    for t in range(len(actions)):
+        z, reward, _ = ref.next(z, actions[t])
+        G = G + discount * reward[:, 0]
+        discount *= args.discount
+    return G + discount * torch.min(*ref.Q(z, model.pi(z, args.min_std)))[:, 0]
+
+
+def reference_loss(model, target, batch, args):
+    """tdmpc's loop: per step, the online Q, the next latent, and under no_grad the target latent and the TD target."""
+    obs, next_obs, action, reward, _, weights = batch
+    ref, tref = Reference(model), Reference(target)
+    z = model.h(obs)
+    zs, cons, rew, val, prio, reg = [z.detach()], 0, 0, 0, 0, 0
+    for t in range(args.horizon):
+        q1, q2 = ref.Q(z, action[t])
+        z, r, h = ref.next(z, action[t])
+        with torch.no_grad():
+            next_z = target.h(next_obs[t])
+            zo = model.h(next_obs[t])
+            td = reward[t] + args.discount * torch.min(*tref.Q(zo, model.pi(zo, args.min_std)))
+        zs.append(z.detach())
+        rho = args.rho**t
+        cons = cons + rho * (z - next_z).pow(2).mean(1, keepdim=True)
+        rew = rew + rho * (r - reward[t]).pow(2)
+        val = val + rho * ((q1 - td).pow(2) + (q2 - td).pow(2))
+        prio = prio + rho * ((q1 - td).abs() + (q2 - td).abs())
+        if h is not None:
+            reg = reg + rho * h.pow(2).sum(-1, keepdim=True)
+    total = args.consistency_coef * cons.clamp(max=1e4) + args.reward_coef * rew.clamp(max=1e4)
+    total = total + args.value_coef * val.clamp(max=1e4) + (args.beta * reg.clamp(max=1e4) if args.plsm else 0)
+    stats = {"consistency_loss": cons.detach().mean()}
+    return (total[:, 0] * weights).mean(), prio.detach(), stats, torch.stack(zs)
+
+
+def median_time(fn, repeats: int, device) -> float:
+    times = []
+    for i in range(repeats + 2):  # two warm-up calls
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        t = time.perf_counter()
+        fn()
+        if device.type == "cuda":
+            torch.cuda.synchronize()
+        if i >= 2:
+            times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, repeats, device) -> tuple[float, float]:
+    optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
+    pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate)
+    t_plan = median_time(lambda: T.plan(model, obs, None, args.horizon, 0.05, args, True, value_fn)[0].cpu(), repeats, device)
+    t_upd = median_time(lambda: T.update(model, target, optim, pi_optim, buf, args, 0, loss_fn), repeats, device)
+    return t_plan, t_upd
+
+
+def matmul_peak(device, n: int = 2048) -> float:
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    return 2 * n**3 / median_time(lambda: a @ b, 10, device)
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="acrobot-swingup")
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd forward passes")
+    p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
+    cli = p.parse_args()
+    device = torch.device("cuda" if torch.cuda.is_available() and not cli.cpu else "cpu")
+    name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    print(f"device: {name}; torch {torch.__version__}")
+    domain, task = T.parse_env(cli.env)
+    env = T.DMCEnv(domain, task, 1, T.resolve_defaults(T.Args(env=cli.env)).action_repeat, 1000)
+    rows = []
+    peak_before = matmul_peak(device)
+    for plsm in (False, True):
+        args = T.resolve_defaults(T.Args(env=cli.env, plsm=plsm))
+        torch.manual_seed(0)
+        model = T.TOLD(env.obs_dim, env.action_dim, args).to(device)
+        target = copy.deepcopy(model).requires_grad_(False)
+        ep_len = 1000 // args.action_repeat
+        buf = T.ReplayBuffer(40, ep_len, env.obs_dim, env.action_dim, args.horizon, 0.6, 0.4, device)
+        for _ in range(40):
+            buf.add(torch.randn(ep_len + 1, env.obs_dim, device=device), torch.rand(ep_len, env.action_dim, device=device),
+                    torch.rand(ep_len, device=device))  # fmt: skip
+        # same weights, same batch: the fused loss equals the reference's step-by-step loss
+        torch.manual_seed(1)
+        batch = buf.sample(args.batch_size)
+        torch.manual_seed(2)
+        ours = T.model_loss(model, target, batch, args)[0]
+        torch.manual_seed(2)
+        theirs = reference_loss(model, target, batch, args)[0]
+        print(f"{'plsm' if plsm else 'tdmpc'}: fused loss {ours.item():.6f} vs step-by-step {theirs.item():.6f}")
+        obs = torch.randn(env.obs_dim, device=device)
+        f_plan, f_update = count_flops(args, env.obs_dim, env.action_dim)
+        variants = [("eager", T.estimate_value, T.model_loss), ("reference", reference_value, reference_loss)]
+        if cli.compile:
+            variants.append(("compiled", torch.compile(T.estimate_value), torch.compile(T.model_loss)))
+        for variant, value_fn, loss_fn in variants:
+            t_plan, t_upd = time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, cli.repeats, device)
+            rows.append((("plsm" if plsm else "tdmpc"), variant, t_plan, t_upd, f_plan, f_update, args.action_repeat))
+    peak = max(peak_before, matmul_peak(device))
+    print(f"\nfp32 matmul peak (2048^2 @ 2048^2), best of before/after: {peak / 1e9:.0f} GFLOP/s")
+    print("| model | variant | plan ms | plan GFLOP | plan GFLOP/s (% peak) | update ms | update GFLOP | update GFLOP/s "
+          "(% peak) | env steps/s |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for model_name, variant, tp, tu, fp, fu, ar in rows:
+        plan_col = f"{1e3 * tp:.1f} | {fp / 1e9:.1f} | {fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%)"
+        update_col = f"{1e3 * tu:.1f} | {fu / 1e9:.1f} | {fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%)"
+        print(f"| {model_name} | {variant} | {plan_col} | {update_col} | {ar / (tp + tu):.1f} |")

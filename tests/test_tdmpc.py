@@ -1,0 +1,311 @@
+import copy
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+import tdmpc_plsm as T  # noqa: E402
+
+# a few thousand env steps, with tiny seeding, batch and planning: about 10 s on 2 cores
+TINY = ["--env", "cartpole-swingup", "--total-timesteps", "3200", "--learning-starts", "800", "--episode-length", "400",
+        "--eval-freq", "1600", "--eval-episodes", "1", "--batch-size", "32", "--num-samples", "32", "--num-elites", "8",
+        "--iterations", "2", "--mlp-dim", "64", "--enc-dim", "32", "--latent-dim", "16"]  # fmt: skip
+
+
+def tiny_args(**kw) -> T.Args:
+    args = T.Args(env="cartpole-swingup", batch_size=16, num_samples=32, num_elites=8, iterations=2, mlp_dim=32,
+                  enc_dim=16, latent_dim=8, horizon=3)  # fmt: skip
+    return T.resolve_defaults(replace(args, **kw))
+
+
+def filled_buffer(ep_len=10, episodes=4, capacity=3, horizon=3) -> T.ReplayBuffer:
+    """Episode e holds obs t + 100 e, action t + 100 e, reward t + 100 e, so a window's provenance is readable."""
+    buf = T.ReplayBuffer(capacity, ep_len, 5, 1, horizon, 0.6, 0.4, "cpu")
+    for e in range(episodes):
+        steps = torch.arange(ep_len + 1, dtype=torch.float32) + 100 * e
+        buf.add(steps[:, None].repeat(1, 5), steps[:-1, None], steps[:-1])
+    return buf
+
+
+def test_replay_windows_never_cross_episode_ends():
+    buf = filled_buffer()  # 4 episodes into 3 slots: episode 0 was overwritten
+    torch.manual_seed(0)
+    for _ in range(20):
+        obs, next_obs, action, reward, idxs, _ = buf.sample(12)
+        episode, t = obs[:, 0] // 100, obs[:, 0] % 100
+        assert set(episode.tolist()) <= {1.0, 2.0, 3.0} and (t <= 10 - 1 - 3).all()
+        steps = torch.arange(4)[:, None]
+        torch.testing.assert_close(next_obs[..., 0], obs[None, :, 0] + 1 + steps)  # the last one is the final obs
+        torch.testing.assert_close(action[..., 0], obs[None, :, 0] + steps)
+        torch.testing.assert_close(reward[..., 0], obs[None, :, 0] + steps)
+    assert (buf.priority.view(3, 10)[:, -3:] == 0).all()  # the tails can never start a window
+
+
+def test_importance_weights_are_per_sample():
+    buf = filled_buffer(episodes=2, capacity=4)
+    buf.update_priorities(torch.arange(7), torch.linspace(0.5, 4.0, 7))  # episode 0's start-able steps
+    torch.manual_seed(1)
+    _, _, _, _, idxs, weights = buf.sample(64)
+    n = 2 * 10  # stored steps, zero-priority tails included (as tdmpc)
+    p = buf.priority[:n] ** 0.6
+    expected = (n * p[idxs] / p.sum()) ** -0.4
+    torch.testing.assert_close(weights, expected / expected.max())
+    assert weights.shape == (64,) and len(set(weights.tolist())) > 1  # not a constant (tdmpc's broadcast bug)
+
+
+def test_new_episodes_get_the_max_priority():
+    buf = filled_buffer(episodes=1, capacity=4)
+    buf.update_priorities(torch.tensor([2]), torch.tensor([7.0]))
+    buf.add(torch.zeros(11, 5), torch.zeros(10, 1), torch.zeros(10))
+    assert torch.allclose(buf.priority[10:17], torch.tensor(7.0 + 1e-6)) and (buf.priority[17:20] == 0).all()
+
+
+def test_heads_equal_separate_mlps():
+    torch.manual_seed(0)
+    heads = T.Heads(7, 16, (5, 1), zero_last=(1,))
+    x = torch.randn(9, 7)
+    out = heads(x)
+    for g in range(2):
+        y = torch.nn.functional.elu(x @ heads.w1[:, g * 16 : (g + 1) * 16] + heads.b1[g * 16 : (g + 1) * 16])
+        y = torch.nn.functional.elu(y @ heads.w2[g] + heads.b2[g])
+        torch.testing.assert_close(out[g], y @ heads.w3[g] + heads.b3[g])
+    assert (out[1] == 0).all()  # tdmpc zeroes the reward's last layer
+    w = heads.w1[:, :16]
+    torch.testing.assert_close(w @ w.T, torch.eye(7), atol=1e-5, rtol=0)  # orthogonal init
+
+
+@pytest.mark.parametrize("plsm", [True, False])
+def test_plsm_term_present_or_absent(plsm):
+    args = tiny_args(plsm=plsm, beta=0.5)
+    torch.manual_seed(0)
+    model = T.TOLD(5, 1, args)
+    assert hasattr(model, "_dynamics") == plsm
+    z, a = torch.randn(4, 8), torch.rand(4, 1)
+    z_next, reward, h = model.next(z, a)
+    assert z_next.shape == z.shape and reward.shape == (4, 1) and (h is not None) == plsm
+    if plsm:  # z' = z + d(h, a)
+        torch.testing.assert_close(z_next, z + model._dynamics(torch.cat([h, a], -1)))
+    buf = filled_buffer(ep_len=10, episodes=3, capacity=3, horizon=3)
+    target = copy.deepcopy(model)
+    torch.manual_seed(3)
+    batch = buf.sample(8)
+    torch.manual_seed(4)
+    weighted, priority, stats, zs = T.model_loss(model, target, batch, args)
+    assert ("plsm_reg" in stats) == plsm and ("h_norm" in stats) == plsm
+    assert priority.shape == (8, 1) and zs.shape == (4, 8, 8) and torch.isfinite(weighted)
+    torch.manual_seed(4)
+    without, *_ = T.model_loss(model, target, batch, replace(args, beta=0.0))
+    if plsm:  # beta * sum_t rho^t ||h_t||^2, per sample, under the same importance weights
+        hs, zt = [], model.h(batch[0])
+        for t in range(3):
+            zt, _, h = model.next(zt, batch[2][t])
+            hs.append(0.5**t * h.pow(2).sum(-1))
+        torch.testing.assert_close(weighted - without, 0.5 * (torch.stack(hs).sum(0) * batch[5]).mean())
+    else:
+        torch.testing.assert_close(weighted, without)
+
+
+def test_plan_returns_bounded_actions_and_survives_nan_values():
+    args = tiny_args()
+    torch.manual_seed(0)
+    model = T.TOLD(5, 1, args)
+    obs = torch.randn(5)
+    action, mean, stats = T.plan(model, obs, None, 3, 0.05, args, explore=False)
+    assert action.shape == (1,) and mean.shape == (3, 1) and (action.abs() <= 1).all()
+    action, mean2, _ = T.plan(model, obs, mean, 3, 0.05, args, explore=True)  # warm start from the shifted mean
+    assert torch.isfinite(action).all() and set(stats) == {"plan_elite_value", "plan_std"}
+
+    def nan_values(model, z, actions, args):  # half the sequences' values are NaN: tdmpc's guard zeroes them
+        v = T.estimate_value(model, z, actions, args)
+        v[::2] = float("nan")
+        return v
+
+    action, mean, stats = T.plan(model, obs, None, 3, 0.05, args, False, value_fn=nan_values)
+    assert torch.isfinite(action).all() and torch.isfinite(mean).all() and torch.isfinite(stats["plan_elite_value"])
+
+
+def test_update_skips_nonfinite_loss_and_stops_with_one_line():
+    args = tiny_args(skip_nonfinite=True)
+    torch.manual_seed(0)
+    model = T.TOLD(5, 1, args)
+    target = copy.deepcopy(model).requires_grad_(False)
+    optim, pi_optim = torch.optim.Adam(model.parameters()), torch.optim.Adam(model._pi.parameters())
+    buf = filled_buffer(ep_len=10, episodes=3, capacity=4)  # not full: sampled with replacement
+    buf.reward[5] = float("nan")
+    buf.priority.zero_()
+    buf.priority[5] = 1.0  # every sample's window holds the NaN reward
+    before = [p.clone() for p in model.parameters()]
+    assert T.update(model, target, optim, pi_optim, buf, args, 0) is None
+    assert all(torch.equal(a, b) for a, b in zip(before, model.parameters()))
+    stats = T.update(model, target, optim, pi_optim, buf, replace(args, skip_nonfinite=False), 0)
+    with pytest.raises(SystemExit, match=r"non-finite (reward_loss|total_loss|value_loss) at update 7"):
+        T.episode_means([{"reward_loss": torch.tensor(1.0)}] * 2 + [stats], 8, 400, False)
+
+
+def test_action_repeat_sums_rewards_and_episodes_end():
+    env = T.DMCEnv("cartpole", "swingup", 3, 4, 40)
+    twin = T.DMCEnv("cartpole", "swingup", 3, 1, 40)
+    obs, obs1 = env.reset(), twin.reset()
+    np.testing.assert_array_equal(obs, obs1)
+    assert obs.dtype == np.float32 and obs.shape == (env.obs_dim,) == (5,)
+    a = np.array([0.7], np.float32)
+    for step in range(10):
+        obs, reward, done = env.step(a)
+        total = 0.0
+        for _ in range(4):
+            obs1, r1, done1 = twin.step(a)
+            total += r1
+        np.testing.assert_array_equal(obs, obs1)
+        assert reward == pytest.approx(total) and done == (step == 9) == done1
+
+
+def test_env_names():
+    assert T.parse_env("cup-catch") == ("ball_in_cup", "catch")
+    assert T.parse_env("finger-turn-hard") == T.parse_env("finger-turn_hard") == ("finger", "turn_hard")
+    assert T.parse_env("point_mass-easy") == ("point_mass", "easy")
+    with pytest.raises(SystemExit, match="unknown --env 'acrobot-jump'; valid tasks: acrobot-swingup, "):
+        T.parse_env("acrobot-jump")
+
+
+def test_task_defaults():
+    assert T.resolve_defaults(T.Args(env="acrobot-swingup")).action_repeat == 4
+    assert T.resolve_defaults(T.Args(env="acrobot-swingup")).learning_starts == 20_000
+    h = T.resolve_defaults(T.Args(env="humanoid-walk"))
+    assert (h.action_repeat, h.latent_dim, h.iterations, h.beta, h.learning_starts) == (2, 100, 12, 1e-3, 10_000)
+    d = T.resolve_defaults(T.Args(env="dog-run", beta=0.3, action_repeat=4))
+    assert (d.batch_size, d.learning_rate, d.iterations, d.beta, d.action_repeat) == (2048, 3e-4, 8, 0.3, 4)
+    assert T.resolve_defaults(T.Args(env="cartpole-swingup")).action_repeat == 8
+
+
+BAD_ARGS = [
+    ({"beta": -0.1}, "--beta must be >= 0"),
+    ({"batch_size": 0}, "--batch-size must be > 0"),
+    ({"batch_size": -4}, "--batch-size must be > 0"),
+    ({"total_timesteps": 0}, "--total-timesteps must be > 0"),
+    ({"total_timesteps": -100}, "--total-timesteps must be > 0"),
+    ({"learning_starts": -1}, "--learning-starts must be >= 0"),
+    ({"eval_episodes": 0}, "--eval-episodes must be > 0"),
+    ({"episode_length": 1001}, "must be a multiple of --action-repeat"),
+    ({"num_elites": 10_000}, "--num-elites 10000 exceeds"),
+    ({"eval_only": True, "checkpoint": "/nonexistent/model.pt"}, "--eval-only needs --checkpoint"),
+    ({"resume": True, "run_dir": "/nonexistent/run"}, r"--resume needs --run-dir holding a checkpoint.pt"),
+]
+
+
+@pytest.mark.parametrize("changes,message", BAD_ARGS)
+def test_bad_arguments_give_one_clear_line(changes, message):
+    with pytest.raises(SystemExit, match=message) as err:
+        T.check_args(T.resolve_defaults(T.Args(**changes)))
+    assert str(err.value).startswith("tdmpc_plsm.py: error: ") and "\n" not in str(err.value)
+
+
+def bad_run(run_script, tmp_path, *flags):
+    proc = run_script("tdmpc_plsm.py", *flags, check=False, timeout=300)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    return proc.stderr.strip().splitlines()[-1]
+
+
+def test_bad_inputs_from_the_command_line(run_script, tmp_path):
+    assert "unknown --env 'walker-fly'; valid tasks:" in bad_run(run_script, tmp_path, "--env", "walker-fly")
+    corrupt = tmp_path / "model.pt"
+    corrupt.write_bytes(b"not a checkpoint")
+    line = bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(corrupt))
+    assert line == f"tdmpc_plsm.py: error: cannot read {corrupt}: corrupt, or not a checkpoint (UnpicklingError)"
+    torch.save({"weights": 1}, corrupt)
+    assert "is not a tdmpc_plsm.py checkpoint" in bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(corrupt))
+    (tmp_path / "a_file").write_text("")  # a run dir under a file cannot be made, even by root
+    line = bad_run(run_script, tmp_path, *TINY, "--run-dir", str(tmp_path / "a_file" / "run"))
+    assert line.startswith("tdmpc_plsm.py: error: cannot write to --run-dir") and "Not a directory" in line
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_bytes(b"\x80truncated")
+    line = bad_run(run_script, tmp_path, *TINY, "--resume", "--run-dir", str(tmp_path / "run"))
+    assert "cannot read" in line and "corrupt, or not a checkpoint" in line
+
+
+def read_scalars(run_dir: Path) -> dict:
+    acc = EventAccumulator(str(run_dir))
+    acc.Reload()
+    return {k: [e.value for e in acc.Scalars(k)] for k in acc.Tags()["scalars"]}
+
+
+@pytest.fixture(scope="module")
+def plsm_run(run_script, tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tdmpc") / "plsm"
+    run_script("tdmpc_plsm.py", *TINY, "--run-dir", str(run_dir))
+    return run_dir
+
+
+def test_smoke_plsm(plsm_run):
+    s = json.loads((plsm_run / "summary.json").read_text())
+    assert s["script"] == "tdmpc_plsm.py" and s["plsm"] is True and s["beta"] == 0.1 and s["global_step"] == 3200
+    assert [step for step, _ in s["eval_curve"]] == [1600, 3200] and len(s["eval_returns"]) == 1
+    assert s["eval_return_mean"] == s["eval_curve"][-1][1] and 0 <= s["eval_return_mean"] <= 1000
+    assert s["args"]["action_repeat"] == 8 and s["sps"] > 0 and s["wall_time_s"] > 0
+    scalars = read_scalars(plsm_run)
+    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/consistency_loss",
+                "losses/reward_loss", "losses/value_loss", "losses/pi_loss", "losses/plsm_reg", "stats/h_norm",
+                "stats/z_norm", "stats/plan_elite_value", "eval/episodic_return"):  # fmt: skip
+        assert key in scalars and all(np.isfinite(scalars[key])), key
+    assert len(scalars["charts/episodic_return"]) == 8 and scalars["charts/episodic_length"][0] == 400
+    assert (plsm_run / "eval_curve.png").stat().st_size > 0
+
+
+def test_same_seed_same_numbers(run_script, plsm_run, tmp_path):
+    run_script("tdmpc_plsm.py", *TINY, "--run-dir", str(tmp_path / "again"))
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (plsm_run, tmp_path / "again"))
+    assert a["eval_curve"] == b["eval_curve"] and a["eval_returns"] == b["eval_returns"]
+
+
+def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
+    run_dir = tmp_path / "killed"
+    flags = [*TINY, "--run-dir", str(run_dir), "--checkpoint-freq", "1200"]
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir), "MUJOCO_GL": "disable"}
+    proc = subprocess.Popen([sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags], cwd=ROOT, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    deadline = time.time() + 120
+    while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert (run_dir / "checkpoint.pt").exists() and not (run_dir / "summary.json").exists()
+    subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags, "--resume"], cwd=ROOT, env=env, check=True,
+                   capture_output=True)  # fmt: skip
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (plsm_run, run_dir))
+    assert a["eval_curve"] == b["eval_curve"] and a["eval_returns"] == b["eval_returns"]
+    assert b["global_step"] == 3200
+    changed = subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags, "--resume", "--latent-dim", "8"],
+                             cwd=ROOT, env=env, capture_output=True, text=True)  # fmt: skip
+    assert changed.returncode != 0 and "--latent-dim 16 -> 8" in changed.stderr and "Traceback" not in changed.stderr
+
+
+def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
+    run_dir = tmp_path / "baseline"
+    run_script("tdmpc_plsm.py", *TINY, "--no-plsm", "--save-model", "--run-dir", str(run_dir))
+    s = json.loads((run_dir / "summary.json").read_text())
+    assert s["plsm"] is False and len(s["eval_curve"]) == 2
+    scalars = read_scalars(run_dir)
+    assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/consistency_loss" in scalars
+    ckpt = torch.load(run_dir / "model.pt", weights_only=True)
+    assert not any(k.startswith("_dynamics") for k in ckpt["model"])  # TD-MPC's absolute dynamics: no PLSM network
+    env = {"OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "EGL_PLATFORM": "surfaceless", "GALLIUM_DRIVER": "llvmpipe"}
+    eval_dir = tmp_path / "eval"
+    proc = subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), "--eval-only", "--checkpoint",
+                           str(run_dir / "model.pt"), "--eval-episodes", "2", "--episode-length", "160",
+                           "--capture-video", "--run-dir", str(eval_dir)], cwd=ROOT, env={**os.environ, **env},
+                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    e = json.loads((eval_dir / "summary.json").read_text())
+    assert e["plsm"] is False and e["global_step"] == 3200 and len(e["eval_returns"]) == 2
+    assert e["args"]["latent_dim"] == 16  # the model's shape came from the checkpoint
+    assert (eval_dir / "videos" / "eval_3200.mp4").stat().st_size > 1000
