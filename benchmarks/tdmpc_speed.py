@@ -138,16 +138,47 @@ def matmul_peak(device, n: int = 2048) -> float:
     return 2 * n**3 / median_time(lambda: a @ b, 10, device)
 
 
+def checkpoint_figures(env_name: str) -> None:
+    """Size and write time of checkpoint.pt at the default config, with the buffer of a whole 1M-env-step run."""
+    import tempfile
+
+    args = T.resolve_defaults(T.Args(env=env_name))
+    domain, task = T.parse_env(env_name)
+    env = T.DMCEnv(domain, task, 1, args.action_repeat, 1000)
+    model = T.TOLD(env.obs_dim, env.action_dim, args)
+    target = copy.deepcopy(model)
+    optim, pi_optim = torch.optim.Adam(model.parameters()), torch.optim.Adam(model._pi.parameters())
+    ep_len, episodes = 1000 // args.action_repeat, args.total_timesteps // 1000
+    buf = T.ReplayBuffer(episodes, ep_len, env.obs_dim, env.action_dim, args.horizon, 0.6, 0.4, "cpu")
+    for _ in range(episodes):
+        buf.add(torch.randn(ep_len + 1, env.obs_dim), torch.rand(ep_len, env.action_dim), torch.rand(ep_len))
+    T.update(model, target, optim, pi_optim, buf, args, 0)  # so that Adam has its moments
+    state = {"args": vars(args), "model": model.state_dict(), "target": target.state_dict(), "optim": optim.state_dict(),
+             "pi_optim": pi_optim.state_dict(), "buffer": buf.state_dict(), "rng": T.rng_state((env,))}  # fmt: skip
+    with tempfile.TemporaryDirectory() as d:
+        for buffer in (True, False):
+            path = Path(d) / "checkpoint.pt"
+            t = time.perf_counter()
+            T.save_checkpoint(path, {**state, "buffer": state["buffer"] if buffer else None})
+            dt = time.perf_counter() - t
+            what = f"with the {episodes}-episode buffer" if buffer else "--no-checkpoint-buffer"
+            print(f"{env_name} checkpoint.pt {what}: {path.stat().st_size / 2**20:.1f} MiB, written in {dt:.2f} s")
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="acrobot-swingup")
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd forward passes")
     p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
+    p.add_argument("--checkpoint", action="store_true", help="only time a checkpoint.pt write with a full 1M-step buffer")
     cli = p.parse_args()
     device = torch.device("cuda" if torch.cuda.is_available() and not cli.cpu else "cpu")
     name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     print(f"device: {name}; torch {torch.__version__}")
+    if cli.checkpoint:
+        checkpoint_figures(cli.env)
+        sys.exit()
     domain, task = T.parse_env(cli.env)
     env = T.DMCEnv(domain, task, 1, T.resolve_defaults(T.Args(env=cli.env)).action_repeat, 1000)
     rows = []
