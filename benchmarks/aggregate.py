@@ -19,6 +19,7 @@ import json
 import math
 import statistics
 import sys
+import warnings
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -271,8 +272,17 @@ def plot_hits(path: Path, curves: dict) -> None:
     plt.close(fig)
 
 
+def with_eval(runs: list[dict]) -> list[dict]:
+    """The RL runs that have a final evaluation; the others are named in a warning."""
+    for s in runs:
+        if not isinstance(s.get("eval_return_mean"), (int, float)):
+            print(f"aggregate.py: warning: {s['_path']} has no eval_return_mean; left out", file=sys.stderr)
+    return [s for s in runs if isinstance(s.get("eval_return_mean"), (int, float))]
+
+
 def dmc_section(script, runs, paper, out: Path, curve_source: str) -> str:
     base_name, plsm_name = DMC_SCRIPTS[script]
+    runs = with_eval(runs)
     by = defaultdict(lambda: defaultdict(list))
     for s in runs:
         by[group_key(s)[0]][bool(s["plsm"])].append(s)
@@ -314,7 +324,7 @@ def dmc_section(script, runs, paper, out: Path, curve_source: str) -> str:
     return text
 
 
-def plot_curves(path: Path, curves: dict, names: tuple[str, str], ylabel: str) -> None:
+def plot_curves(path: Path, curves: dict, names: tuple[str, str], ylabel: str, xlabel: str = "env steps") -> None:
     keys = [k for k in sorted(curves) if any(b is not None and len(b[0]) > 0 for b in curves[k].values())]
     if not keys:
         return
@@ -328,7 +338,7 @@ def plot_curves(path: Path, curves: dict, names: tuple[str, str], ylabel: str) -
                 x, m, half = b
                 ax.plot(x, m, "o-" if len(x) < 3 else "-", color=color, label=label)
                 ax.fill_between(x, m - half, m + half, color=color, alpha=0.2)
-        ax.set(title=key, xlabel="env steps", ylabel=ylabel)
+        ax.set(title=key, xlabel=xlabel, ylabel=ylabel)
         ax.legend()
     for ax in list(axes.flat)[len(keys) :]:
         ax.axis("off")
@@ -347,7 +357,7 @@ def atari_section(runs, paper_all, out: Path, args: Args, curve_source: str) -> 
     paper = paper_all.get("atari100k") if paper_all else None
     names = {g.lower(): g for g in table}
     by = defaultdict(lambda: defaultdict(list))
-    for s in runs:
+    for s in with_eval(runs):
         game = names.get(group_key(s)[0].lower())
         if game is None:
             print(f"aggregate.py: warning: {s['env']} is not an Atari 100k game; skipped", file=sys.stderr)
@@ -406,7 +416,7 @@ def atari_section(runs, paper_all, out: Path, args: Args, curve_source: str) -> 
         text += f"\nPaper columns: {paper['source']}; SPR: {paper['columns']['spr']}.\n"
     plot_hns_difference(out / "atari_hns_difference.png", game_means, paper_hns if paper else None)
     plot_curves(out / "atari_curves.png", {g: c for g, c in curves.items() if any(len(b[0]) > 1 for b in c.values() if b)},
-                ("SPR+PLSM", "SPR"), "eval score")  # fmt: skip
+                ("SPR+PLSM", "SPR"), "eval score", "agent steps")  # fmt: skip
     if args.rliable:
         text += "\n" + rliable_section(by, table, paper, out, args)
     return text
@@ -454,6 +464,8 @@ def rliable_section(by, table, paper, out: Path, args: Args) -> str:
     names = {True: "SPR+PLSM", False: "SPR"}
     present = [v for v in (False, True) if any(by[g][v] for g in by)]
     games = [g for g in table if g in by and all(by[g][v] for v in present)]
+    if not games:
+        return "### Aggregate human-normalized scores (rliable)\n\nNo game has runs of both variants: no aggregates.\n"
     n_runs = min(len(by[g][v]) for g in games for v in present)
     counts = {len(by[g][v]) for g in games for v in present}
     notes = []
@@ -475,7 +487,12 @@ def rliable_section(by, table, paper, out: Path, args: Args) -> str:
         return np.array([metrics.aggregate_median(x), metrics.aggregate_iqm(x), metrics.aggregate_mean(x),
                          metrics.aggregate_optimality_gap(x)])  # fmt: skip
 
-    point, ci = rly.get_interval_estimates(scores, aggregate, reps=args.reps, random_state=np.random.RandomState(args.seed))
+    def estimates(*a, **kw):  # rliable 1.2 seeds arch's bootstrap with a RandomState, which arch 7 calls deprecated
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+            return rly.get_interval_estimates(*a, **kw)
+
+    point, ci = estimates(scores, aggregate, reps=args.reps, random_state=np.random.RandomState(args.seed))
     header = ["metric", *(f"{k} (ours)" for k in scores)]
     if paper:
         header += ["paper SPR", "paper SPR+PLSM"]
@@ -490,7 +507,7 @@ def rliable_section(by, table, paper, out: Path, args: Args) -> str:
                     + (paper_cells.get(m, ["—", "—"]) if paper else []))  # fmt: skip
         csv_rows += [[m, k, point[k][i], ci[k][0][i], ci[k][1][i], n_runs, len(games)] for k in scores]
     if len(scores) == 2:
-        poi_point, poi_ci = rly.get_interval_estimates(
+        poi_point, poi_ci = estimates(
             {"SPR+PLSM,SPR": (scores["SPR+PLSM"], scores["SPR"])}, metrics.probability_of_improvement, reps=args.reps,
             random_state=np.random.RandomState(args.seed),
         )  # fmt: skip

@@ -171,6 +171,17 @@ def test_atari_rliable_aggregates(tmp_path):
     assert is_png(out / "atari_rliable.png")
 
 
+def test_atari_without_a_game_of_both_variants(tmp_path):
+    pytest.importorskip("rliable")
+    write_run(tmp_path, "spr_plsm.py", "Pong", 1, True, eval_return_mean=1.0)
+    write_run(tmp_path, "spr_plsm.py", "Breakout", 1, False, eval_return_mean=8.9)
+    write_run(tmp_path, "spr_plsm.py", "Boxing", 1, False)  # no final evaluation: left out with a warning
+    out = A.main(A.Args(runs_dir=(str(tmp_path),), output_dir=str(tmp_path / "out"), reps=50))
+    text = (out / "results.md").read_text()
+    assert "No game has runs of both variants" in text and md_row(text, "Pong")[3:5] == ["—", "1.0"]
+    assert "| Boxing |" not in text
+
+
 def test_missing_rliable_is_a_clear_error(tmp_path, monkeypatch):
     atari_runs(tmp_path)
     monkeypatch.setitem(sys.modules, "rliable", None)  # import rliable now raises ImportError
