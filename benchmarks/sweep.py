@@ -10,7 +10,7 @@ the rest again. Paths are relative to the repository root, where the commands ru
     python benchmarks/sweep.py --preset dmc-tdmpc --workers 2       # two runs at a time on this machine
     python benchmarks/sweep.py --preset cwm --slurm --slurm-setup "source .venv/bin/activate"   # writes an sbatch array
     python benchmarks/sweep.py --script tdmpc_plsm.py --env-ids walker-walk cheetah-run --num-seeds 3 \\
-        --extra-flags "--total-timesteps 500000"
+        --extra-flags="--total-timesteps 500000"
 """
 
 import os
@@ -60,14 +60,14 @@ PRESETS = {
         5,
         about="Sec. 3.2 / Fig. 3B: the paper names hopper-stand, walker-run and finger-spin; walker-walk and cheetah-run "
         "stand in for the two unnamed tasks. Backgrounds: the script's default (procedural); the paper's DAVIS videos "
-        'need --extra-flags "--background davis --background-dir PATH"',
+        'need --extra-flags="--background davis --background-dir PATH"',
     ),
     "cwm": Preset(
         "cwm_plsm.py",
         ("shapes", "cubes", "dsprites", "pong", "spaceinvaders", "bouncing"),
         5,
         about="Sec. 4 / Fig. 5: 6 datasets x 5 seeds, CWM vs PLSM, Hits@1 and MRR at horizons 1, 5, 10; bouncing is the "
-        'action-free stand-in for MOVi-E (use --env-ids ... movi --extra-flags "--movi-dir PATH" for the real one)',
+        'action-free stand-in for MOVi-E (use --env-ids ... movi --extra-flags="--movi-dir PATH" for the real one)',
     ),
     "cwm-slots": Preset("cwm_plsm.py", ("cubes",), 5, "--arch slots", about="App. H table: C-SWM vs C-SWM+PLSM on cubes 9"),
     "tiny": Preset(
@@ -135,7 +135,8 @@ class Args:
     variants: list[Literal["plsm", "baseline"]] = field(default_factory=lambda: ["plsm", "baseline"])
     """plsm passes --plsm, baseline passes --no-plsm"""
     extra_flags: str | None = None
-    """flags appended to every command, e.g. "--total-timesteps 500000" (default: the preset's)"""
+    """flags appended to every command, written with "=" since they start with a dash: --extra-flags="--total-timesteps 500000"
+    (default: the preset's)"""
     checkpoint_freq: int = 0
     """if > 0, pass --checkpoint-freq N to every run so an interrupted run is resumed by the next launch"""
     name: str | None = None
@@ -173,7 +174,7 @@ class Args:
     slurm_setup: str = ""
     """shell lines run before each command, e.g. "source .venv/bin/activate" ("; " separates lines)"""
     slurm_extra: list[str] = field(default_factory=list)
-    """extra #SBATCH options, e.g. --slurm-extra "--account=abc" "--qos=normal" """
+    """extra #SBATCH options, e.g. --slurm-extra account=abc qos=normal (the leading -- may be left out)"""
 
 
 @dataclass(frozen=True)
@@ -299,7 +300,7 @@ def slurm_script(runs: list[Run], args: Args, name: str) -> str:
         mem=args.slurm_mem,
         gpu_line=f"#SBATCH --gres=gpu:{args.slurm_gpus}\n" if args.slurm_gpus > 0 else "",
         partition_line=f"#SBATCH --partition={args.slurm_partition}\n" if args.slurm_partition else "",
-        extra_lines="".join(f"#SBATCH {opt}\n" for opt in args.slurm_extra),
+        extra_lines="".join(f"#SBATCH {opt if opt.startswith('-') else '--' + opt}\n" for opt in args.slurm_extra),
         root=shlex.quote(str(ROOT)),
         setup=setup,
         run_dirs="\n".join(f"  {shlex.quote(r.run_dir)}" for r in runs),

@@ -161,13 +161,13 @@ def test_slurm_array_script(tmp_path, fake_python):
     python, log = fake_python
     args = S.Args(preset="tiny", num_seeds=3, run_root=str(tmp_path / "runs"), python=str(python), slurm=True,
                   slurm_max_parallel=2, slurm_partition="gpu", slurm_setup="export PLSM_SWEEP_TEST=1; true",
-                  slurm_extra=["--account=abc"])  # fmt: skip
+                  slurm_extra=["--account=abc", "qos=normal"])  # fmt: skip
     runs = S.expand(args)
     assert S.main(args) == 0
     path = tmp_path / "runs" / "tiny" / "slurm" / "sweep.sbatch"
     text = path.read_text()
     assert "#SBATCH --array=0-5%2\n" in text and "#SBATCH --partition=gpu\n" in text and "#SBATCH --gres=gpu:1\n" in text
-    assert "#SBATCH --account=abc\n" in text and "export PLSM_SWEEP_TEST=1\ntrue\n" in text
+    assert "#SBATCH --account=abc\n#SBATCH --qos=normal\n" in text and "export PLSM_SWEEP_TEST=1\ntrue\n" in text
     commands = text.split("COMMANDS=(\n")[1].split("\n)\n")[0].splitlines()
     assert [shlex.split(line)[0] for line in commands] == [r.command for r in runs]  # one command per index, in order
     assert subprocess.run(["bash", "-n", str(path)]).returncode == 0
