@@ -70,11 +70,11 @@ class Args:
     # Algorithm specific arguments
     env: str = "Pong"
     """the Atari 100k game, e.g. Pong, MsPacman, UpNDown (26 games; see GAMES)"""
-    plsm: bool = True
+    plsm: bool = True  # PLSM:
     """PLSM dynamics (query net + residual transition + beta*||h||^2); --no-plsm is the original SPR"""
-    beta: float = 5.0
+    beta: float = 5.0  # PLSM:
     """weight of the PLSM term beta * mean(h^2) (not multiplied by the SPR weight)"""
-    query_channels: int = 64
+    query_channels: int = 64  # PLSM:
     """channels of the PLSM query h (C x 7 x 7)"""
     total_timesteps: int = 100_000
     """agent steps of training (4 frames each; Atari 100k = 400k frames)"""
@@ -146,6 +146,8 @@ GAMES = {
 FREE_ARGS = ("exp_name", "cuda", "track", "wandb_project_name", "wandb_entity", "capture_video", "run_dir", "save_model",
              "eval_only", "checkpoint", "checkpoint_freq", "checkpoint_buffer", "resume", "skip_nonfinite",
              "log_freq")  # fmt: skip
+# The training loop's own state, saved in checkpoint.pt beside the environment's
+LOOP_KEYS = ("stack", "lives", "life_pos", "ep_return", "ep_length", "last_return", "skipped", "updates", "sums", "count")
 SHAPING_ARGS = ("env", "plsm", "query_channels", "n_atoms", "v_min", "v_max", "hidden_size", "noisy_std")
 EPS = 1e-6
 
@@ -398,7 +400,7 @@ class TransitionModel(nn.Module):
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         onehot = F.one_hot(a, self.num_actions).to(z.dtype)[:, :, None, None].expand(-1, -1, *z.shape[-2:])
-        if not self.plsm:
+        if not self.plsm:  # PLSM: the branch; below it, SPR's own transition
             return renormalize(F.relu(self.network(torch.cat([z, onehot], 1)))), None
         h = self.query(torch.cat([z, onehot], 1))  # PLSM: the query
         delta = self.network(torch.cat([h, onehot], 1))  # PLSM: the change depends on z only through h
@@ -433,8 +435,8 @@ def rollout(transition: TransitionModel, z: torch.Tensor, actions: torch.Tensor)
     for j in range(actions.shape[1]):
         z, h = transition(z, actions[:, j])
         latents.append(z)
-        queries.append(h)
-    return torch.stack(latents, 1), None if queries[0] is None else torch.stack(queries, 1)
+        queries.append(h)  # PLSM: keep the queries for beta * ||h||^2
+    return torch.stack(latents, 1), None if queries[0] is None else torch.stack(queries, 1)  # PLSM: h
 
 
 def compute_losses(model: SPRModel, target_q: QNetwork, spr_target: QNetwork, batch: dict, args: Args, support):
@@ -464,9 +466,9 @@ def compute_losses(model: SPRModel, target_q: QNetwork, spr_target: QNetwork, ba
     w = batch["weights"]
     terms = {"td": (ce * w).mean(), "spr": args.spr_weight * (spr_k.mean(1) * w).mean()}
     if h is not None:  # PLSM: beta * mean over C x 7 x 7, over K (masked as SPR) and over the batch (IS-weighted)
-        terms["plsm_reg"] = args.beta * ((h.pow(2).mean((2, 3, 4)) * nonterminal).mean(1) * w).mean()  # PLSM:
+        terms["plsm_reg"] = args.beta * ((h.pow(2).mean((2, 3, 4)) * nonterminal).mean(1) * w).mean()  # PLSM: the term
     stats = {"z_norm": z0.detach().flatten(1).norm(dim=1).mean()}
-    if h is not None:
+    if h is not None:  # PLSM:
         stats["h_norm"] = h.detach().flatten(2).norm(dim=-1).mean()  # PLSM: how much the query still carries
     per_step = {f"spr_step{k + 1}": v for k, v in enumerate(spr_k.detach().mean(0))}
     return terms, stats, per_step, kl
@@ -479,6 +481,40 @@ def copy_into(targets: list, sources: list, tau: float) -> None:
             torch._foreach_copy_(targets, sources)
         else:
             torch._foreach_lerp_(targets, sources, tau)
+
+
+def target_pairs(model: SPRModel, target_q: QNetwork, spr_target: QNetwork) -> tuple:
+    """(targets, sources) tensor lists: the whole Q network (noise buffers included) and, for the SPR target, the
+    encoder and the two projection layers' means (the projection runs without noise)."""
+    online = model.qnet.state_dict()
+    q_pairs = (list(target_q.state_dict().values()), list(online.values()))
+    names = [k for k in online if k.startswith("encoder.") or k.endswith(("hidden.weight_mu", "hidden.bias_mu"))]
+    return q_pairs, ([spr_target.state_dict()[k] for k in names], [online[k] for k in names])
+
+
+def update(model: SPRModel, learner: dict, optimizer, np_batch: dict, args: Args, support, device):
+    """One gradient update (algos.py optimize_agent): new head noise, losses, one host transfer of the priorities and
+    the logged values, the SPR target copy (before the step, as do_spr_loss), clipped Adam step, Q target copy.
+    Returns (KL priorities, logged values), or (None, values) without touching anything if a value is not finite."""
+    batch = {k: torch.from_numpy(v).to(device) for k, v in np_batch.items() if k != "idx"}
+    for k in ("returns", "done_n", "dones", "weights"):
+        batch[k] = batch[k].float()
+    model.qnet.head.reset_noise()
+    terms, stats, per_step, kl = compute_losses(model, learner["target_q"], learner["spr_target"], batch, args, support)
+    loss = sum(terms.values())
+    logged = {"total": loss, **terms, **stats, **per_step}
+    host = torch.cat([kl, torch.stack(list(logged.values())).detach()]).cpu().numpy()  # one transfer per update
+    values = dict(zip(logged, host[len(kl) :].tolist()))
+    if not np.isfinite(host).all():  # name the loss terms first, then the priorities, then the stats
+        return None, {**{k: values[k] for k in terms}, "td_priority": float(host[: len(kl)].sum()), **values}
+    copy_into(*learner["spr_pairs"], args.momentum_tau)
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    nn.utils.clip_grad_norm_(model.qnet.parameters(), args.clip_grad_norm)  # the stem: encoder + head
+    nn.utils.clip_grad_norm_(model.transition.parameters(), args.clip_grad_norm)  # the dynamics, separately
+    optimizer.step()
+    copy_into(*learner["q_pairs"], 1.0)  # target network copied every update, noise buffers included
+    return host[: len(kl)], values
 
 
 # ---------------------------------------------------------------- evaluation, checkpoints, outputs
@@ -631,16 +667,9 @@ if __name__ == "__main__":
         target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
         for p in (*target_q.parameters(), *spr_target.parameters()):
             p.requires_grad_(False)
-        q_pairs = (list(target_q.state_dict().values()), list(model.qnet.state_dict().values()))
-        spr_names = [
-            k
-            for k in model.qnet.state_dict()
-            if k.startswith("encoder.") or k.endswith(("hidden.weight_mu", "hidden.bias_mu"))
-        ]
-        spr_pairs = ([spr_target.state_dict()[k] for k in spr_names], [model.qnet.state_dict()[k] for k in spr_names])
+        q_pairs, spr_pairs = target_pairs(model, target_q, spr_target)
         optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps)
-        stem = [*model.qnet.parameters()]
-        dynamics = [*model.transition.parameters()]
+        learner = {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
         buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), args.pri_alpha)
 
         env.action_space.seed(args.seed)
@@ -658,19 +687,7 @@ if __name__ == "__main__":
             set_rng_state(resumed["rng"])
             loop = pickle.loads(resumed["env"].numpy().tobytes())
             set_env_state(env, loop["env"])
-            names = (
-                "stack",
-                "lives",
-                "life_pos",
-                "ep_return",
-                "ep_length",
-                "last_return",
-                "skipped",
-                "updates",
-                "sums",
-                "count",
-            )
-            stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count = (loop[k] for k in names)
+            stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count = map(loop.get, LOOP_KEYS)
             global_step, wall_before, eval_curve = resumed["global_step"], resumed["train_time"], resumed["eval_curve"]
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}"
                   + ("" if "buffer" in resumed else " with an empty replay buffer (--no-checkpoint-buffer)"))  # fmt: skip
@@ -707,31 +724,14 @@ if __name__ == "__main__":
                 beta_is = args.pri_beta0 + (1 - args.pri_beta0) * prog
                 for _ in range(args.updates_per_step):
                     np_batch = buffer.sample(args.batch_size, beta_is, args.n_step, args.jumps, args.gamma)
-                    batch = {k: torch.from_numpy(v).to(device) for k, v in np_batch.items() if k != "idx"}
-                    for k in ("returns", "done_n", "dones", "weights"):
-                        batch[k] = batch[k].float()
-                    model.qnet.head.reset_noise()
-                    terms, stats, per_step, kl = compute_losses(model, target_q, spr_target, batch, args, support)
-                    loss = sum(terms.values())
-                    logged = {"total": loss, **terms, **stats, **per_step}
-                    host = torch.cat([kl, torch.stack(list(logged.values())).detach()]).cpu().numpy()  # one transfer
-                    values = dict(zip(logged, host[args.batch_size :].tolist()))
-                    if not np.isfinite(host).all():
+                    kl, values = update(model, learner, optimizer, np_batch, args, support, device)
+                    if kl is None:
                         if not args.skip_nonfinite:
-                            kl_sum = float(host[: args.batch_size].sum())
-                            named = {**{k: values[k] for k in terms}, "td_priority": kl_sum, **values}
-                            stop_nonfinite(named, global_step, checkpoint_path)
+                            stop_nonfinite(values, global_step, checkpoint_path)
                         skipped += 1
                         writer.add_scalar("charts/skipped_updates", skipped, global_step)  # rare: logged when it happens
                         continue
-                    copy_into(*spr_pairs, args.momentum_tau)  # the SPR target follows the pre-step weights (do_spr_loss)
-                    optimizer.zero_grad(set_to_none=True)
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(stem, args.clip_grad_norm)
-                    nn.utils.clip_grad_norm_(dynamics, args.clip_grad_norm)
-                    optimizer.step()
-                    buffer.update_priorities(np_batch["idx"], host[: args.batch_size])
-                    copy_into(*q_pairs, 1.0)  # target network copied every update, noise buffers included
+                    buffer.update_priorities(np_batch["idx"], kl)
                     updates += 1
                     sums = {k: v + sums.get(k, 0.0) for k, v in values.items()}
                     count += 1
@@ -756,9 +756,8 @@ if __name__ == "__main__":
                     raise SystemExit(
                         f"spr_plsm.py: error: non-finite parameters at global_step {global_step}; no checkpoint written"
                     )
-                loop = {"env": env_state(env), "stack": stack, "lives": lives, "life_pos": life_pos, "ep_return": ep_return,
-                        "ep_length": ep_length, "last_return": last_return, "skipped": skipped, "updates": updates,
-                        "sums": sums, "count": count}  # fmt: skip
+                values = (stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count)
+                loop = {"env": env_state(env), **dict(zip(LOOP_KEYS, values))}
                 state = {"args": asdict(args), "model": model.state_dict(), "target_q": target_q.state_dict(),
                          "spr_target": spr_target.state_dict(), "optimizer": optimizer.state_dict(), "rng": rng_state(),
                          "env": to_bytes_tensor(loop), "global_step": global_step, "eval_curve": eval_curve,

@@ -316,9 +316,10 @@ def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
     scalars = read_scalars(tmp_path / "a")
     assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/spr" in scalars
     run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "a" / "model.pt"), "--eval-episodes", "2",
-               "--eval-envs", "2", "--eval-max-steps", "120", "--run-dir", str(tmp_path / "e"))  # fmt: skip
+               "--eval-envs", "2", "--eval-max-steps", "120", "--capture-video", "--run-dir", str(tmp_path / "e"))  # fmt: skip
     e = check_summary(tmp_path / "e", plsm=False)
     assert e["eval_returns"] == a["eval_returns"] and e["global_step"] == 160  # the shape came from the checkpoint
+    assert (tmp_path / "e" / "videos" / "eval.mp4").stat().st_size > 1000
 
 
 def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
