@@ -323,9 +323,9 @@ class SequenceBuffer:
         return self.obs[idx], self.actions[idx], self.rewards[idx], self.dones[idx]
 
     def state_dict(self) -> dict:
-        n = len(self)
-        return {"obs": torch.from_numpy(self.obs[:n].copy()), "actions": torch.from_numpy(self.actions[:n].copy()),
-                "rewards": torch.from_numpy(self.rewards[:n].copy()), "dones": torch.from_numpy(self.dones[:n].copy()),
+        n = len(self)  # views, not copies: torch.save writes only the filled rows, and 6 GB are not duplicated
+        return {"obs": torch.from_numpy(self.obs[:n]), "actions": torch.from_numpy(self.actions[:n]),
+                "rewards": torch.from_numpy(self.rewards[:n]), "dones": torch.from_numpy(self.dones[:n]),
                 "pos": self.pos, "full": self.full}  # fmt: skip
 
     def load_state_dict(self, state: dict) -> None:
@@ -710,8 +710,11 @@ if __name__ == "__main__":
                                                                args.video_frames, seed=0, data_dir=args.data_dir)  # fmt: skip
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"repo_plsm.py: error: {err}") from None
-    env = DistractingDMC(args.env, args.seed, train_videos, args.action_repeat, args.episode_length)
-    eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, args.action_repeat, args.episode_length)
+    try:  # with --eval-only, --env comes from the checkpoint, which check_args has not seen
+        env = DistractingDMC(args.env, args.seed, train_videos, args.action_repeat, args.episode_length)
+        eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, args.action_repeat, args.episode_length)
+    except ValueError as err:
+        raise SystemExit(f"repo_plsm.py: error: {err}") from None
     action_dim = env.action_dim
     wm = WorldModel(args, action_dim).to(device)
     actor = Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)

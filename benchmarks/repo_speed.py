@@ -46,8 +46,9 @@ def sync(device):
         torch.cuda.synchronize()
 
 
-def iteration_times(args: R.Args, device, iters: int) -> list[float]:
-    """Median-ready wall times of full training iterations on a buffer of random pixels."""
+def iteration_times(args: R.Args, device, iters: int) -> tuple[list[float], list[float]]:
+    """Wall and process-CPU times of full training iterations on a buffer of random pixels. On a shared host the CPU
+    time (all threads) is the steadier figure: it counts the work, not the waiting for a core."""
     torch.manual_seed(0)
     np.random.seed(0)
     action_dim = 6
@@ -61,10 +62,10 @@ def iteration_times(args: R.Args, device, iters: int) -> list[float]:
     buffer = R.SequenceBuffer(2000, (3, 64, 64), action_dim)
     for _ in range(2000):
         buffer.add(np.random.randint(0, 255, (3, 64, 64), np.uint8), np.random.uniform(-1, 1, action_dim), 0.5, 0.0)
-    times = []
+    times, cpu = [], []
     for i in range(iters + 1):  # the first is a warm-up
         sync(device)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         o, a, r, d = (torch.from_numpy(x).to(device) for x in buffer.sample(args.batch_size, args.chunk_length))
         terms, stats, (belief, state) = R.model_losses(wm, log_lagrange, o, a, r, d, args)
         model_opt.zero_grad()
@@ -83,7 +84,8 @@ def iteration_times(args: R.Args, device, iters: int) -> list[float]:
         sync(device)
         if i:
             times.append(time.perf_counter() - t)
-    return times
+            cpu.append(time.process_time() - c)
+    return times, cpu
 
 
 def env_step_times(device, steps: int) -> dict:
@@ -96,13 +98,13 @@ def env_step_times(device, steps: int) -> dict:
     obs, latent = env.reset(), R.initial_latent(args, env.action_dim, device)
     for _ in range(5):
         obs, *_ = env.step(np.zeros(env.action_dim))
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(steps):
         latent = R.act(wm, actor, latent, obs, device, explore=True)
         obs, _, done, _ = env.step(latent[2][0].cpu().numpy())
         if done:
             obs = env.reset()
-    agent_ms = (time.perf_counter() - t) / steps * 1e3
+    agent_ms, agent_cpu_ms = (time.perf_counter() - t) / steps * 1e3, (time.process_time() - c) / steps * 1e3
     t = time.perf_counter()
     for _ in range(steps):
         env.env.physics.render(64, 64, camera_id=0)
@@ -111,7 +113,8 @@ def env_step_times(device, steps: int) -> dict:
     for _ in range(steps):
         env.render()
     composited_ms = (time.perf_counter() - t) / steps * 1e3
-    return {"env_step_ms": agent_ms / 2, "render_ms": rgb_ms, "render_composite_ms": composited_ms}
+    return {"env_step_ms": agent_ms / 2, "env_step_cpu_ms": agent_cpu_ms / 2, "render_ms": rgb_ms,
+            "render_composite_ms": composited_ms}  # fmt: skip
 
 
 def checkpoint_figures(action_dim: int = 6) -> dict:
@@ -159,13 +162,14 @@ if __name__ == "__main__":
     print(f"matmul calibration: {matmul_gflops(device):.1f} GFLOP/s (1024^2 fp32)")
     results = {}
     for name, kw in (("PLSM", {}), ("RePo (--no-plsm)", {"plsm": False}), ("PLSM + probe decoder", {"probe_decoder": True})):
-        times = iteration_times(R.Args(**kw), device, cli.iters)
+        times, cpu = iteration_times(R.Args(**kw), device, cli.iters)
         results[name] = statistics.median(times)
-        print(f"training iteration, {name:<22}: median {results[name]:.2f} s over {len(times)} "
-              f"(min {min(times):.2f}, max {max(times):.2f}); reference {REFERENCE['iteration_s']} s "
-              f"-> {REFERENCE['iteration_s'] / results[name]:.2f}x")  # fmt: skip
+        print(f"training iteration, {name:<22}: median {results[name]:.2f} s wall over {len(times)} "
+              f"(min {min(times):.2f}, max {max(times):.2f}), {statistics.median(cpu):.2f} s CPU; reference "
+              f"{REFERENCE['iteration_s']} s wall -> {REFERENCE['iteration_s'] / results[name]:.2f}x")  # fmt: skip
     steps = env_step_times(device, cli.env_steps)
-    print(f"env step (policy + 2 physics + 1 render + segmentation + composite) / 2: {steps['env_step_ms']:.1f} ms; "
+    print(f"env step (policy + 2 physics + 1 render + segmentation + composite) / 2: {steps['env_step_ms']:.1f} ms "
+          f"wall ({steps['env_step_cpu_ms']:.1f} ms CPU in this process; Mesa renders in its own threads); "
           f"reference {REFERENCE['env_step_ms']} ms -> {REFERENCE['env_step_ms'] / steps['env_step_ms']:.2f}x")  # fmt: skip
     print(f"  render 64x64: {steps['render_ms']:.1f} ms; with segmentation + compositing: "
           f"{steps['render_composite_ms']:.1f} ms")  # fmt: skip

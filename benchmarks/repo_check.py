@@ -1,0 +1,102 @@
+"""A short CPU training check of repo_plsm.py: cartpole-swingup with procedural backgrounds, PLSM then RePo, at a
+CPU-scale config, plus a uniform-random policy on the same eval env; prints loss and return tables and writes a
+figure. Asserts nothing.
+
+    OMP_NUM_THREADS=1 python benchmarks/repo_check.py --out runs/repo_check            # train both (about 15 min each)
+    python benchmarks/repo_check.py --out runs/repo_check --skip-train                   # only summarise existing runs
+    python benchmarks/repo_check.py --out runs/repo_check --figure docs/img/repo_cpu_check.png
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ["--env", "cartpole-swingup", "--total-timesteps", "10000", "--learning-starts", "2000", "--batch-size", "16",
+          "--chunk-length", "32", "--train-steps", "20", "--eval-freq", "5000", "--eval-episodes", "3"]  # fmt: skip
+KEYS = ("losses/reward_loss", "losses/kl_div", "losses/lagrange_multiplier", "losses/plsm_reg", "stats/h_norm",
+        "stats/z_norm", "losses/actor_loss", "losses/value_loss")  # fmt: skip
+
+
+def random_policy_returns(episodes: int) -> list[float]:
+    """A uniform-random policy on the training runs' eval env (seed 1 + 10000, the held-out procedural videos)."""
+    sys.path.insert(0, str(ROOT))
+    import datasets
+    import repo_plsm as R
+
+    _, eval_videos = datasets.background_videos("procedural", None, 64, 20, 500, seed=0)
+    env = R.DistractingDMC("cartpole-swingup", 1 + 10_000, eval_videos, 2, 1000)
+    rng, returns = np.random.default_rng(0), []
+    for _ in range(episodes):
+        env.reset()
+        done, total = False, 0.0
+        while not done:
+            _, reward, done, _ = env.step(rng.uniform(-1, 1, env.action_dim))
+            total += reward
+        returns.append(total)
+    return returns
+
+
+def scalars(run_dir: Path) -> dict:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return {k: [(e.step, e.value) for e in acc.Scalars(k)] for k in acc.Tags()["scalars"]}
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", default="runs/repo_check")
+    p.add_argument("--skip-train", action="store_true")
+    p.add_argument("--random-episodes", type=int, default=3)
+    p.add_argument("--figure", default=None)
+    cli = p.parse_args()
+    out = Path(cli.out)
+    runs = {"PLSM": out / "plsm", "RePo": out / "repo"}
+    if not cli.skip_train:
+        for name, flag in (("PLSM", "--plsm"), ("RePo", "--no-plsm")):
+            if not (runs[name] / "summary.json").exists():
+                cmd = [sys.executable, str(ROOT / "repo_plsm.py"), *CONFIG, flag, "--run-dir", str(runs[name])]
+                subprocess.run(cmd, check=True, env={**os.environ})
+    random_returns = random_policy_returns(cli.random_episodes) if cli.random_episodes else []
+    if random_returns:
+        print(f"random policy: eval returns {[round(r, 1) for r in random_returns]}, mean {np.mean(random_returns):.1f}")
+    curves = {}
+    for name, run_dir in runs.items():
+        s = json.loads((run_dir / "summary.json").read_text())
+        tb = curves[name] = scalars(run_dir)
+        print(f"\n{name}: eval curve {[(st, round(r, 1)) for st, r in s['eval_curve']]}, final "
+              f"{s['eval_return_mean']:.1f} +- {s['eval_return_std']:.1f}, wall {s['wall_time_s'] / 60:.1f} min")  # fmt: skip
+        print(f"{'key':<28} " + " ".join(f"{st:>9}" for st, _ in tb["losses/reward_loss"]))
+        for k in KEYS:
+            if k in tb:
+                print(f"{k:<28} " + " ".join(f"{v:>9.3g}" for _, v in tb[k]))
+    if cli.figure:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, 4, figsize=(14, 3))
+        for name, tb in curves.items():
+            for ax, k in zip(axes, ("losses/reward_loss", "losses/kl_div", "losses/lagrange_multiplier")):
+                ax.plot(*zip(*tb[k]), marker="o", ms=3, label=name)
+                ax.set(title=k, xlabel="env steps")
+            axes[3].plot(*zip(*tb["eval/episodic_return"]), marker="o", label=name)
+        axes[1].axhline(3.0, color="k", ls=":", lw=1, label="target KL")
+        axes[2].set_yscale("log")
+        if random_returns:
+            axes[3].axhline(np.mean(random_returns), color="gray", ls="--", label="random policy")
+        axes[3].set(title="eval/episodic_return", xlabel="env steps")
+        for ax in axes:
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        Path(cli.figure).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(cli.figure, dpi=110)
+        print(f"wrote {cli.figure}")
