@@ -403,7 +403,7 @@ class RSSM(nn.Module):
         """The deterministic update (RePo's compute_belief); returns the new belief and the query h (None in RePo)."""
         if self.query is None:
             return self.gru(F.elu(self.fc_input(torch.cat([state, action], -1))), belief), None
-        query_in = [belief, state, action] if self.query_sees_belief else [state, action]  # PLSM
+        query_in = [belief, state, action] if self.query_sees_belief else [state, action]  # PLSM: what f sees
         h = self.query(torch.cat(query_in, -1))  # PLSM: h = f(s, a)
         return self.gru(F.elu(self.fc_input(torch.cat([h, action], -1))), belief), h  # PLSM: GRU(elu(W [h, a]), b)
 
