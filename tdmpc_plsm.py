@@ -709,8 +709,9 @@ if __name__ == "__main__":
         returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video)
         eval_curve, skipped = [[global_step, float(np.mean(returns))]], 0
     else:
-        optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
-        pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate)
+        # fused Adam: one kernel over all parameters (about 4% of an update on a CPU), the same algorithm
+        optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate, fused=True)
+        pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate, fused=True)
         capacity = max(1, min(args.buffer_size, args.total_timesteps) // args.episode_length)
         buffer = ReplayBuffer(capacity, ep_len, env.obs_dim, env.action_dim, args.horizon, args.per_alpha, args.per_beta,
                               device)  # fmt: skip

@@ -3,6 +3,7 @@
     python benchmarks/cwm_benchmarks.py datagen    # generation time, peak memory and disk size of each default dataset
     python benchmarks/cwm_benchmarks.py train      # training throughput (transitions/s), paper CNN and small extractor
     python benchmarks/cwm_benchmarks.py eval       # evaluation time and peak memory at 10,000 eval episodes
+    python benchmarks/cwm_benchmarks.py checkpoint # checkpoint.pt size and write time at the default config
 
 Each measurement runs in a fresh subprocess (peak RSS is that process's own) with a fresh data cache.
 """
@@ -58,7 +59,7 @@ def python(code: str) -> list[float]:
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["datagen", "train", "eval"])
+    p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint"])
     a = p.parse_args()
     import torch
 
@@ -82,6 +83,25 @@ if __name__ == "__main__":
                                 "--data-dir", d, "--run-dir", str(run)], check=True, capture_output=True)  # fmt: skip
                 sps = json.loads((run / "summary.json").read_text())["sps"]
                 print(f"| {encoder} | 512 | {sps:.0f} |", flush=True)
+    elif a.what == "checkpoint":  # the state --checkpoint-freq writes, at the default config (paper CNN, shapes)
+        sys.path.insert(0, str(ROOT))
+        import time
+        from dataclasses import asdict
+
+        import cwm_plsm as C
+
+        args = C.resolve_defaults(C.Args(env="shapes"))
+        enc, tr = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
+        opt = C.make_optimizer(enc, tr, args)
+        enc(torch.zeros(8, 3, 50, 50, dtype=torch.uint8)).pow(2).mean().backward()
+        opt.step()  # so that Adam holds its moments
+        state = {"args": asdict(args), "encoder": enc.state_dict(), "transition": tr.state_dict(),
+                 "optimizer": opt.state_dict(), "rng": C.rng_state()}  # fmt: skip
+        with tempfile.TemporaryDirectory() as d:
+            path = Path(d) / "checkpoint.pt"
+            t = time.perf_counter()
+            C.save_checkpoint(path, state)
+            print(f"checkpoint.pt (shapes, paper CNN): {path.stat().st_size / 2**20:.1f} MiB, {time.perf_counter() - t:.2f} s")
     else:
         print(
             "| encoder | evaluate(), 10,000 episodes, h = 1, 5, 10 (s) | ranking alone, 10,000 x 10,000 (s) "

@@ -125,9 +125,9 @@ def median_time(fn, repeats: int, device) -> float:
     return statistics.median(times)
 
 
-def time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, repeats, device) -> tuple[float, float]:
-    optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate)
-    pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate)
+def time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, repeats, device, fused) -> tuple[float, float]:
+    optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate, fused=fused)  # tdmpc_plsm.py: fused
+    pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate, fused=fused)
     t_plan = median_time(lambda: T.plan(model, obs, None, args.horizon, 0.05, args, True, value_fn)[0].cpu(), repeats, device)
     t_upd = median_time(lambda: T.update(model, target, optim, pi_optim, buf, args, 0, loss_fn), repeats, device)
     return t_plan, t_upd
@@ -207,7 +207,8 @@ if __name__ == "__main__":
         if cli.compile:
             variants.append(("compiled", torch.compile(T.estimate_value), torch.compile(T.model_loss)))
         for variant, value_fn, loss_fn in variants:
-            t_plan, t_upd = time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, cli.repeats, device)
+            t_plan, t_upd = time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, cli.repeats, device,
+                                                 fused=variant != "reference")  # fmt: skip
             rows.append((("plsm" if plsm else "tdmpc"), variant, t_plan, t_upd, f_plan, f_update, args.action_repeat))
     peak = max(peak_before, matmul_peak(device))
     print(f"\nfp32 matmul peak (2048^2 @ 2048^2), best of before/after: {peak / 1e9:.0f} GFLOP/s")
