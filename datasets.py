@@ -688,8 +688,9 @@ def wall(num_episodes=1000, episode_length=20, grid=10, cell=4, seed=1, data_dir
 # ---------------------------------------------------------------------------------------------------------------
 # Background videos for distracting DeepMind Control (repo_plsm.py; docs: docs/repo_plsm.md#backgrounds)
 # ---------------------------------------------------------------------------------------------------------------
-# A background source is a list of grayscale uint8 videos, each of shape (T, H, W). repo_plsm.py pastes one frame
-# per agent step into the pixels that MuJoCo's segmentation rendering marks as skybox or floor. The sources:
+# A background source is a list of grayscale uint8 videos, each of shape (T, H, W). repo_plsm.py advances the video
+# one frame per env step (as RePo and the Distracting Control Suite) and pastes the current frame into the pixels
+# that MuJoCo's segmentation rendering marks as skybox or floor. The sources:
 # procedural (generated here, deterministic, cached), davis (a DAVIS 2017 JPEGImages/480p folder, the paper's
 # setting) and folder (any folder of videos or image sequences). Nothing is downloaded.
 

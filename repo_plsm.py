@@ -145,13 +145,13 @@ class Args:
     """episodes per evaluation (the paper: 15), with the policy's mode"""
 
     # PLSM specific arguments
-    plsm: bool = True
+    plsm: bool = True  # PLSM:
     """PLSM: the GRU input is built from a query h = f(s, a) with beta * ||h||^2; --no-plsm is the original RePo"""
-    beta: float = 1e-7
+    beta: float = 1e-7  # PLSM:
     """weight of the PLSM regulariser beta * ||h||^2 (the paper: 1e-7 on every task)"""
-    query_dim: int = 30
+    query_dim: int = 30  # PLSM:
     """|h|, the query network's output size"""
-    query_sees_belief: bool = False
+    query_sees_belief: bool = False  # PLSM:
     """let the query also see the deterministic belief, h = f(b, s, a); default h = f(s, a)"""
 
 
@@ -239,7 +239,7 @@ def composite(rgb: np.ndarray, mask: np.ndarray, frame: np.ndarray) -> np.ndarra
 
 class DistractingDMC:
     """A DMC task from 64x64 pixels (camera 2 for quadruped, else 0; actions in [-1, 1]), with action repeat, a step
-    limit, and a grayscale video background: a random video and start frame per episode, one frame per agent step.
+    limit, and a grayscale video background: a random video and start frame per episode, one frame per env step.
     Rendering happens once per agent step, after the last repeat. Observations are uint8 (3, 64, 64)."""
 
     def __init__(self, name: str, seed: int, videos: list, action_repeat: int, episode_length: int, size: int = 64):
@@ -282,7 +282,7 @@ class DistractingDMC:
             self.t += 1
             if ts.last() or self.t >= self.limit:
                 break
-        self.frame += 1
+        self.frame += self.t - start  # one video frame per env step, as RePo's DMCEnv and the Distracting Control Suite
         obs = np.ascontiguousarray(self.render().transpose(2, 0, 1))
         return obs, reward, ts.last() or self.t >= self.limit, self.t - start
 
@@ -389,7 +389,7 @@ class RSSM(nn.Module):
                  query_sees_belief: bool):  # fmt: skip
         super().__init__()
         self.stoch, self.query_sees_belief, self.query = stoch, query_sees_belief, None
-        if plsm:
+        if plsm:  # PLSM:
             query_in = stoch + action_dim + (deter if query_sees_belief else 0)  # PLSM: the query's input
             self.query = mlp(query_in, hidden, 1, query_dim)  # PLSM: query network h = f(s, a)
             self.fc_input = nn.Linear(query_dim + action_dim, deter)  # PLSM: the GRU input is built from (h, a)
@@ -401,7 +401,7 @@ class RSSM(nn.Module):
 
     def belief_step(self, belief, state, action) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The deterministic update (RePo's compute_belief); returns the new belief and the query h (None in RePo)."""
-        if self.query is None:
+        if self.query is None:  # PLSM: RePo's input, W [s, a]
             return self.gru(F.elu(self.fc_input(torch.cat([state, action], -1))), belief), None
         query_in = [belief, state, action] if self.query_sees_belief else [state, action]  # PLSM: what f sees
         h = self.query(torch.cat(query_in, -1))  # PLSM: h = f(s, a)
@@ -540,7 +540,7 @@ def model_losses(wm: WorldModel, log_lagrange, obs, actions, rewards, dones, arg
     if wm.decoder is not None:  # a probe: trained on detached features, its gradient stops there
         recon = wm.decoder(feat.detach().flatten(0, 1))
         terms["probe_obs_loss"] = -Normal(recon, 1.0).log_prob(x).sum((1, 2, 3)).mean()
-    if post["h"] is not None:
+    if post["h"] is not None:  # PLSM:
         terms["plsm_reg"] = args.beta * post["h"].pow(2).sum(-1).mean()  # PLSM: beta * ||h||^2
         stats["h_norm"] = post["h"].detach().norm(dim=-1).mean()  # PLSM: how much the query still carries
     return terms, stats, (post["belief"].detach().flatten(0, 1), post["state"].detach().flatten(0, 1))

@@ -134,9 +134,9 @@ class Args:
     """prioritized replay's importance-weight exponent (fixed, as tdmpc)"""
 
     # PLSM specific arguments
-    plsm: bool = True
+    plsm: bool = True  # PLSM:
     """PLSM dynamics z' = z + d(f(z, a), a) with beta * ||h||^2; --no-plsm is TD-MPC's absolute z' = d(z, a)"""
-    beta: float | None = None
+    beta: float | None = None  # PLSM:
     """weight of the PLSM regulariser beta * ||h||^2; default 0.1, and 0.001 for humanoid (the paper's choices)"""
 
 
@@ -377,11 +377,11 @@ class TOLD(nn.Module):
     def __init__(self, obs_dim: int, act_dim: int, args: Args):
         super().__init__()
         L, M = args.latent_dim, args.mlp_dim
-        self.plsm = args.plsm
+        self.plsm = args.plsm  # PLSM:
         self._encoder = mlp(obs_dim, args.enc_dim, L, depth=2)
         # the dynamics d(z, a) (PLSM: the query f(z, a), |h| = |z|) and the reward R(z, a) read the same x = (z, a)
         self._next = Heads(L + act_dim, M, (L, 1), zero_last=(1,))
-        if args.plsm:
+        if args.plsm:  # PLSM:
             self._dynamics = mlp(L + act_dim, M, L)  # PLSM: d(h, a), the size of TD-MPC's dynamics network
         self._pi = mlp(L, M, act_dim)
         self._Q = Heads(L + act_dim, M, (1, 1), ln_tanh=True, zero_last=(0, 1))
@@ -393,7 +393,7 @@ class TOLD(nn.Module):
         """(z', reward, h): the one place that PLSM changes. h is None for TD-MPC."""
         x = torch.cat([z, a], dim=-1)
         out, reward = self._next(x)
-        if not self.plsm:
+        if not self.plsm:  # PLSM: TD-MPC's absolute z' = d(z, a)
             return out, reward, None
         h = out  # PLSM: the query h = f(z, a)
         return z + self._dynamics(torch.cat([h, a], dim=-1)), reward, h  # PLSM: z' = z + d(h, a)
@@ -473,7 +473,7 @@ def model_loss(model: TOLD, target: TOLD, batch, args: Args):
         z, r, h = model.next(z, action[t])
         zs.append(z)
         rewards.append(r)
-        hs.append(h)
+        hs.append(h)  # PLSM: the queries of the rollout
     with torch.no_grad():
         nobs = next_obs[:H].flatten(0, 1)
         next_z = target.h(nobs).view(H, B, -1)  # consistency against the target encoder
@@ -491,13 +491,13 @@ def model_loss(model: TOLD, target: TOLD, batch, args: Args):
     total = (args.consistency_coef * terms["consistency_loss"].clamp(max=1e4)
              + args.reward_coef * terms["reward_loss"].clamp(max=1e4)
              + args.value_coef * terms["value_loss"].clamp(max=1e4))  # fmt: skip
-    if args.plsm:
+    if args.plsm:  # PLSM:
         terms["plsm_reg"] = (rho * torch.stack(hs).pow(2).sum(-1, keepdim=True)).sum(0)  # PLSM: ||h||^2 per step
         total = total + args.beta * terms["plsm_reg"].clamp(max=1e4)  # PLSM: same rho, PER weights and 1/H as the rest
     weighted = (total[:, 0] * weights).mean()  # per-sample importance weights (see docs: tdmpc's published runs had none)
     stats = {k: v.detach().mean() for k, v in terms.items()}
     stats["z_norm"] = zs[0].detach().norm(dim=-1).mean()
-    if args.plsm:
+    if args.plsm:  # PLSM:
         stats["h_norm"] = hs[0].detach().norm(dim=-1).mean()  # PLSM: how much state the query still carries
     return weighted, priority, stats, torch.stack(zs).detach()
 

@@ -331,7 +331,7 @@ def test_resume_after_sigkill_gives_the_same_numbers(data_dir, run_script, tmp_p
     flags = ["--env", "shapes", "--encoder", "small", "--train-episodes", "4", "--eval-episodes", "40", "--batch-size", "64",
              "--hidden-dim", "64", "--epochs", "20"]  # fmt: skip
     run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "whole"))
-    env = {**os.environ, "PLSM_DATA_DIR": str(data_dir)}
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir)}  # as run_script: the same thread count
     cut = tmp_path / "cut"
     cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), *flags, "--checkpoint-freq", "1", "--run-dir", str(cut)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -91,7 +91,7 @@ def test_video_sampled_per_episode_and_advances_each_step():
             assert taken == 2  # action repeat: two env steps per agent step
         assert env.t == 6 and len(values) == 4  # the episode ends at --episode-length env steps
         assert len({v // 50 for v in values}) == 1  # one video per episode
-        assert all((a % 50 + 1) % 40 == b % 50 for a, b in zip(values, values[1:]))  # one frame per agent step
+        assert all((a % 50 + 2) % 40 == b % 50 for a, b in zip(values, values[1:]))  # one frame per env step
         starts.append(values[0])
     assert len({v // 50 for v in starts}) > 1 and len(set(starts)) == 6  # sampled anew per episode
     a, b = (R.DistractingDMC("cartpole-swingup", 3, videos, 2, 6) for _ in range(2))
