@@ -668,7 +668,8 @@ if __name__ == "__main__":
         for p in (*target_q.parameters(), *spr_target.parameters()):
             p.requires_grad_(False)
         q_pairs, spr_pairs = target_pairs(model, target_q, spr_target)
-        optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+        # fused Adam: one kernel over all parameters, the same algorithm
+        optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
         learner = {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
         buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), args.pri_alpha)
 

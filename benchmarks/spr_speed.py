@@ -61,7 +61,7 @@ def bench_update(plsm: bool, device: torch.device, iters: int) -> dict:
     target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
     q_pairs, spr_pairs = S.target_pairs(model, target_q, spr_target)
     learner = {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
-    optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps)
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)  # as spr_plsm.py
     support = torch.linspace(args.v_min, args.v_max, args.n_atoms, device=device)
     buf = filled_buffer()
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
