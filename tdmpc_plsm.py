@@ -495,7 +495,7 @@ def model_loss(model: TOLD, target: TOLD, batch, args: Args):
         terms["plsm_reg"] = (rho * torch.stack(hs).pow(2).sum(-1, keepdim=True)).sum(0)  # PLSM: ||h||^2 per step
         total = total + args.beta * terms["plsm_reg"].clamp(max=1e4)  # PLSM: same rho, PER weights and 1/H as the rest
     weighted = (total[:, 0] * weights).mean()  # per-sample importance weights (see docs: tdmpc's published runs had none)
-    stats = {k: v.detach().mean() for k, v in terms.items()}
+    stats = {k: v.detach().mean() * (args.beta if k == "plsm_reg" else 1) for k, v in terms.items()}  # as added
     stats["z_norm"] = zs[0].detach().norm(dim=-1).mean()
     if args.plsm:  # PLSM:
         stats["h_norm"] = hs[0].detach().norm(dim=-1).mean()  # PLSM: how much state the query still carries
