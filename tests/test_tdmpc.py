@@ -17,7 +17,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 os.environ.setdefault("MUJOCO_GL", "disable")
 import tdmpc_plsm as T  # noqa: E402
 
-# a few thousand env steps, with tiny seeding, batch and planning: about 10 s on 2 cores
+# a few thousand env steps, with tiny seeding, batch and planning: 10-20 s on 2 cores
 TINY = ["--env", "cartpole-swingup", "--total-timesteps", "3200", "--learning-starts", "800", "--episode-length", "400",
         "--eval-freq", "1600", "--eval-episodes", "1", "--batch-size", "32", "--num-samples", "32", "--num-elites", "8",
         "--iterations", "2", "--mlp-dim", "64", "--enc-dim", "32", "--latent-dim", "16"]  # fmt: skip
