@@ -46,7 +46,9 @@ class Args:
     save_model: bool = False
     """save the TOLD model to {run_dir}/model.pt at the end"""
     eval_only: bool = False
-    """only evaluate the model in --checkpoint (no training)"""
+    """only evaluate the model in --checkpoint (no training). It plans with the checkpoint's settings; of the other
+    flags only run control (seed, --eval-episodes, --episode-length, --run-dir, --capture-video, --cuda, --compile) is
+    read"""
     checkpoint: str | None = None
     """a model.pt to evaluate with --eval-only"""
     checkpoint_freq: int = 0
@@ -79,8 +81,9 @@ class Args:
     """evaluate every N env steps (and at the end)"""
     eval_episodes: int = 15
     """episodes per evaluation (the paper: 15; tdmpc: 10)"""
-    buffer_size: int = 1_000_000
-    """replay capacity in env steps (tdmpc keeps every step of the run, up to 1M agent steps)"""
+    buffer_size: int | None = None
+    """replay capacity in env steps; default 1M agent steps (1M x action repeat env steps): tdmpc keeps every step of
+    the run, up to 1M agent steps"""
 
     # Algorithm specific arguments (tdmpc:cfgs/default.yaml)
     batch_size: int | None = None
@@ -149,6 +152,10 @@ TASK_DEFAULTS = {
     "dog": {"action_repeat": 2, "latent_dim": 100, "iterations": 8, "batch_size": 2048, "learning_rate": 3e-4},
 }
 BASE_DEFAULTS = {"action_repeat": 4, "latent_dim": 50, "iterations": 6, "batch_size": 512, "learning_rate": 1e-3, "beta": 0.1}
+# what --eval-only reads from the command line; everything else comes from the checkpoint, so it plans as the run did
+EVAL_FROM_CLI = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
+                 "capture_video", "run_dir", "save_model", "eval_only", "checkpoint", "checkpoint_freq",
+                 "checkpoint_buffer", "resume", "skip_nonfinite", "compile", "episode_length", "eval_episodes")  # fmt: skip
 # arguments a resumed run may change; any other difference is refused, since it would change the run
 RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_freq", "checkpoint_buffer", "resume", "run_dir", "track",
                      "wandb_project_name", "wandb_entity", "save_model", "capture_video", "cuda", "compile")  # fmt: skip
@@ -179,7 +186,14 @@ def resolve_defaults(args: Args) -> Args:
             setattr(args, k, v)
     if args.learning_starts is None:
         args.learning_starts = 5000 * args.action_repeat
+    if args.buffer_size is None:
+        args.buffer_size = 1_000_000 * args.action_repeat
     return args
+
+
+def replay_capacity(args: Args) -> int:
+    """whole episodes the replay buffer holds"""
+    return max(1, min(args.buffer_size, args.total_timesteps) // args.episode_length)
 
 
 def check_args(args: Args) -> None:
@@ -201,6 +215,11 @@ def check_args(args: Args) -> None:
                         f"{args.action_repeat} and longer than --horizon {args.horizon} agent steps")  # fmt: skip
     if args.buffer_size < args.episode_length:
         problems.append(f"--buffer-size {args.buffer_size} must hold one episode ({args.episode_length} env steps)")
+    elif not args.eval_only and replay_capacity(args) * (args.episode_length // args.action_repeat - args.horizon) < (
+        args.batch_size
+    ):  # a full buffer samples without replacement, from the steps that can start a window
+        problems.append(f"--buffer-size {args.buffer_size} (with --total-timesteps {args.total_timesteps}) holds fewer "
+                        f"windows than --batch-size {args.batch_size}")  # fmt: skip
     if args.num_elites > args.num_samples + int(args.mixture_coef * args.num_samples):
         problems.append(f"--num-elites {args.num_elites} exceeds the sequences sampled per iteration")
     if not 0 < args.tau <= 1 or not 0 < args.discount <= 1 or not 0 < args.rho <= 1:
@@ -655,8 +674,9 @@ if __name__ == "__main__":
     os.environ.setdefault("MUJOCO_GL", "egl" if args.capture_video else "disable")  # before dm_control is imported
     if args.eval_only and args.checkpoint and Path(args.checkpoint).is_file():  # the model's shape comes from the file
         saved = read_checkpoint(args.checkpoint, ("args", "model", "plan_std", "global_step"))
-        for k in ("env", "plsm", "latent_dim", "mlp_dim", "enc_dim", "action_repeat", "horizon", "iterations"):
-            setattr(args, k, saved["args"][k])
+        for k, v in saved["args"].items():
+            if k not in EVAL_FROM_CLI:
+                setattr(args, k, v)
     args = resolve_defaults(args)
     check_args(args)
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
@@ -712,9 +732,8 @@ if __name__ == "__main__":
         # fused Adam: one kernel over all parameters (about 4% of an update on a CPU), the same algorithm
         optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate, fused=True)
         pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate, fused=True)
-        capacity = max(1, min(args.buffer_size, args.total_timesteps) // args.episode_length)
-        buffer = ReplayBuffer(capacity, ep_len, env.obs_dim, env.action_dim, args.horizon, args.per_alpha, args.per_beta,
-                              device)  # fmt: skip
+        buffer = ReplayBuffer(replay_capacity(args), ep_len, env.obs_dim, env.action_dim, args.horizon, args.per_alpha,
+                              args.per_beta, device)  # fmt: skip
         n_updates, skipped, eval_curve, returns, std_floor = 0, 0, [], [], 0.5
         if resumed:
             model.load_state_dict(resumed["model"])
@@ -748,6 +767,9 @@ if __name__ == "__main__":
                 ep_obs.append(obs)
                 ep_act.append(action)
                 ep_rew.append(reward)
+            if len(ep_act) != ep_len:  # an lqr task, or an --episode-length past the task's time limit
+                fail(f"an episode of {args.env} ended after {env.t} env steps, before --episode-length "
+                     f"{args.episode_length}; TD-MPC's replay needs episodes of one fixed length")  # fmt: skip
             global_step += args.episode_length
             buffer.add(torch.stack(ep_obs), torch.stack(ep_act), torch.tensor(ep_rew, device=device))
             episodic_return = float(sum(ep_rew))
@@ -758,9 +780,10 @@ if __name__ == "__main__":
             if global_step >= args.learning_starts:
                 first = global_step - args.episode_length < args.learning_starts
                 num_updates = args.learning_starts // AR if first and args.learning_starts else ep_len
+                base = args.learning_starts // AR if first else start  # tdmpc: update(buffer, step + i)
                 history = []
                 for i in range(num_updates):
-                    std_floor = linear_schedule(0.5, args.min_std, args.std_schedule_steps, start + i)
+                    std_floor = linear_schedule(0.5, args.min_std, args.std_schedule_steps, base + i)
                     stats = update(model, target, optim, pi_optim, buffer, args, n_updates, loss_fn)
                     n_updates += 1
                     if stats is None:

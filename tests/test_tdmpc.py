@@ -116,6 +116,29 @@ def test_plsm_term_present_or_absent(plsm):
         torch.testing.assert_close(weighted, without)
 
 
+def test_compiled_loss_and_value_match_eager():
+    """--compile wraps model_loss and estimate_value in torch.compile: same values and gradients as eager."""
+    args = tiny_args()
+    torch.manual_seed(0)
+    model = T.TOLD(5, 1, args)
+    target = copy.deepcopy(model).requires_grad_(False)
+    batch = filled_buffer(ep_len=10, episodes=3, capacity=3, horizon=3).sample(8)
+    results = []
+    for loss_fn in (T.model_loss, torch.compile(T.model_loss)):
+        model.zero_grad(set_to_none=True)
+        weighted, priority, stats, zs = loss_fn(model, target, batch, args)
+        weighted.backward()
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        results.append([weighted, priority, stats["plsm_reg"], zs, *grads])
+    eager, compiled = results
+    assert len(eager) == len(compiled) > 4
+    for a, b in zip(eager, compiled):
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+    z, actions = torch.randn(16, 8), torch.rand(3, 16, 1) * 2 - 1
+    torch.testing.assert_close(torch.compile(T.estimate_value)(model, z, actions, args),
+                               T.estimate_value(model, z, actions, args), rtol=1e-4, atol=1e-5)  # fmt: skip
+
+
 def test_plan_returns_bounded_actions_and_survives_nan_values():
     args = tiny_args()
     torch.manual_seed(0)
@@ -186,6 +209,7 @@ def test_task_defaults():
     d = T.resolve_defaults(T.Args(env="dog-run", beta=0.3, action_repeat=4))
     assert (d.batch_size, d.learning_rate, d.iterations, d.beta, d.action_repeat) == (2048, 3e-4, 8, 0.3, 4)
     assert T.resolve_defaults(T.Args(env="cartpole-swingup")).action_repeat == 8
+    assert T.resolve_defaults(T.Args(env="finger-spin")).buffer_size == 2_000_000  # tdmpc: 1M agent steps
 
 
 BAD_ARGS = [
@@ -198,6 +222,7 @@ BAD_ARGS = [
     ({"eval_episodes": 0}, "--eval-episodes must be > 0"),
     ({"episode_length": 1001}, "must be a multiple of --action-repeat"),
     ({"num_elites": 10_000}, "--num-elites 10000 exceeds"),
+    ({"buffer_size": 1000, "total_timesteps": 100_000}, "holds fewer windows than --batch-size 512"),
     ({"eval_only": True, "checkpoint": "/nonexistent/model.pt"}, "--eval-only needs --checkpoint"),
     ({"resume": True, "run_dir": "/nonexistent/run"}, r"--resume needs --run-dir holding a checkpoint.pt"),
 ]
@@ -231,6 +256,11 @@ def test_bad_inputs_from_the_command_line(run_script, tmp_path):
     (tmp_path / "run" / "checkpoint.pt").write_bytes(b"\x80truncated")
     line = bad_run(run_script, tmp_path, *TINY, "--resume", "--run-dir", str(tmp_path / "run"))
     assert "cannot read" in line and "corrupt, or not a checkpoint" in line
+    line = bad_run(run_script, tmp_path, *TINY, "--episode-length", "1200", "--run-dir", str(tmp_path / "long"))
+    assert line == (
+        "tdmpc_plsm.py: error: an episode of cartpole-swingup ended after 1000 env steps, before "
+        "--episode-length 1200; TD-MPC's replay needs episodes of one fixed length"
+    )  # DMC's time limit
 
 
 def read_scalars(run_dir: Path) -> dict:
@@ -259,6 +289,16 @@ def test_smoke_plsm(plsm_run):
         assert key in scalars and all(np.isfinite(scalars[key])), key
     assert len(scalars["charts/episodic_return"]) == 8 and scalars["charts/episodic_length"][0] == 400
     assert (plsm_run / "eval_curve.png").stat().st_size > 0
+
+
+def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
+    out = tmp_path / "check.png"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(plsm_run),
+                           str(plsm_run), "--out", str(out)], capture_output=True, text=True, check=True)  # fmt: skip
+    curve = json.loads((plsm_run / "summary.json").read_text())["eval_curve"]
+    rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1600 |") or line.startswith("| 3200 |")]
+    assert rows == [f"| {step} | {ret:.1f} | {ret:.1f} |  |" for step, ret in curve]  # no reference point this early
+    assert out.stat().st_size > 0
 
 
 def test_same_seed_same_numbers(run_script, plsm_run, tmp_path):
@@ -307,5 +347,7 @@ def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     assert proc.returncode == 0, proc.stderr
     e = json.loads((eval_dir / "summary.json").read_text())
     assert e["plsm"] is False and e["global_step"] == 3200 and len(e["eval_returns"]) == 2
-    assert e["args"]["latent_dim"] == 16  # the model's shape came from the checkpoint
+    assert e["args"]["latent_dim"] == 16  # the model's shape came from the checkpoint, and so did the planner's settings
+    assert (e["args"]["num_samples"], e["args"]["num_elites"], e["args"]["iterations"]) == (32, 8, 2)
+    assert e["args"]["episode_length"] == 160 and e["args"]["eval_episodes"] == 2  # run control from the command line
     assert (eval_dir / "videos" / "eval_3200.mp4").stat().st_size > 1000
