@@ -558,14 +558,20 @@ def update(model, target, optim, pi_optim, buffer, args: Args, n_updates: int, l
 
 
 # utilities
+def compact(history: list) -> list:
+    """The updates' stats as one tensor per term, without a host sync. Thousands of live 0-d tensors (the 5000 seeding
+    updates) fragment a CPU heap: RSS grew about 2-3 MB per update until the loop stacked them every 50 updates."""
+    return [{k: torch.cat([torch.atleast_1d(s[k]) for s in history]) for k in history[0]}]
+
+
 def episode_means(history: list, n_updates: int, global_step: int, checkpointing: bool) -> dict:
     """Mean of each logged term over an episode's updates, in one host sync. A non-finite term stops the run with one
     line naming the term and the update; the last checkpoint, written before it, stays on disk."""
-    stacked = {k: torch.stack([s[k] for s in history]) for k in history[0]}
+    stacked = compact(history)[0]
     bad = [k for k, v in stacked.items() if not torch.isfinite(v).all()]
     if bad:
         term = next((k for k in bad if k.endswith("_loss") or k == "plsm_reg"), bad[0])
-        first = n_updates - len(history) + int((~torch.isfinite(stacked[term])).nonzero()[0, 0])
+        first = n_updates - len(stacked[term]) + int((~torch.isfinite(stacked[term])).nonzero()[0, 0])
         kept = "checkpoint.pt holds the last good state" if checkpointing else "no checkpoint was written"
         fail(f"non-finite {term} at update {first} (by global_step {global_step}); {kept}")
     return {k: v.mean().item() for k, v in stacked.items()}
@@ -791,6 +797,8 @@ if __name__ == "__main__":
                         writer.add_scalar("charts/skipped_updates", skipped, global_step)  # rare: logged when it happens
                         continue
                     history.append(stats)
+                    if len(history) > 50:
+                        history = compact(history)
                 if history:
                     means = episode_means(history, n_updates, global_step, args.checkpoint_freq > 0)
                     for k, v in means.items():

@@ -1,7 +1,7 @@
 """The CPU learning check of tdmpc_plsm.py: plot runs' eval curves against the reference's; prints the points.
 
     python tdmpc_plsm.py --env cartpole-swingup --total-timesteps 100000 --eval-freq 20000 --eval-episodes 5 \\
-        --checkpoint-freq 20000 --run-dir runs/learn_cartpole_plsm        # about 1.7 h on 2 idle cores
+        --checkpoint-freq 20000 --run-dir runs/learn_cartpole_plsm        # about 1.5 h on 2 idle cores
     python tdmpc_plsm.py --env cartpole-swingup --total-timesteps 100000 --eval-freq 20000 --eval-episodes 5 \\
         --checkpoint-freq 20000 --run-dir runs/learn_cartpole_tdmpc --no-plsm
     python benchmarks/tdmpc_learning_check.py runs/learn_cartpole_plsm runs/learn_cartpole_tdmpc \\
