@@ -174,9 +174,10 @@ def test_update_skips_nonfinite_loss_and_stops_with_one_line():
     stats = T.update(model, target, optim, pi_optim, buf, replace(args, skip_nonfinite=False), 0)
     with pytest.raises(SystemExit, match=r"non-finite (reward_loss|total_loss|value_loss) at update 7"):
         T.episode_means([{"reward_loss": torch.tensor(1.0)}] * 2 + [stats], 8, 400, False)
-    history = [{k: torch.tensor(1.0) for k in stats}] * 2
+    history = [{k: torch.tensor(v) for k in stats} for v in (1.0, 4.0)]
     compacted = T.compact(history)  # what the loop does every 50 updates: same means, same index
-    assert T.episode_means(compacted, 2, 400, False) == T.episode_means(history, 2, 400, False)
+    assert all(v.tolist() == [1.0, 4.0] for v in compacted[0].values())
+    assert T.episode_means(compacted + history, 4, 400, False) == {k: 2.5 for k in stats}
     with pytest.raises(SystemExit, match=r"non-finite (reward_loss|total_loss|value_loss) at update 7"):
         T.episode_means(compacted + [stats], 8, 400, False)
 
