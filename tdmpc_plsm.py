@@ -480,7 +480,10 @@ def plan(model: TOLD, obs: torch.Tensor, prev_mean: torch.Tensor | None, horizon
 
 
 def model_loss(model: TOLD, target: TOLD, batch, args: Args):
-    """tdmpc's TDMPC.update loss: per-sample (B,) weighted sum over the horizon, priorities, terms, detached latents.
+    """tdmpc's TDMPC.update loss: (weighted loss, priorities, logged means, detached latents, per-sample terms).
+
+    The per-sample terms are the (B, 1) tensors the weighted loss is made of, and the TD targets (H, B, 1): what the
+    reference-fixture tests compare with tdmpc's own locals.
 
     The TD targets and the target encoder's latents of all H steps are computed in one batch, and the online Q of the
     rolled-out latents after the rollout: the same values as tdmpc's step-by-step loop, as bigger matmuls."""
@@ -518,7 +521,7 @@ def model_loss(model: TOLD, target: TOLD, batch, args: Args):
     stats["z_norm"] = zs[0].detach().norm(dim=-1).mean()
     if args.plsm:  # PLSM:
         stats["h_norm"] = hs[0].detach().norm(dim=-1).mean()  # PLSM: how much state the query still carries
-    return weighted, priority, stats, torch.stack(zs).detach()
+    return weighted, priority, stats, torch.stack(zs).detach(), {**terms, "total": total, "td_target": td}
 
 
 def policy_loss(model: TOLD, zs: torch.Tensor, args: Args) -> torch.Tensor:
@@ -529,11 +532,18 @@ def policy_loss(model: TOLD, zs: torch.Tensor, args: Args) -> torch.Tensor:
     return -(q * args.rho ** torch.arange(H1, device=zs.device, dtype=zs.dtype)).sum()
 
 
+def make_optimizers(model: TOLD, args: Args) -> tuple[torch.optim.Adam, torch.optim.Adam]:
+    """tdmpc's two Adams: the model's over every parameter and the policy's; fused (one kernel over all parameters,
+    about 4% of an update on a CPU), the same algorithm."""
+    optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate, fused=True)
+    return optim, torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate, fused=True)
+
+
 def update(model, target, optim, pi_optim, buffer, args: Args, n_updates: int, loss_fn=model_loss):
     """One TD-MPC update: the model step, priorities, the policy step with Q frozen, and the target EMA every
     --update-freq updates. Returns the stats as tensors (no host sync unless --skip-nonfinite)."""
     batch = buffer.sample(args.batch_size)
-    weighted, priority, stats, zs = loss_fn(model, target, batch, args)
+    weighted, priority, stats, zs, _ = loss_fn(model, target, batch, args)
     if args.skip_nonfinite and not torch.isfinite(weighted):
         return None
     optim.zero_grad(set_to_none=True)
@@ -735,9 +745,7 @@ if __name__ == "__main__":
         returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video)
         eval_curve, skipped = [[global_step, float(np.mean(returns))]], 0
     else:
-        # fused Adam: one kernel over all parameters (about 4% of an update on a CPU), the same algorithm
-        optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate, fused=True)
-        pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate, fused=True)
+        optim, pi_optim = make_optimizers(model, args)
         buffer = ReplayBuffer(replay_capacity(args), ep_len, env.obs_dim, env.action_dim, args.horizon, args.per_alpha,
                               args.per_beta, device)  # fmt: skip
         n_updates, skipped, eval_curve, returns, std_floor = 0, 0, [], [], 0.5

@@ -108,7 +108,7 @@ def reference_loss(model, target, batch, args):
     total = args.consistency_coef * cons.clamp(max=1e4) + args.reward_coef * rew.clamp(max=1e4)
     total = total + args.value_coef * val.clamp(max=1e4) + (args.beta * reg.clamp(max=1e4) if args.plsm else 0)
     stats = {"consistency_loss": cons.detach().mean()}
-    return (total[:, 0] * weights).mean(), prio.detach(), stats, torch.stack(zs)
+    return (total[:, 0] * weights).mean(), prio.detach(), stats, torch.stack(zs), {}  # as model_loss: no per-sample terms
 
 
 def median_time(fn, repeats: int, device) -> float:

@@ -101,7 +101,7 @@ def test_plsm_term_present_or_absent(plsm):
     torch.manual_seed(3)
     batch = buf.sample(8)
     torch.manual_seed(4)
-    weighted, priority, stats, zs = T.model_loss(model, target, batch, args)
+    weighted, priority, stats, zs, _ = T.model_loss(model, target, batch, args)
     assert ("plsm_reg" in stats) == plsm and ("h_norm" in stats) == plsm
     assert priority.shape == (8, 1) and zs.shape == (4, 8, 8) and torch.isfinite(weighted)
     torch.manual_seed(4)
@@ -126,7 +126,7 @@ def test_compiled_loss_and_value_match_eager():
     results = []
     for loss_fn in (T.model_loss, torch.compile(T.model_loss)):
         model.zero_grad(set_to_none=True)
-        weighted, priority, stats, zs = loss_fn(model, target, batch, args)
+        weighted, priority, stats, zs, _ = loss_fn(model, target, batch, args)
         weighted.backward()
         grads = [p.grad for p in model.parameters() if p.grad is not None]
         results.append([weighted, priority, stats["plsm_reg"], zs, *grads])
