@@ -7,8 +7,23 @@ provenance, keys and tolerances. Each test maps the reference parameter names on
 written once, in the test), runs this repo's own loss and update code, and compares every stored output.
 """
 
+import ast
+import contextlib
+import copy
+import inspect
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
 import torch
+import torch.nn as nn
 from conftest import ROOT
+
+import repo_plsm
+import spr_plsm as S
+import tdmpc_plsm as T
 
 DATA = ROOT / "tests" / "data"
 
@@ -39,12 +54,6 @@ def compare(pairs: dict, tol: float, label: str) -> dict:
 # ---------------------------------------------------------------------------------------------------------------------
 # TD-MPC v1 (nicklashansen/tdmpc @ f4d85ec), one TDMPC.update, float64: the baseline and PLSM built on the reference
 # ---------------------------------------------------------------------------------------------------------------------
-import copy  # noqa: E402
-
-import pytest  # noqa: E402
-
-import tdmpc_plsm as T  # noqa: E402
-
 TDMPC_FIXTURES = {False: "tdmpc_v1_update.pt", True: "tdmpc_v1_plsm_update.pt"}
 TDMPC_TOL = 1e-12  # tests/data/README.md: float64, another layout reaches the same values up to rounding
 
@@ -215,3 +224,546 @@ def test_tdmpc_update_matches_reference(plsm, monkeypatch):
     pairs, out = run_tdmpc_fixture(plsm, monkeypatch)
     diffs = compare(pairs, TDMPC_TOL, TDMPC_FIXTURES[plsm])
     assert len([k for k in diffs if k.startswith("grad ")]) == len(out["grads"]) >= 32
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# SPR (mila-iqia/spr + rlpyt at SPR's pin), one optimize_agent update, float32
+#
+# SPR against its reference fixture, tests/data/spr_update.pt (README section 2): one `optimize_agent` update of
+# mila-iqia/spr + rlpyt, float32, tiny head (hidden 2), augmentation off. spr_plsm.py --no-plsm, loaded with the
+# reference parameters and noise and fed the stored batch, runs its own `update()` once; every stored output is then
+# compared at the README's tolerance, 1e-5 relative per tensor.
+#
+# The run goes through `update()` itself, with four things swapped from outside the script: the augmentation becomes
+# the reference's `--augmentation none` (obs / 255 only); `head.reset_noise()` loads the stored online epsilons instead
+# of drawing; `clip_grad_norm_` records the pre-clip gradients and norms before clipping; a profile hook reads the
+# locals of `compute_losses` when it returns (the per-sample terms, as the fixture's generator read the reference's).
+# ---------------------------------------------------------------------------------------------------------------------
+SPR_TOL = 1e-5  # README "Tolerances": float32, 1e-5 relative per tensor
+
+# Reference module (src/models.py SPRCatDqnModel) -> this repo's SPRModel. The leaf names below a module (weight, bias,
+# weight_mu, weight_sigma, weight_epsilon, bias_*, running_mean, running_var, num_batches_tracked) are the same.
+SPR_MODULES = {
+    "conv.conv.0": "qnet.encoder.0",  # Conv2d(4, 32, 8, s4), ReLU
+    "conv.conv.2": "qnet.encoder.2",  # Conv2d(32, 64, 4, s2), ReLU
+    "conv.conv.4": "qnet.encoder.4",  # Conv2d(64, 64, 3, s1), ReLU, renormalize
+    "head.value.1": "qnet.head.value_hidden",  # NoisyLinear 3136 -> hidden
+    "head.value.3": "qnet.head.value_out",  # NoisyLinear hidden -> 51
+    "head.advantage_hidden.1": "qnet.head.adv_hidden",  # NoisyLinear 3136 -> hidden
+    "head.advantage_out": "qnet.head.adv_out",  # NoisyLinear hidden -> 4 * 51, action-major
+    "dynamics_model.network.0.net.0": "transition.network.0",  # Conv2dSame(68, 64, 3): zero padding 1
+    "dynamics_model.network.2": "transition.network.2",  # BatchNorm2d(64), train mode, after the ReLU
+    "dynamics_model.network.3.net.0": "transition.network.3",  # Conv2dSame(64, 64, 3)
+    "global_final_classifier.0": "predictor",  # Linear(2 hidden, 2 hidden)
+}
+# `head.advantage_bias` (51,) is zero and is added to every action's advantage, so the dueling mean cancels it: this
+# repo has no counterpart. The reference's reward predictor (loss weight 0, gradient exactly 0) and action embedding
+# (unused, no gradient) are not in the fixture's parameters, and this repo has neither.
+SPR_NO_COUNTERPART = ("head.advantage_bias",)
+
+
+def spr_repo_name(ref_name: str) -> str:
+    module, _, leaf = ref_name.rpartition(".")
+    return f"{SPR_MODULES[module]}.{leaf}"
+
+
+def spr_args(cfg: dict) -> S.Args:
+    """The script's Args for the fixture's config; the rest of the reference config is the script's fixed design."""
+    assert cfg["dueling"] and cfg["double_dqn"] and cfg["renormalize"] and cfg["classifier"] == "q_l1"
+    assert cfg["q_l1_type"] == ["value", "advantage"] and cfg["final_classifier"] == "linear" and cfg["norm_type"] == "bn"
+    assert cfg["dynamics_blocks"] == 0 and cfg["residual_tm"] == 0 and cfg["augmentation"] == ["none"]
+    assert cfg["t0_spr_loss_weight"] == cfg["reward_loss_weight"] == cfg["model_rl_weight"] == 0  # terms the repo drops
+    return S.Args(env="Breakout", plsm=False, batch_size=cfg["batch_size"], hidden_size=cfg["dqn_hidden_size"],
+                  jumps=cfg["jumps"], n_step=cfg["n_step"], gamma=cfg["discount"], n_atoms=cfg["n_atoms"],
+                  v_min=cfg["v_min"], v_max=cfg["v_max"], noisy_std=cfg["noisy_nets_std"],
+                  spr_weight=cfg["model_spr_weight"], momentum_tau=cfg["momentum_tau"],
+                  clip_grad_norm=cfg["clip_grad_norm"], learning_rate=cfg["optimizer"]["lr"],
+                  adam_eps=cfg["optimizer"]["eps"], pri_alpha=cfg["pri_alpha"], pri_beta0=cfg["pri_beta"])  # fmt: skip
+
+
+@contextlib.contextmanager
+def locals_at_return(code):
+    """Collect the locals of every frame running `code` as it returns (sys.setprofile, so nothing inside changes)."""
+    seen = {}
+
+    def hook(frame, event, arg):
+        if event == "return" and frame.f_code is code:
+            seen.update(frame.f_locals)
+
+    previous = sys.getprofile()
+    sys.setprofile(hook)
+    try:
+        yield seen
+    finally:
+        sys.setprofile(previous)
+
+
+def run_spr_fixture(spr_fx: dict, mutate=None) -> dict:
+    """Build spr_plsm's model and targets from the fixture and run the script's `update()` once on the stored batch.
+    `mutate(mp, model, learner)` may break one thing first (the mutation check); it gets the MonkeyPatch."""
+    args = spr_args(spr_fx["config"])
+    torch.manual_seed(0)  # the init is overwritten below; seeded only so that nothing depends on the global RNG
+    model = S.SPRModel(spr_fx["config"]["num_actions"], args)
+    ref_state = {**spr_fx["reference_params"], **spr_fx["reference_buffers"]}
+    # strict: the mapping covers every parameter and buffer of the repo's model, online noise and BN stats included
+    model.load_state_dict({spr_repo_name(k): v for k, v in ref_state.items() if k not in SPR_NO_COUNTERPART})
+    # as the script's main builds them; at the reference's first update both targets equal the online net, and only
+    # the Q target's NoisyNet epsilons differ
+    target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
+    for p in (*target_q.parameters(), *spr_target.parameters()):
+        p.requires_grad_(False)
+    for k, v in spr_fx["target_noise"].items():
+        target_q.get_buffer(spr_repo_name(k).removeprefix("qnet.")).copy_(v)
+    q_pairs, spr_pairs = S.target_pairs(model, target_q, spr_target)
+    learner = {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
+    optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
+    support, cpu = torch.linspace(args.v_min, args.v_max, args.n_atoms), torch.device("cpu")
+    b = spr_fx["batch"]
+    np_batch = {"idx": b["T_idxs"].numpy(), "obs": b["obs"].numpy(), "next_obs": b["next_obs"].numpy(),
+                "actions": b["actions"].numpy(), "dones": b["dones"].numpy().astype(np.float32),
+                "returns": b["returns"].numpy(), "done_n": b["done_n"].numpy().astype(np.float32),
+                "weights": b["is_weights"].numpy()}  # fmt: skip
+    names = {p: n for n, p in model.named_parameters()}
+    out = {"model_before": copy.deepcopy(model), "model": model, "learner": learner, "noise_draws": 0, "clip_calls": [],
+           "spr_loss": []}  # fmt: skip
+    real_clip, real_spr_loss = torch.nn.utils.clip_grad_norm_, S.spr_loss
+
+    def online_noise():  # the epsilons the reference's head.reset_noise() drew under noise_seed
+        out["noise_draws"] += 1
+        for k, v in spr_fx["reference_buffers"].items():
+            if k.endswith("_epsilon"):
+                model.get_buffer(spr_repo_name(k)).copy_(v)
+
+    def recording_clip(parameters, max_norm, *a, **kw):
+        parameters = list(parameters)
+        if not out["clip_calls"]:  # the first clip: every gradient is still the raw d total / d theta
+            out["grads"] = {names[p]: p.grad.clone() for p in model.parameters() if p.grad is not None}
+        norm = real_clip(parameters, max_norm, *a, **kw)
+        out["clip_calls"].append(([names[p] for p in parameters], norm, torch.linalg.vector_norm(
+            torch.stack([torch.linalg.vector_norm(p.grad) for p in parameters]))))  # fmt: skip
+        return norm
+
+    def recording_spr_loss(pred, target):
+        loss = real_spr_loss(pred, target)
+        out["spr_loss"].append(loss.detach().clone())
+        return loss
+
+    with pytest.MonkeyPatch.context() as mp:
+        if mutate is not None:
+            mutate(mp, model, learner)
+        mp.setattr(S, "augment", lambda x: x.float() / 255.0)  # --augmentation none: the transform is the identity
+        mp.setattr(model.qnet.head, "reset_noise", online_noise)
+        mp.setattr(torch.nn.utils, "clip_grad_norm_", recording_clip)
+        mp.setattr(S, "spr_loss", recording_spr_loss)
+        with locals_at_return(S.compute_losses.__code__) as seen:
+            out["priorities"], out["values"] = S.update(model, learner, optimizer, np_batch, args, support, cpu)
+    out["locals"], out["args"] = seen, args
+    return out
+
+
+@pytest.fixture(scope="module")
+def spr_fx():
+    return load("spr_update.pt")
+
+
+@pytest.fixture(scope="module")
+def spr_run(spr_fx):
+    return run_spr_fixture(spr_fx)
+
+
+def c51_pairs(spr_run: dict, ref: dict) -> dict:
+    L = spr_run["locals"]
+    return {"c51_loss_per_sample": (L["ce"], ref["c51_loss_per_sample"]),
+            "kl_priorities": (L["kl"], ref["kl_priorities"]),
+            "priorities_to_buffer": (torch.from_numpy(spr_run["priorities"]), ref["priorities_to_buffer"]),
+            "c51_loss_weighted_mean": (torch.tensor(spr_run["values"]["td"]), ref["c51_loss_weighted_mean"])}  # fmt: skip
+
+
+def spr_pairs(spr_run: dict, ref: dict) -> dict:
+    """The SPR outputs for k = 1..K. Row 0 of the reference's per-step tensors is the t0 term, which has weight 0 in
+    the reference config and which this repo does not compute; test_spr_fixture_t0_term checks it separately."""
+    L, K, w = spr_run["locals"], spr_run["args"].jumps, spr_run["args"].spr_weight
+    masked = ref["spr_loss_per_step_unmasked"][1:] * ref["nonterminals"][1:]  # (K, B)
+    pairs = {"spr_loss_per_step_unmasked[1:]": (spr_run["spr_loss"][0].T, ref["spr_loss_per_step_unmasked"][1:]),
+             "nonterminals[1:]": (L["nonterminal"].T, ref["nonterminals"][1:]),
+             "spr_loss_per_sample": (L["spr_k"].mean(1), ref["spr_loss_per_sample"]),
+             "model_spr_loss_weighted_mean": (torch.tensor(spr_run["values"]["spr"] / w), ref["model_spr_loss_weighted_mean"]),
+             "total_loss": (torch.tensor(spr_run["values"]["total"]), ref["total_loss"])}  # fmt: skip
+    for k in range(1, K + 1):  # the logged per-step values: the batch mean of the masked row k, no IS weights
+        pairs[f"spr_step{k} (logged)"] = (torch.tensor(spr_run["values"][f"spr_step{k}"]), masked[k - 1].mean())
+    return pairs
+
+
+def spr_grad_pairs(spr_run: dict, ref: dict) -> dict:
+    return {k: (spr_run["grads"][spr_repo_name(k)], g) for k, g in ref["grads"].items() if k not in SPR_NO_COUNTERPART}
+
+
+def spr_norm_pairs(spr_run: dict, ref: dict) -> dict:
+    (_, stem, _), (_, dynamics, _) = spr_run["clip_calls"]
+    return {"grad_norm_stem": (stem, ref["grad_norm_stem"]), "grad_norm_dynamics": (dynamics, ref["grad_norm_dynamics"])}
+
+
+def test_spr_fixture_c51_loss_and_priorities(spr_fx, spr_run):
+    compare(c51_pairs(spr_run, spr_fx["outputs"]), SPR_TOL, "SPR C51 and priorities")
+    assert spr_run["noise_draws"] == 1  # update() drew the online noise once, through head.reset_noise(), before the loss
+    # The pinned rlpyt's done_n is d_t alone, the textbook one any(d_t..d_{t+n-1}). This batch has no done in
+    # d_{t+1}..d_{t+n-1}, so both rules give the stored done_n: the fixture cannot tell them apart (README section 2).
+    b, n = spr_fx["batch"], spr_run["args"].n_step
+    raw = b["raw_dones_t_to_t_plus_n"]
+    assert torch.equal(raw[:, 0], b["done_n"]) and torch.equal(raw[:, :n].any(1), b["done_n"])
+
+
+def test_spr_fixture_spr_loss_and_total(spr_fx, spr_run):
+    compare(spr_pairs(spr_run, spr_fx["outputs"]), SPR_TOL, "SPR loss terms and total")
+    assert len(spr_run["spr_loss"]) == 1  # one spr_loss call over all K steps
+
+
+def test_spr_fixture_t0_term(spr_fx, spr_run):
+    """The reference computes an SPR term at t0 (the predictor on z_0's projection against the target's projection of
+    obs_t), masked by d_t and weighted 0. This repo drops it; the script's own blocks, at the update's z_0 and target
+    encoder, still give the reference's row 0 and its weighted mean."""
+    L, ref, w = spr_run["locals"], spr_fx["outputs"], spr_fx["batch"]["is_weights"]
+    # the online blocks before the Adam step; the SPR target was copied from them before the step
+    spr_target, qnet, predictor = (
+        spr_run["learner"]["spr_target"],
+        spr_run["model_before"].qnet,
+        spr_run["model_before"].predictor,
+    )
+    with torch.no_grad():
+        row0 = S.spr_loss(predictor(qnet.head.project(L["z0"])), spr_target.head.project(spr_target.latent(L["x0"])))
+    nonterminal0 = 1 - spr_fx["batch"]["dones"][:, 0].float()  # 1 - sign(cumsum(d_t..d_t))
+    compare({"spr_loss_per_step_unmasked[0]": (row0, ref["spr_loss_per_step_unmasked"][0]),
+             "nonterminals[0]": (nonterminal0, ref["nonterminals"][0]),
+             "t0_spr_loss_weighted_mean": ((row0 * nonterminal0 * w).mean(), ref["t0_spr_loss_weighted_mean"])},
+            SPR_TOL, "SPR t0 term (weight 0)")  # fmt: skip
+
+
+def test_spr_fixture_gradients(spr_fx, spr_run):
+    ref = spr_fx["outputs"]
+    compare(spr_grad_pairs(spr_run, ref), SPR_TOL, "SPR gradients before clipping")
+    model = spr_run["model"]
+    mapped = {spr_repo_name(k) for k in spr_fx["reference_params"] if k not in SPR_NO_COUNTERPART}
+    assert {n for n, _ in model.named_parameters()} == mapped and set(spr_run["grads"]) == mapped  # every one got a gradient
+    # head.advantage_bias: the dueling mean cancels it, so its reference gradient is rounding noise (~1e-9, against
+    # gradients of order 1), and leaving it out changes nothing else
+    assert ref["grads"]["head.advantage_bias"].abs().max() < 1e-8 * ref["grad_norm_stem"]
+    # the reference's zero-gradient reward predictor and gradient-less action embedding: no counterpart in this repo
+    assert all(v == 0 for v in ref["zero_grad_params"].values()) and ref["params_without_grad"]
+    assert not any(k.startswith(m) for k in (*ref["zero_grad_params"], *ref["params_without_grad"]) for m in SPR_MODULES)
+
+
+def test_spr_fixture_grad_norms_and_clipping(spr_fx, spr_run):
+    """Two groups clipped separately at 10, as the reference: the stem (encoder + head; the reference's also holds
+    advantage_bias, whose gradient is ~1e-9) and the transition (the reference's also holds the zero reward predictor).
+    The predictor is not clipped."""
+    compare(spr_norm_pairs(spr_run, spr_fx["outputs"]), SPR_TOL, "SPR pre-clip grad norms")
+    model, max_norm = spr_run["model"], spr_run["args"].clip_grad_norm
+    (stem_names, _, stem_after), (dyn_names, _, dyn_after) = spr_run["clip_calls"]
+    assert stem_names == [f"qnet.{n}" for n, _ in model.qnet.named_parameters()]
+    assert dyn_names == [f"transition.{n}" for n, _ in model.transition.named_parameters()]
+    assert spr_fx["outputs"]["grad_norm_stem"] > max_norm and spr_fx["outputs"]["grad_norm_dynamics"] > max_norm
+    assert rel_diff(stem_after, torch.tensor(max_norm)) < SPR_TOL and rel_diff(dyn_after, torch.tensor(max_norm)) < SPR_TOL
+    compare({f"predictor.{n} (after the step)": (p.grad, spr_fx["outputs"]["grads"][f"global_final_classifier.0.{n}"])
+             for n, p in model.predictor.named_parameters()}, SPR_TOL, "SPR predictor gradients, unclipped")  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# RePo (zchuning/repo @ c6c813f), one train_dynamics + train_actor_critic iteration, float64
+#
+# RePo reference fixtures (tests/data/README.md, section 3): repo_plsm.py's own modules, loaded with zchuning/repo's
+# parameters and fed its stored batch and Gaussian draws, run one training iteration (model, dual, actor, value) and
+# must reproduce every number the reference computed, at 1e-12 relative in float64.
+#
+# The training iteration is not copied here: the body of the script's own training loop (the `for _ in
+# range(args.train_steps)` block under `if __name__ == "__main__":`) is taken from the script's source and run once,
+# so the order of operations under test is the script's (model Adam step, dual step, imagination with the updated
+# model, actor step, value step). Only its inputs are replaced: the replay buffer hands out the fixture's batch,
+# `preprocess` is the fixture's float32 look-up table, and `torch.randn_like` / `torch.randn` return the stored draws.
+# ---------------------------------------------------------------------------------------------------------------------
+REPO_FIXTURES = ["repo_update.pt", "repo_plsm_update.pt"]
+REPO_TOL = 1e-12  # the README's tolerance for both RePo fixtures (this check measured 0 to 5e-16)
+
+# reference module -> (project module, its path inside it); parameter names (weight, bias, weight_ih, ...) are shared
+REPO_MAPPING = {
+    **{f"encoder.conv{i}": ("wm", f"encoder.convs.{2 * (i - 1)}") for i in range(1, 5)},
+    "transition_model.fc_embed_state_action": ("wm", "rssm.fc_input"),
+    "transition_model.rnn": ("wm", "rssm.gru"),
+    "transition_model.fc_embed_belief_prior": ("wm", "rssm.fc_prior.0"),
+    "transition_model.fc_state_prior": ("wm", "rssm.fc_prior.2"),
+    "transition_model.fc_embed_belief_posterior": ("wm", "rssm.fc_posterior.0"),
+    "transition_model.fc_state_posterior": ("wm", "rssm.fc_posterior.2"),
+    "transition_model.query.0": ("wm", "rssm.query.0"),  # PLSM: h = query([s, a])
+    "transition_model.query.2": ("wm", "rssm.query.2"),  # PLSM:
+    **{f"reward_model.fc{i}": ("wm", f"reward.{2 * (i - 1)}") for i in range(1, 5)},
+    **{f"value_model.fc{i}": ("value", str(2 * (i - 1))) for i in range(1, 5)},
+    **{f"actor_model.fc{i}": ("actor", f"net.{2 * (i - 1)}") for i in range(1, 6)},
+}
+
+# the reference's config key -> the project's Args field, for settings the project must take at their defaults
+REPO_DEFAULTS = {"gamma": "gamma", "gae_lambda": "gae_lambda", "action_ent_coef": "action_entropy", "target_kl": "target_kl",
+            "kl_alpha": "kl_balance", "init_beta": "init_lagrange", "beta_lr": "lagrange_lr", "model_lr": "model_lr",
+            "actor_lr": "actor_lr", "value_lr": "value_lr", "grad_clip_norm": "grad_clip"}  # fmt: skip
+
+
+def repo_project_name(ref_name: str) -> tuple[str, str]:
+    module, param = ref_name.rsplit(".", 1)
+    owner, path = REPO_MAPPING[module]
+    return owner, f"{path}.{param}"
+
+
+def repo_reference_params(fx: dict) -> dict:
+    """Every reference parameter in float64; the encoder is stored as int8 * 2^e (exact in float32 and float64)."""
+    encoder = {f"encoder.{n}": q.double() * 2.0 ** fx["encoder_exp2"][n] for n, q in fx["encoder_int8"].items()}
+    return {**fx["reference_params"], **encoder}
+
+
+def repo_args(cfg: dict) -> repo_plsm.Args:
+    """The README's mapping: the fixture's sizes; every other training setting at the project's defaults."""
+    plsm = {"beta": cfg["beta"], "query_dim": cfg["query_dim"]} if cfg["plsm"] else {}
+    args = repo_plsm.Args(plsm=cfg["plsm"], batch_size=cfg["batch_size"], chunk_length=cfg["chunk_size"],
+                          deter_size=cfg["belief_size"], stoch_size=cfg["state_size"], hidden_size=cfg["hidden_size"],
+                          horizon=cfg["horizon"], **plsm)  # fmt: skip
+    assert cfg["embedding_size"] == 1024 and cfg["latent_ent_coef"] == 0 and cfg["min_std"] == 0.1
+    assert cfg["kl_alpha"] == cfg["prior_train_steps"] / (cfg["prior_train_steps"] + 1)
+    return args
+
+
+def repo_training_loop_body():
+    """The script's training-loop body, compiled from its source with the script's file name and line numbers, to run
+    once: the `for _ in range(args.train_steps)` loop with range(1)."""
+    source = Path(inspect.getsourcefile(repo_plsm)).read_text()
+    loops = [node for node in ast.walk(ast.parse(source)) if isinstance(node, ast.For)
+             and ast.unparse(node.iter) == "range(args.train_steps)"]  # fmt: skip
+    assert len(loops) == 1, "repo_plsm.py no longer has exactly one `for _ in range(args.train_steps)` training loop"
+    loop = loops[0]
+    loop.iter = ast.copy_location(ast.parse("range(1)", mode="eval").body, loop.iter)
+    return compile(ast.fix_missing_locations(ast.Module(body=[loop], type_ignores=[])), repo_plsm.__file__, "exec")
+
+
+class RepoFixtureBuffer:
+    """Stands in for the replay buffer: hands out the fixture's time-major batch as the buffer would (numpy)."""
+
+    def __init__(self, batch: dict):
+        self.batch = batch
+
+    def sample(self, batch_size: int, length: int) -> tuple:
+        b = self.batch
+        assert (length, batch_size) == tuple(b["actions"].shape[:2]), "the loop asked for another batch shape"
+        return b["obs"].numpy(), b["actions"].numpy(), b["rewards"].numpy(), b["dones"].numpy()
+
+
+class NoiseQueue:
+    """The reference's Gaussian draws in its order, for torch.randn_like / torch.randn. The project does not draw
+    RePo's unused observe prior sample, so those entries are skipped; every other draw must have the stored shape."""
+
+    def __init__(self, fx: dict):
+        noise = fx["noise"]
+        self.draws = [(f"{key}[{step}]", noise[key] if noise[key].dim() == len(shape) else noise[key][step])
+                      for key, step, _, shape in fx["noise_draw_order"] if key != "observe_prior_unused"]  # fmt: skip
+
+    def randn_like(self, like: torch.Tensor, **_) -> torch.Tensor:
+        return self.next(like.shape, like.dtype)
+
+    def randn(self, *size, dtype=None, **_) -> torch.Tensor:
+        size = tuple(size[0]) if len(size) == 1 and not isinstance(size[0], int) else size
+        return self.next(torch.Size(size), dtype or torch.get_default_dtype())
+
+    def next(self, shape: torch.Size, dtype: torch.dtype) -> torch.Tensor:
+        assert self.draws, "the script drew more Gaussian noise than the reference"
+        name, eps = self.draws.pop(0)
+        assert eps.shape == shape, f"draw {name}: the script asked for {tuple(shape)}, the reference drew {tuple(eps.shape)}"
+        return eps.to(dtype)  # float16 values: exact in float64
+
+
+def run_repo_fixture(fx: dict, mutate=None) -> dict:
+    """One training iteration of the script on the fixture. Returns what it computed, recorded from outside: the loop
+    body's locals, the observe / imagination / head outputs (wrappers and forward hooks), the pre-clip norms and the
+    gradients. `mutate(namespace, monkeypatch)` may break something first (the mutation check)."""
+    args = repo_args(fx["config"])
+    action_dim = fx["config"]["action_dim"]
+    modules = {"wm": repo_plsm.WorldModel(args, action_dim),
+               "actor": repo_plsm.Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim),
+               "value": repo_plsm.mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1)}  # fmt: skip
+    states = {owner: {} for owner in modules}
+    for ref_name, p in repo_reference_params(fx).items():
+        owner, name = repo_project_name(ref_name)
+        states[owner][name] = p
+    for owner, m in modules.items():
+        m.double().load_state_dict(states[owner])  # strict: every project parameter comes from the reference
+    wm, actor, value = modules["wm"], modules["actor"], modules["value"]
+
+    rec = {"norms": []}
+    lut = fx["batch"]["obs_lut"]
+
+    def model_losses(wm, *a, **kw):  # records the embeddings (with their gradient) and observe's outputs
+        def keep_embeds(_, __, out):
+            out.retain_grad()
+            rec["embeds"] = out
+
+        def observe(*oa, **okw):
+            rec["post"] = observe_fn(*oa, **okw)
+            return rec["post"]
+
+        observe_fn, hook = wm.rssm.observe, wm.encoder.register_forward_hook(keep_embeds)
+        wm.rssm.observe = observe
+        try:
+            return repo_plsm.model_losses(wm, *a, **kw)
+        finally:
+            hook.remove()
+            del wm.rssm.observe
+
+    def behaviour_losses(wm, actor, value, *a, **kw):  # records imagination, the heads and the λ-returns
+        heads = {"prior": [], "reward": [], "value": []}
+        hooks = [m.register_forward_hook(lambda _, __, out, k=k: heads[k].append(out))
+                 for k, m in (("prior", wm.rssm.fc_prior), ("reward", wm.reward), ("value", value))]  # fmt: skip
+        imagine_fn = wm.rssm.imagine
+
+        def imagine(*ia, **ikw):
+            rec["imag"] = imagine_fn(*ia, **ikw)
+            return rec["imag"]
+
+        wm.rssm.imagine = imagine
+        try:
+            out = repo_plsm.behaviour_losses(wm, actor, value, *a, **kw)
+        finally:
+            for h in hooks:
+                h.remove()
+            del wm.rssm.imagine
+        rec["heads"] = heads
+        return out
+
+    def lambda_return(*a, **kw):
+        rec["returns"] = lambda_return_fn(*a, **kw)
+        return rec["returns"]
+
+    def clip_grad_norm_(*a, **kw):  # the pre-clip total norm, which the loop does not keep
+        rec["norms"].append(clip_fn(*a, **kw))
+        return rec["norms"][-1]
+
+    namespace = {**vars(repo_plsm), "args": args, "device": torch.device("cpu"), "buffer": RepoFixtureBuffer(fx["batch"]),
+                 "writer": None, "global_step": 0, "skipped": 0, "sums": {}, "count": 0, **modules}  # fmt: skip
+    lambda_return_fn, clip_fn = repo_plsm.lambda_return, nn.utils.clip_grad_norm_
+    noise = NoiseQueue(fx)
+    dtype = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # the fixture's change 1: everything in float64
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            # the script's optimisers, made as in its `__main__`; log λ in float64 (the fixture's change 2)
+            namespace["model_opt"] = torch.optim.Adam(wm.parameters(), lr=args.model_lr)
+            namespace["actor_opt"] = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
+            namespace["value_opt"] = torch.optim.Adam(value.parameters(), lr=args.value_lr)
+            log_lagrange = torch.tensor(math.log(args.init_lagrange), requires_grad=True)
+            namespace["log_lagrange"] = log_lagrange
+            namespace["lagrange_opt"] = torch.optim.Adam([log_lagrange], lr=args.lagrange_lr)
+            rec["log_lagrange_before"] = log_lagrange.detach().clone()
+            mp.setattr(repo_plsm, "preprocess", lambda obs: lut[obs.long()])  # the reference's float32 preprocess
+            mp.setattr(repo_plsm, "lambda_return", lambda_return)
+            mp.setattr(torch, "randn_like", noise.randn_like)
+            mp.setattr(torch, "randn", noise.randn)
+            mp.setattr(nn.utils, "clip_grad_norm_", clip_grad_norm_)
+            namespace.update(model_losses=model_losses, behaviour_losses=behaviour_losses)  # recorders around the script's
+            if mutate is not None:
+                mutate(namespace, mp)
+            exec(repo_training_loop_body(), namespace)
+    finally:
+        torch.set_default_dtype(dtype)
+    assert not noise.draws, f"the script drew fewer Gaussian tensors than the reference; left: {[n for n, _ in noise.draws]}"
+    assert namespace["count"] == 1, "the training step was skipped"
+    rec.update({k: namespace[k] for k in ("terms", "stats", "model_loss", "lagrange_loss", "behaviour", "log_lagrange")})
+    # each group's backward is the last to write its parameters' .grad, and the Adam steps leave .grad as it was
+    rec["grads"] = {ref_name: modules[owner].get_parameter(name).grad
+                    for ref_name, (owner, name) in ((r, repo_project_name(r)) for r in repo_reference_params(fx))}  # fmt: skip
+    rec["args"], rec["modules"] = args, modules
+    return rec
+
+
+def repo_pairs_by_group(fx: dict, rec: dict) -> dict:
+    """{group: {name: (project, reference)}} for every stored output (the README's `outputs`, `grads`,
+    `encoder_grad_samples`, `grad_norms_per_param`)."""
+    out, args, terms, stats, post = fx["outputs"], rec["args"], rec["terms"], rec["stats"], rec["post"]
+    T, B = fx["batch"]["actions"].shape[:2]
+    kl_args = (post["post_mean"], post["post_std"], post["prior_mean"], post["prior_std"])
+    groups = {}
+    groups["losses"] = {
+        "reward_loss": terms["reward_loss"],
+        "kl_prior": repo_plsm.balanced_kl(*kl_args, 1.0),  # the script's balanced KL at α = 1 and 0: each side alone
+        "kl_post": repo_plsm.balanced_kl(*kl_args, 0.0),
+        "kl_alpha": torch.tensor(args.kl_balance),
+        "kl_div": stats["kl_div"],
+        "kl_viol": stats["kl_div"] - args.target_kl,
+        "kl_loss": terms["kl_loss"],
+        "model_loss_without_probe": rec["model_loss"],
+        "dual_loss": rec["lagrange_loss"],
+        "log_lagrange_before": rec["log_lagrange_before"],
+        "lagrange_before": rec["log_lagrange_before"].exp(),
+        "log_lagrange_after": rec["log_lagrange"],
+        "lagrange_after": rec["log_lagrange"].exp(),
+    }
+    if args.plsm:  # PLSM:
+        groups["losses"]["plsm_reg"] = terms["plsm_reg"]
+    embeds = rec["embeds"].view(T - 1, B, -1)
+    groups["observe"] = {"beliefs": post["belief"], "posterior_states": post["state"], "posterior_means": post["post_mean"],
+                         "posterior_std_devs": post["post_std"], "prior_means": post["prior_mean"],
+                         "prior_std_devs": post["prior_std"], "embeds": embeds[..., :64],
+                         "embed_grad": rec["embeds"].grad.view(T - 1, B, -1)}  # fmt: skip
+    if args.plsm:  # PLSM:
+        groups["observe"]["h"] = post["h"]
+
+    model_norm, actor_norm, value_norm = rec["norms"]
+    norms = {"model": model_norm, "actor": actor_norm, "value": value_norm}
+    owners = {"wm": "model", "actor": "actor", "value": "value"}
+    for g in norms:
+        groups[f"{g}_grads"] = {f"{g}_grad_norm": norms[g]}
+    for name in fx["grads"]:
+        groups[f"{owners[repo_project_name(name)[0]]}_grads"][name] = rec["grads"][name]
+    for name, sample in fx["encoder_grad_samples"].items():
+        groups["model_grads"][f"{name}[sampled]"] = rec["grads"][name].flatten()[sample["flat_index"].long()]
+    for name in fx["grad_norms_per_param"]:
+        groups[f"{owners[repo_project_name(name)[0]]}_grads"][f"|{name}|"] = rec["grads"][name].norm()
+
+    imag_belief, imag_state = rec["imag"]
+    heads = rec["heads"]
+    prior_mean, prior_std = repo_plsm.RSSM.gaussian(torch.stack(heads["prior"]))
+    groups["imagination"] = {"imag_beliefs": imag_belief, "imag_states": imag_state, "imag_prior_means": prior_mean,
+                             "imag_prior_std_devs": prior_std, "imag_reward_preds": heads["reward"][0].squeeze(-1),
+                             "imag_value_preds": heads["value"][0].squeeze(-1), "lambda_returns": rec["returns"],
+                             "action_entropy": rec["behaviour"]["action_entropy"]}  # fmt: skip
+    groups["actor_grads"]["actor_loss"] = rec["behaviour"]["actor_loss"]
+    groups["value_grads"]["value_loss"] = rec["behaviour"]["value_loss"]
+
+    refs = {**out, **fx["grads"], **{f"|{n}|": v for n, v in fx["grad_norms_per_param"].items()},
+            **{f"{n}[sampled]": s["value"] for n, s in fx["encoder_grad_samples"].items()}}  # fmt: skip
+    return {g: {name: (got, torch.as_tensor(refs[name])) for name, got in pairs.items()} for g, pairs in groups.items()}
+
+
+REPO_GROUPS = ["losses", "observe", "model_grads", "imagination", "actor_grads", "value_grads"]
+
+
+@pytest.fixture(scope="module", params=REPO_FIXTURES)
+def repo_update(request):
+    fx = load(request.param)
+    rec = run_repo_fixture(fx)
+    return request.param, fx, rec, repo_pairs_by_group(fx, rec)
+
+
+def test_repo_fixture_setup(repo_update):
+    """The fixture's settings are the project's defaults, its clip group is the project's model group, the script's
+    own preprocess gives the reference's float32 look-up table, and every stored output is checked below."""
+    name, fx, rec, groups = repo_update
+    for key, field in REPO_DEFAULTS.items():
+        assert getattr(rec["args"], field) == fx["config"][key], f"{name}: --{field} {getattr(rec['args'], field)} != {key}"
+    wm_names = {ref for ref in repo_reference_params(fx) if repo_project_name(ref)[0] == "wm"}
+    assert wm_names == set(fx["model_param_order"]), "the model optimiser and clip group differ from the reference's"
+    assert len(list(rec["modules"]["wm"].parameters())) == len(wm_names)  # no probe decoder in the clip group
+    levels = torch.arange(256).to(torch.uint8)
+    assert torch.equal(repo_plsm.preprocess(levels).double(), fx["batch"]["obs_lut"])
+    checked = {n for pairs in groups.values() for n in pairs}
+    unused = {"probe_obs_loss_unused", "latent_entropy_unused", "reference_log"}  # no part of this repo's update
+    assert set(fx["outputs"]) - unused <= checked, f"{name}: outputs not compared: {set(fx['outputs']) - unused - checked}"
+
+
+@pytest.mark.parametrize("group", REPO_GROUPS)
+def test_repo_matches_reference(repo_update, group):
+    """Each group of the reference's numbers, at the README's 1e-12 relative (float64)."""
+    name, _, _, groups = repo_update
+    compare(groups[group], REPO_TOL, f"{name} {group}")
