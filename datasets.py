@@ -26,6 +26,9 @@ from pathlib import Path
 import numpy as np
 
 CACHE_VERSION = 1  # bump when a generator's output changes, so old caches are not reused
+# The grid worlds' renderers, in their cache keys (see renderer_version); bump on any change to their pixels.
+SHAPES_RENDERER = "cswm-polygon-1"  # c-swm's skimage shapes: 11 x 11 squares and triangles that bleed 1 px
+CUBES_RENDERER = "cswm-voxels-1"  # c-swm's matplotlib voxels view, composited from per-cell layers
 GRID = 5  # c-swm's BlockPushing grid is 5 x 5 cells of 10 px: 50 x 50 images
 CELL = 10
 DIRECTIONS = np.array([(-1, 0), (0, 1), (1, 0), (0, -1)])  # (row, col) steps: up, right, down, left, as c-swm
@@ -183,111 +186,140 @@ def _occupancy(positions: np.ndarray, present: np.ndarray) -> np.ndarray:
     return grid
 
 
-def shape_sprites(num_objects: int) -> np.ndarray:
-    """uint8 ``(K + 1, 10, 10, 3)``: object ``i`` is a circle, triangle or square by ``i % 3``; the last is empty."""
-    r, c = np.mgrid[0:CELL, 0:CELL]
-    masks = [
-        (r - CELL // 2) ** 2 + (c - CELL // 2) ** 2 < (CELL // 2) ** 2,  # disk of radius 5 around the cell centre
-        np.abs(c - (CELL - 1) / 2) <= r / 2,  # triangle, apex up, base on the bottom row
-        np.ones((CELL, CELL), dtype=bool),  # square
-    ]
-    colors = _hex_rgb(SET1 * (num_objects // len(SET1) + 1))
-    sprites = np.zeros((num_objects + 1, CELL, CELL, 3), dtype=np.uint8)
-    for i in range(num_objects):
-        sprites[i][masks[i % 3]] = np.round(colors[i] * 255)
-    return sprites
+def polygon_mask(rows, cols, size: int) -> np.ndarray:
+    """bool ``(size, size)``: the pixels whose centres lie inside the polygon or on its boundary.
+
+    This is skimage.draw.polygon's rule, which c-swm draws its squares and triangles with: a polygon through integer
+    pixel coordinates keeps its boundary pixels, so a 10-px wide square covers 11 x 11 pixels.
+    """
+    r, c = np.mgrid[0:size, 0:size].astype(np.float64)
+    n, inside, on_edge = len(rows), np.zeros((size, size), bool), np.zeros((size, size), bool)
+    for i in range(n):
+        r0, c0, r1, c1 = rows[i], cols[i], rows[(i + 1) % n], cols[(i + 1) % n]
+        cross = (r1 - r0) * (c - c0) - (c1 - c0) * (r - r0)
+        between = (min(r0, r1) <= r) & (r <= max(r0, r1)) & (min(c0, c1) <= c) & (c <= max(c0, c1))
+        on_edge |= (np.abs(cross) < 1e-9) & between
+        # even-odd crossings of the ray to the right of each pixel centre, half-open in r so vertices count once
+        if r0 != r1:
+            spans = (min(r0, r1) <= r) & (r < max(r0, r1))
+            inside ^= spans & (c < c0 + (r - r0) * (c1 - c0) / (r1 - r0))
+    return inside | on_edge
+
+
+def shape_masks() -> list[np.ndarray]:
+    """c-swm's three shapes as bool masks of 11 x 11 pixels, anchored at a cell's top-left pixel.
+
+    A circle of radius 5 around the cell centre (skimage's old ``circle``: strictly inside), the triangle and the
+    square of ``polygon_mask`` through the cell's corners, which reach 1 px into the cells below and to the right.
+    """
+    r, c = np.mgrid[0 : CELL + 1, 0 : CELL + 1]
+    circle = (r - CELL // 2) ** 2 + (c - CELL // 2) ** 2 < (CELL // 2) ** 2
+    triangle = polygon_mask([0, CELL, CELL], [CELL // 2, 0, CELL], CELL + 1)
+    square = polygon_mask([0, CELL, CELL, 0], [0, 0, CELL, CELL], CELL + 1)
+    return [circle, triangle, square]
 
 
 def render_shapes(grid: np.ndarray, num_objects: int) -> np.ndarray:
-    """uint8 ``(N, 3, 50, 50)`` frames for occupancy ``(N, 25)``. Objects fill disjoint cells: a table lookup."""
-    tiles = shape_sprites(num_objects)[grid]  # empty cells (-1) index the blank last sprite
-    n = grid.shape[0]
-    img = tiles.reshape(n, GRID, GRID, CELL, CELL, 3).transpose(0, 5, 1, 3, 2, 4)
-    return np.ascontiguousarray(img.reshape(n, 3, GRID * CELL, GRID * CELL))
+    """uint8 ``(N, 3, 50, 50)`` frames for occupancy ``(N, 25)``, drawn as c-swm draws them.
 
-
-def _project(points: np.ndarray, eye: np.ndarray, target: np.ndarray) -> np.ndarray:
-    forward = (target - eye) / np.linalg.norm(target - eye)
-    right = np.cross(forward, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, forward)
-    rel = points - eye
-    depth = rel @ forward
-    return np.stack([rel @ right / depth, -(rel @ up) / depth], axis=-1)
-
-
-def _polygon_coverage(poly: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Inside test of a convex polygon (either winding) for sample points."""
-    sides = []
-    for i in range(len(poly)):
-        (x0, y0), (x1, y1) = poly[i], poly[(i + 1) % len(poly)]
-        sides.append((x1 - x0) * (ys - y0) - (y1 - y0) * (xs - x0))
-    sides = np.stack(sides)
-    return np.all(sides >= 0, axis=0) | np.all(sides <= 0, axis=0)
-
-
-def cube_layers(size: int = 50, supersample: int = 4):
-    """Pre-render the cubes scene's pieces once, anti-aliased by supersampling.
-
-    Returns the background ``(H, W, 3)`` (white, with c-swm's grey floor), and per cell: shaded coverage ``(25, H, W)``
-    (face brightness times coverage, with dark edges left out), alpha ``(25, H, W)``, and the back-to-front cell order.
-    A frame is the background with each occupied cell's cube composited over it in that order, coloured by its object.
+    Object ``k`` is a circle, triangle or square by ``k % 3`` in Set1's colour ``k``. Objects are painted in index
+    order, so where a triangle or square bleeds into a neighbour's cell the later object wins, and the bleed past
+    the image border is clipped, as skimage does.
     """
-    target, eye = np.array([2.5, 2.5, 0.0]), np.array([2.5 + 3.0, 2.5 - 6.0, 9.0])  # above the front-right corner
-    s = size * supersample
-    ys, xs = np.mgrid[0:s, 0:s]
-    xs, ys = (xs + 0.5) / s, (ys + 0.5) / s
-    corners = np.array([[x, y, z] for x in (0, GRID) for y in (0, GRID) for z in (0, 1)], dtype=float)
-    flat = _project(corners, eye, target)
-    lo, hi = flat.min(0), flat.max(0)
-    scale = 0.94 / (hi - lo).max()
-    offset = 0.5 - scale * (lo + hi) / 2
-
-    def to_img(p):
-        return _project(p, eye, target) * scale + offset
-
-    def down(mask):
-        return mask.reshape(size, supersample, size, supersample).mean(axis=(1, 3)).astype(np.float32)
-
-    floor = to_img(np.array([[0, 0, 0], [GRID, 0, 0], [GRID, GRID, 0], [0, GRID, 0]], dtype=float))
-    floor_cov = down(_polygon_coverage(floor, xs, ys))
-    background = np.repeat((1.0 - 0.5 * floor_cov)[..., None], 3, axis=-1)  # white, and a grey (0.5) floor
-    unit = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=float)
-    faces = {  # corner indices (in order around the face), outward normal, brightness
-        "top": ([1, 3, 7, 5], (0, 0, 1), 1.0),
-        "front": ([0, 4, 5, 1], (0, -1, 0), 0.75),
-        "back": ([2, 3, 7, 6], (0, 1, 0), 0.75),
-        "left": ([0, 1, 3, 2], (-1, 0, 0), 0.55),
-        "right": ([4, 6, 7, 5], (1, 0, 0), 0.55),
-    }
-    shade = np.zeros((GRID * GRID, size, size), np.float32)
-    alpha, dist = np.zeros_like(shade), []
+    n, size = grid.shape[0], GRID * CELL
+    # Painting in index order is the same as keeping, per pixel, the largest index of the objects that cover it.
+    tiles = np.full((num_objects + 1, CELL + 1, CELL + 1), -1, dtype=np.int8)  # the last tile: an empty cell
+    for k, mask in zip(range(num_objects), shape_masks() * num_objects):
+        tiles[k][mask] = k
+    label = np.full((n, size + 1, size + 1), -1, dtype=np.int8)  # one spare row and column for the bleed
     for cell in range(GRID * GRID):
-        row, col = divmod(cell, GRID)
-        cube = unit + [col, GRID - 1 - row, 0]  # row 0 is the far side of the board, as in the shapes image
-        centre = cube.mean(0)
-        dist.append(np.linalg.norm(centre - eye))
-        for idx, normal, brightness in faces.values():
-            quad = cube[idx]
-            if np.dot(normal, eye - quad.mean(0)) <= 0:
-                continue  # faces turned away from the camera are hidden by the cube itself
-            face = _polygon_coverage(to_img(quad), xs, ys)
-            inset = _polygon_coverage(to_img(quad.mean(0) + 0.85 * (quad - quad.mean(0))), xs, ys)
-            alpha[cell] += down(face)
-            shade[cell] += brightness * down(inset)
-    order = np.argsort(dist)[::-1].copy()
-    return background.astype(np.float32), shade, np.clip(alpha, 0, 1), order
+        r0, c0 = cell // GRID * CELL, cell % GRID * CELL
+        box = label[:, r0 : r0 + CELL + 1, c0 : c0 + CELL + 1]
+        np.maximum(box, tiles[grid[:, cell]], out=box)
+    palette = np.zeros((num_objects + 1, 3), dtype=np.uint8)  # label -1 indexes the black last entry
+    palette[:num_objects] = np.round(_hex_rgb(SET1 * (num_objects // len(SET1) + 1))[:num_objects] * 255)
+    label = label[:, :size, :size]
+    return np.stack([palette[:, ch][label] for ch in range(3)], axis=1)
+
+
+def _cube_scene(cells: list[tuple[int, int]], colors: list, transparent: bool = False) -> tuple[np.ndarray, dict]:
+    """c-swm's cubes scene drawn by matplotlib: uint8 RGBA ``(240, 490, 4)`` before its resize to 50 x 50, and
+    matplotlib's painting key per voxel (it paints the largest first).
+
+    c-swm puts a voxel at ``(row, col, 0)`` of a 5 x 5 x 5 grid for each object and draws it with ``Axes3D.voxels``
+    (black edges, a grey floor pane, white side panes, no ticks) on matplotlib's default 640 x 480 figure, with the
+    axes filling the figure (``Axes3D(fig)`` of its matplotlib); the axes limits are the grid's, 0 to 5, as its
+    matplotlib had them. Then it crops rows 215:455 and columns 80:570. ``transparent`` leaves out the figure, the
+    panes and the axes lines, so that one cube can be composited over the others.
+    """
+    import matplotlib.style
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    with matplotlib.style.context("default"):  # independent of the user's rcParams
+        fig = Figure(figsize=(6.4, 4.8), dpi=100)
+        FigureCanvasAgg(fig)
+        ax = fig.add_axes((0, 0, 1, 1), projection="3d")
+        ax.zaxis.set_pane_color((0.5, 0.5, 0.5, 1.0))
+        ax.xaxis.set_pane_color((1.0, 1.0, 1.0, 1.0))
+        ax.yaxis.set_pane_color((1.0, 1.0, 1.0, 1.0))
+        ax.zaxis.line.set_linewidth(0.0)
+        ax.set_xticks([]), ax.set_yticks([]), ax.set_zticks([])
+        filled = np.zeros((GRID, GRID, GRID), dtype=bool)
+        facecolors = np.empty(filled.shape, dtype=object)
+        for (row, col), color in zip(cells, colors):
+            filled[row, col, 0], facecolors[row, col, 0] = True, color
+        polys = ax.voxels(filled, facecolors=facecolors, edgecolor="k")
+        ax.set_xlim(0, GRID), ax.set_ylim(0, GRID), ax.set_zlim(0, GRID)
+        if transparent:
+            fig.patch.set_alpha(0.0)
+            ax.patch.set_alpha(0.0)
+            ax.set_axis_off()
+        fig.canvas.draw()
+        image = np.array(fig.canvas.buffer_rgba())[215:455, 80:570]
+        depth = {cell: p.do_3d_projection() for cell, p in polys.items()}  # matplotlib's own painting key
+    return image, depth
+
+
+def _resize(channel: np.ndarray, size: int) -> np.ndarray:
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(channel.astype(np.float32), mode="F").resize((size, size), Image.Resampling.LANCZOS))
+
+
+def cube_layers(size: int = 50):
+    """The cubes scene's pieces, drawn once with matplotlib as c-swm draws a frame (see ``_cube_scene``).
+
+    Returns the empty board ``(H, W, 3)`` in [0, 1], and per cell the white cube's colour weight ``(25, H, W)``
+    (matplotlib shades a face by multiplying its colour, so a cube of colour ``c`` adds ``c * weight``) and its
+    alpha ``(25, H, W)``, all resized to ``size`` with Lanczos as c-swm resizes its frames, and the cells in
+    matplotlib's painting order (far first). ``render_cubes`` composites them.
+    """
+    from PIL import Image
+
+    empty, _ = _cube_scene([], [])
+    background = np.asarray(Image.fromarray(empty[..., :3]).resize((size, size), Image.Resampling.LANCZOS)) / 255.0
+    weight = np.zeros((GRID * GRID, size, size), np.float32)
+    alpha, depth = np.zeros_like(weight), []
+    for cell in range(GRID * GRID):
+        rgba, d = _cube_scene([divmod(cell, GRID)], ["white"], transparent=True)
+        a = rgba[..., 3] / 255.0
+        weight[cell] = _resize(rgba[..., 0] / 255.0 * a, size)  # premultiplied: the edges are black
+        alpha[cell] = _resize(a, size)
+        depth.append(d[(*divmod(cell, GRID), 0)])
+    order = np.argsort(depth)[::-1].copy()  # matplotlib draws the largest depth first
+    return background.astype(np.float32), weight, alpha, order
 
 
 def render_cubes(grid: np.ndarray, layers=None) -> np.ndarray:
     """uint8 ``(N, 3, 50, 50)`` frames for occupancy ``(N, 25)``, compositing pre-rendered cubes back to front."""
-    background, shade, alpha, order = layers if layers is not None else cube_layers()
+    background, weight, alpha, order = layers if layers is not None else cube_layers()
     colors = _hex_rgb(CUBE_COLORS * (grid.max(initial=0) // len(CUBE_COLORS) + 1))
     n = grid.shape[0]
     out = np.empty((n, 3, *background.shape[:2]), dtype=np.uint8)
     boxes = []
     for cell in range(GRID * GRID):
-        r, c = np.nonzero(alpha[cell])
+        r, c = np.nonzero(np.abs(alpha[cell]) > 1e-4)
         boxes.append((r.min(), r.max() + 1, c.min(), c.max() + 1))
     for start in range(0, n, 2048):
         g = grid[start : start + 2048]
@@ -298,29 +330,44 @@ def render_cubes(grid: np.ndarray, layers=None) -> np.ndarray:
                 continue
             r0, r1, c0, c1 = boxes[cell]
             a = alpha[cell, r0:r1, c0:c1, None]
-            rgb = colors[g[idx, cell]][:, None, None, :] * shade[cell, r0:r1, c0:c1, None]
+            rgb = colors[g[idx, cell]][:, None, None, :] * weight[cell, r0:r1, c0:c1, None]
             img[idx, r0:r1, c0:c1] = rgb + (1.0 - a) * img[idx, r0:r1, c0:c1]
-        out[start : start + len(g)] = np.round(img * 255).astype(np.uint8).transpose(0, 3, 1, 2)
+        out[start : start + len(g)] = np.round(np.clip(img, 0, 1) * 255).astype(np.uint8).transpose(0, 3, 1, 2)
     return out
+
+
+def renderer_version(kind: str) -> str:
+    """The grid-world renderer's identity, part of the cache key: a cache drawn by another renderer is never reused.
+
+    Cubes include matplotlib's version, which draws their layers.
+    """
+    if kind == "cubes":
+        import matplotlib
+
+        return f"{CUBES_RENDERER}-matplotlib-{matplotlib.__version__}"
+    return SHAPES_RENDERER
 
 
 def _grid_world(kind: str, num_episodes, episode_length, num_objects, present_objects, seed, data_dir) -> Episodes:
     present_objects = num_objects if present_objects is None else present_objects
     params = dict(num_episodes=num_episodes, episode_length=episode_length, num_objects=num_objects,
-                  present_objects=present_objects, seed=seed)  # fmt: skip
+                  present_objects=present_objects, seed=seed, renderer=renderer_version(kind))  # fmt: skip
 
     def build():
         positions, present, actions = block_pushing(num_episodes, episode_length, num_objects, present_objects, seed)
         E, L, K, _ = positions.shape
         grid = _occupancy(positions.reshape(E * L, K, 2), np.repeat(present, L, axis=0))
+        # about half the steps are no-ops (blocked or off the grid) and repeat a state: draw each state once
+        states, index = np.unique(grid, axis=0, return_inverse=True)
         layers = cube_layers() if kind == "cubes" else None
-        frames = np.empty((E * L, 3, GRID * CELL, GRID * CELL), dtype=np.uint8)
-        bar = Progress(f"rendering {kind} ({num_episodes} episodes)", E * L)
-        for s in range(0, E * L, 16384):
-            g = grid[s : s + 16384]
-            frames[s : s + len(g)] = render_cubes(g, layers) if kind == "cubes" else render_shapes(g, num_objects)
+        drawn = np.empty((len(states), 3, GRID * CELL, GRID * CELL), dtype=np.uint8)
+        bar = Progress(f"rendering {kind} ({num_episodes} episodes, {len(states)} distinct states)", len(states))
+        for s in range(0, len(states), 16384):
+            g = states[s : s + 16384]
+            drawn[s : s + len(g)] = render_cubes(g, layers) if kind == "cubes" else render_shapes(g, num_objects)
             bar.update(len(g))
-        return Episodes(frames.reshape(E, L, *frames.shape[1:]), actions, 4 * num_objects, 1)
+        frames = drawn[index.reshape(-1)].reshape(E, L, *drawn.shape[1:])
+        return Episodes(frames, actions, 4 * num_objects, 1)
 
     return cached(kind, params, build, data_dir)
 
@@ -335,7 +382,10 @@ def shapes(num_episodes=1000, episode_length=100, num_objects=9, present_objects
 
 
 def cubes(num_episodes=1000, episode_length=100, num_objects=9, present_objects=None, seed=1, data_dir=None):
-    """3D cubes BlockPushing (c-swm), shaded cubes in perspective on a grey floor, 50 x 50 RGB. See ``shapes``."""
+    """3D cubes BlockPushing (c-swm): matplotlib voxels on a grey floor, squashed to 50 x 50 RGB. See ``shapes``.
+
+    Cubes 0-4 have c-swm's colours; c-swm has only five, so cubes 5-8 are red, cyan, gold and magenta.
+    """
     return _grid_world("cubes", num_episodes, episode_length, num_objects, present_objects, seed, data_dir)
 
 

@@ -53,6 +53,82 @@ def test_grid_world_frames_show_the_objects(kind, data_dir):
     np.testing.assert_array_equal(moved, changed)
 
 
+def test_shape_masks_are_cswm_polygons():
+    circle, triangle, square = D.shape_masks()
+    # skimage.draw.polygon keeps the boundary: the square through a cell's corners covers 11 x 11 pixels
+    assert square.shape == (11, 11) and square.all()
+    # the triangle: apex at column 5 of the top row, an 11-px base on row 10, each row centred on column 5
+    np.testing.assert_array_equal(triangle.sum(axis=1), [1, 1, 3, 3, 5, 5, 7, 7, 9, 9, 11])
+    for row in triangle:
+        cols = np.nonzero(row)[0]
+        assert cols.min() + cols.max() == 10 and len(cols) == cols.max() - cols.min() + 1
+    # the circle of radius 5 (strictly inside) stays in its 10 x 10 cell
+    assert circle.sum() == 69 and not circle[10].any() and not circle[:, 10].any()
+    assert circle[5, 1] and circle[5, 9] and not circle[5, 0]
+    # the polygon rule itself, on a shape the sprites do not use: a diamond through integer points
+    diamond = D.polygon_mask([0, 2, 4, 2], [2, 0, 2, 4], 5)
+    np.testing.assert_array_equal(diamond.sum(axis=1), [1, 3, 5, 3, 1])
+
+
+def test_shapes_bleed_and_paint_in_index_order():
+    grid = np.full((2, 25), -1)
+    grid[0, 0], grid[0, 5] = 2, 4  # a square (object 2) at (0, 0); a triangle (object 4) below it at (1, 0)
+    grid[1, 24] = 2  # the square in the bottom-right corner
+    frames = D.render_shapes(grid, 9).transpose(0, 2, 3, 1)
+    colors = np.round(D._hex_rgb(D.SET1) * 255).astype(np.uint8)
+    green, orange = colors[2], colors[4]
+    lit = frames.max(axis=-1) > 0
+    # the square covers rows and columns 0..10, one past its cell; the triangle, painted later, wins at its apex
+    np.testing.assert_array_equal(frames[0, 10, 5], orange)
+    assert (frames[0, :10, :11] == green).all() and (frames[0, 10, np.r_[0:5, 6:11]] == green).all()
+    np.testing.assert_array_equal(lit[0].sum(axis=1)[11:21], [1, 3, 3, 5, 5, 7, 7, 9, 9, 11])  # the triangle's rows
+    # in the corner the bleed is clipped by the image border: 10 x 10 pixels
+    assert lit[1].sum() == 100 and lit[1, 40:, 40:].all()
+
+
+def test_cubes_are_cswm_matplotlib_view():
+    background, weight, alpha, order = layers = D.cube_layers()
+    centre = [np.argwhere(alpha[r * 5 + c] > 0.5).mean(axis=0) for r, c in [(0, 0), (0, 4), (4, 0), (4, 4)]]
+    # c-swm maps row to x and column to y in matplotlib's default view: (0, 0) is on the left, (0, 4) at the top,
+    # (4, 0) at the bottom and (4, 4) on the right
+    assert centre[0][1] < min(c[1] for c in centre[1:]) and centre[3][1] > max(c[1] for c in centre[:3])
+    assert centre[1][0] < min(c[0] for c in centre[::2]) and centre[2][0] > max(c[0] for c in centre[1::2])
+    # the 490 x 240 crop squashed to 50 x 50 makes each block a column about twice as tall as wide
+    rows, cols = np.nonzero(alpha[12] > 0.5)
+    assert np.ptp(rows) > 1.7 * np.ptp(cols)
+    assert order[0] == 4 and order[-1] == 20  # the far corner is painted first, the near one last
+    np.testing.assert_allclose(background[25, 25], 128 / 255, atol=1 / 255)  # the grey floor pane
+    # the composite matches matplotlib's own full render of a crowded scene
+    cells = [(0, 0), (0, 1), (1, 1), (2, 0), (2, 1), (2, 2), (4, 0), (4, 1), (4, 2)]
+    grid = np.full((1, 25), -1)
+    for k, (r, c) in enumerate(cells):
+        grid[0, r * 5 + c] = k
+    ours = D.render_cubes(grid, layers)[0].transpose(1, 2, 0).astype(int)
+    from PIL import Image
+
+    scene, _ = D._cube_scene(cells, D.CUBE_COLORS)
+    reference = np.asarray(Image.fromarray(scene[..., :3]).resize((50, 50), Image.Resampling.LANCZOS)).astype(int)
+    diff = np.abs(ours - reference)
+    assert diff.mean() < 2.0 and (diff.max(axis=-1) > 20).mean() < 0.03
+    assert np.abs(ours - np.roll(reference, 1, axis=1)).mean() > 4 * diff.mean()  # a one-pixel shift is far worse
+
+
+def test_renderer_change_changes_the_cache_key(tmp_path, monkeypatch):
+    # a cache written under the old key (no renderer field) holds other pixels: it must not be loaded
+    old = dict(num_episodes=2, episode_length=2, num_objects=9, present_objects=9, seed=1)
+    fake = D.Episodes(np.full((2, 3, 3, 50, 50), 7, np.uint8), np.zeros((2, 2), np.int64), 36, 1)
+    D.cached("shapes", old, lambda: fake, tmp_path)
+    fresh = D.shapes(num_episodes=2, episode_length=2, data_dir=tmp_path)
+    assert not (fresh.frames == 7).all() and len(list(tmp_path.iterdir())) == 2
+    # a new renderer version gets its own file, and the current version reuses its own
+    monkeypatch.setattr(D, "SHAPES_RENDERER", "another-renderer")
+    D.shapes(num_episodes=2, episode_length=2, data_dir=tmp_path)
+    assert len(list(tmp_path.iterdir())) == 3
+    import matplotlib
+
+    assert D.renderer_version("cubes") == f"{D.CUBES_RENDERER}-matplotlib-{matplotlib.__version__}"
+
+
 def test_cubes_have_nine_distinct_colours():
     assert len(set(D.CUBE_COLORS)) == 9 and D.CUBE_COLORS[:5] == ["#800080", "#008000", "#ffa500", "#0000ff", "#a52a2a"]
 
@@ -63,8 +139,8 @@ def test_fewer_objects_variant(data_dir):
     positions, present, actions = D.block_pushing(20, 10, 9, 3, seed=5)
     assert (present.sum(1) == 3).all()
     assert present[np.arange(20)[:, None], actions // 4].all()  # actions only for present objects
-    background = (ep.frames[:, 0].reshape(20, 3, 5, 10, 5, 10).max(axis=(1, 3, 5)) > 0).sum(axis=(1, 2))
-    np.testing.assert_array_equal(background, 3)  # three occupied cells per image
+    centres = ep.frames[:, 0, :, 5::10, 5::10].max(axis=1)  # every shape covers its cell centre; no bleed reaches one
+    np.testing.assert_array_equal((centres > 0).sum(axis=(1, 2)), 3)  # three occupied cells per image
 
 
 def test_datasets_are_deterministic_and_cached(tmp_path):
@@ -80,7 +156,8 @@ def test_datasets_are_deterministic_and_cached(tmp_path):
     def fail():
         raise AssertionError("the cache was not reused")
 
-    params = dict(num_episodes=5, episode_length=4, num_objects=9, present_objects=9, seed=3)
+    params = dict(num_episodes=5, episode_length=4, num_objects=9, present_objects=9, seed=3,
+                  renderer=D.renderer_version("shapes"))  # fmt: skip
     again = D.cached("shapes", params, fail, tmp_path / "a")
     np.testing.assert_array_equal(again.frames, a.frames)
     assert not any(p.name.endswith(".tmp") for p in (tmp_path / "a").iterdir())
