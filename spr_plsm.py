@@ -17,6 +17,7 @@ import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import ale_py
 import gymnasium as gym
@@ -94,6 +95,11 @@ class Args:
     """the discount factor gamma"""
     n_step: int = 10
     """n-step return length"""
+    n_step_done: Literal["reference", "any"] = "reference"
+    """which done ends the bootstrap of the n-step target. 'reference' is what SPR's published runs computed (rlpyt at
+    SPR's pinned commit stores done_n = d_t, and SPR's sanitize_batch swaps the bootstrap frame s_{t+n} for s_{t+j}
+    after a first done at t+j, j <= --jumps): gamma^n Z is still bootstrapped through a done at t+1..t+n-1. 'any' is
+    the textbook rule done_n = any(d_t..d_{t+n-1}). The n-step return is cut at the first done either way"""
     pri_alpha: float = 0.5
     """prioritized replay exponent alpha"""
     pri_beta0: float = 0.4
@@ -178,6 +184,8 @@ def check_args(args: Args) -> None:
     for name in ("learning_starts", "eval_freq", "checkpoint_freq", "spr_weight", "clip_grad_norm", "noisy_std"):
         if getattr(args, name) < 0:
             problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.n_step_done not in ("reference", "any"):
+        problems.append(f"--n-step-done must be reference or any, got {args.n_step_done}")
     if args.n_atoms < 2 or args.v_min >= args.v_max:
         problems.append(f"C51 needs --n-atoms >= 2 and --v-min < --v-max, got {args.n_atoms}, {args.v_min}, {args.v_max}")
     if not 0 < args.gamma <= 1 or not 0 < args.momentum_tau <= 1:
@@ -257,18 +265,30 @@ class ReplayBuffer:
         frames = self.frames[(idx[..., None] - back) % self.capacity]
         return frames * (back <= self.pos[idx][..., None])[..., None, None]
 
-    def sample(self, batch_size: int, beta: float, n_step: int, jumps: int, gamma: float) -> dict:
+    def sample(self, batch_size: int, beta: float, n_step: int, jumps: int, gamma: float, n_step_done: str = "reference"):
+        """A PER batch of indices t (proportional to p^alpha) with normalized IS weights, built by batch()."""
         p = np.where(self.valid_mask(max(n_step, jumps)), self.priorities, 0.0)
         cum = np.cumsum(p)
         idx = np.minimum(np.searchsorted(cum, np.random.random(batch_size) * cum[-1], side="right"), self.capacity - 1)
-        weights = (1.0 / (p[idx] + EPS)) ** beta
+        weights = (1.0 / (p[idx] + 1e-5)) ** beta  # the 1e-5 of SPR's sample_batch
+        return {**self.batch(idx, n_step, jumps, gamma, n_step_done), "weights": weights / weights.max()}
+
+    def batch(self, idx: np.ndarray, n_step: int, jumps: int, gamma: float, n_step_done: str = "reference") -> dict:
+        """obs_t..t+K, a_t..t+K, d_t..t+K, the n-step return (cut after the first done, the done's reward kept), and the
+        bootstrap: with 'reference' (SPR's runs) done_n = d_t and the bootstrap obs is s_{t+j} for a first done at t+j
+        with j <= K (sanitize_batch copies that obs over every later one), else s_{t+n}, which after a done at
+        t+K+1..t+n-1 is the next life's; with 'any', done_n = any(d_t..d_{t+n-1}) and the bootstrap obs s_{t+n}."""
         steps = (idx[:, None] + np.arange(max(n_step, jumps + 1))) % self.capacity
         r, d = self.rewards[steps[:, :n_step]], self.dones[steps[:, :n_step]]
-        alive = np.cumprod(np.concatenate([np.ones((batch_size, 1)), 1 - d[:, :-1]], 1), 1)  # no done before t+j
-        return {"idx": idx, "obs": self.stacks(steps[:, : jumps + 1]), "next_obs": self.stacks((idx + n_step) % self.capacity),
-                "actions": self.actions[steps[:, : jumps + 1]], "dones": self.dones[steps[:, : jumps + 1]],
-                "returns": (alive * gamma ** np.arange(n_step) * r).sum(1), "done_n": 1 - alive[:, -1] * (1 - d[:, -1]),
-                "weights": weights / weights.max()}  # fmt: skip
+        alive = np.cumprod(np.concatenate([np.ones((len(idx), 1)), 1 - d[:, :-1]], 1), 1)  # no done before t+j
+        dones = self.dones[steps[:, : jumps + 1]]
+        if n_step_done == "any":
+            done_n, boot = 1 - alive[:, -1] * (1 - d[:, -1]), np.full(len(idx), n_step)
+        else:  # sanitize_batch looks for the first done in d_t..d_{t+K}; it overwrites obs j+1.., so s_{t+n} if j >= n
+            done_n, boot = d[:, 0], np.where(dones.any(1), np.minimum(dones.argmax(1), n_step), n_step)
+        return {"idx": idx, "obs": self.stacks(steps[:, : jumps + 1]), "next_obs": self.stacks((idx + boot) % self.capacity),
+                "actions": self.actions[steps[:, : jumps + 1]], "dones": dones,
+                "returns": (alive * gamma ** np.arange(n_step) * r).sum(1), "done_n": done_n}  # fmt: skip
 
     def update_priorities(self, idx: np.ndarray, priorities: np.ndarray) -> None:
         self.priorities[idx] = priorities**self.alpha
@@ -724,7 +744,7 @@ if __name__ == "__main__":
                 prog = min(1.0, max(0.0, prog))
                 beta_is = args.pri_beta0 + (1 - args.pri_beta0) * prog
                 for _ in range(args.updates_per_step):
-                    np_batch = buffer.sample(args.batch_size, beta_is, args.n_step, args.jumps, args.gamma)
+                    np_batch = buffer.sample(args.batch_size, beta_is, args.n_step, args.jumps, args.gamma, args.n_step_done)
                     kl, values = update(model, learner, optimizer, np_batch, args, support, device)
                     if kl is None:
                         if not args.skip_nonfinite:

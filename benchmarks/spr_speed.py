@@ -3,6 +3,8 @@
     python benchmarks/spr_speed.py                      # CPU (and the GPU when one is present), torch's thread default
     python benchmarks/spr_speed.py --threads 1 2        # per torch thread count
     python benchmarks/spr_speed.py --checkpoint         # + checkpoint size and write time with a full 100k buffer
+    python benchmarks/spr_speed.py --n-step-done --threads 1   # only: how --n-step-done reference / any differ on a
+                                                        # 3000-step random Breakout stream, and the loss scales at init
 
 One update = what spr_plsm.py runs per gradient step (spr_plsm.update: sample a PER batch of 32 with K=5 and n=10,
 one augmentation call over all 224 images, online / double-DQN / target / SPR-target passes, the K-step rollout,
@@ -123,12 +125,90 @@ def bench_checkpoint() -> None:
                   f"written in {secs:.2f} s")  # fmt: skip
 
 
+def random_stream(game: str, steps: int, seed: int) -> tuple[S.ReplayBuffer, int]:
+    """Uniformly random play stored as spr_plsm.py's training loop stores it (life loss, game over and time limit are
+    dones; the frame stack restarts after each)."""
+    env = S.make_env(game)
+    env.action_space.seed(seed)
+    frame, info = env.reset(seed=seed)
+    stack, lives, life_pos = S.push_frame(np.zeros((4, 84, 84), np.uint8), frame), info["lives"], 0
+    buf, games = S.ReplayBuffer(steps, 0.5), 0
+    for _ in range(steps):
+        action = env.action_space.sample()
+        frame, reward, terminated, truncated, info = env.step(action)
+        life_lost = info["lives"] < lives and not terminated
+        lives, done = info["lives"], terminated or truncated or life_lost
+        buf.add(stack[-1], life_pos, action, np.sign(reward), float(done))
+        if terminated or truncated:
+            frame, info = env.reset()
+            lives, games = info["lives"], games + 1
+        stack = S.push_frame(stack, None) if done else stack
+        stack, life_pos = S.push_frame(stack, frame), 0 if done else life_pos + 1
+    env.close()
+    return buf, games
+
+
+def compare_n_step_done(game: str = "Breakout", steps: int = 3000, seed: int = 1) -> None:
+    """Where --n-step-done reference (SPR's runs) and any (textbook) give different C51 targets on real data, and by how
+    much one PER batch's priorities move, at the default config and a fresh init (same weights, noise, augmentation)."""
+    args = S.Args()
+    buf, games = random_stream(game, steps, seed)
+    idx = np.flatnonzero(buf.valid_mask(max(args.n_step, args.jumps)))
+    ref = buf.batch(idx, args.n_step, args.jumps, args.gamma)
+    any_ = buf.batch(idx, args.n_step, args.jumps, args.gamma, "any")
+    differ = ref["done_n"] != any_["done_n"]  # both 0 means no done in t..t+n-1, hence the same bootstrap obs too
+    steps_d = buf.dones[(idx[:, None] + np.arange(args.n_step)) % buf.capacity]
+    first = np.where(steps_d.any(1), steps_d.argmax(1), -1)
+    near, far = differ & (first <= args.jumps), differ & (first > args.jumps)
+    print(f"\n== --n-step-done on {steps} random {game} steps (seed {seed}): {int(buf.dones[:steps].sum())} dones "
+          f"({games} games over); {differ.sum()} of {len(idx)} indices ({100 * differ.mean():.1f}%) differ: "
+          f"{near.sum()} bootstrap from s_(t+j), first done at t+1..t+{args.jumps}; {far.sum()} from the next life's "
+          f"s_(t+{args.n_step}), first done at t+{args.jumps + 1}..t+{args.n_step - 1}")  # fmt: skip
+    np.random.seed(seed)
+    batch_idx = buf.sample(args.batch_size, 0.4, args.n_step, args.jumps, args.gamma)["idx"]
+    torch.manual_seed(seed)
+    model = S.SPRModel(int(buf.actions.max()) + 1, args)
+    target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
+    support = torch.linspace(args.v_min, args.v_max, args.n_atoms)
+    out, done_n = {}, {}
+    for rule in ("reference", "any"):
+        np_batch = buf.batch(batch_idx, args.n_step, args.jumps, args.gamma, rule)
+        batch = {k: torch.from_numpy(v) for k, v in np_batch.items() if k != "idx"}
+        for k in ("returns", "done_n", "dones"):
+            batch[k] = batch[k].float()
+        batch["weights"] = torch.ones(args.batch_size)  # all priorities are still 1
+        torch.manual_seed(seed + 1)
+        model.qnet.head.reset_noise()
+        with torch.no_grad():
+            out[rule] = S.compute_losses(model, target_q, spr_target, batch, args, support)
+        done_n[rule] = np_batch["done_n"]
+    kl_ref, kl_any = out["reference"][3], out["any"][3]
+    moved = ~torch.isclose(kl_ref, kl_any, rtol=1e-6, atol=0)
+    gap = (kl_ref - kl_any).abs()
+    print(
+        f"one PER batch of {args.batch_size} (fresh init): {int(moved.sum())} priorities differ (done_n differs on "
+        f"{int((done_n['reference'] != done_n['any']).sum())} rows), max |delta| {gap.max():.2f}; reference "
+        f"{[round(v, 2) for v in kl_ref[moved].tolist()]} vs any {[round(v, 2) for v in kl_any[moved].tolist()]}"
+    )
+    terms = {k: float(v) for k, v in out["reference"][0].items()}
+    elements = args.query_channels * 7 * 7
+    print(f"loss terms at init on this batch: td (C51) {terms['td']:.3f}, spr (5 mean_k(2-2cos)) {terms['spr']:.3f}, "
+          f"plsm_reg (beta mean over {elements} elements of h^2) {terms['plsm_reg']:.3f}; a sum over the elements "
+          f"instead would be {elements * terms['plsm_reg']:.0f}")  # fmt: skip
+
+
 if __name__ == "__main__":
     parser = argparse.ArgumentParser()
     parser.add_argument("--threads", type=int, nargs="*", default=[])
     parser.add_argument("--iters", type=int, default=20)
     parser.add_argument("--checkpoint", action="store_true")
+    parser.add_argument("--n-step-done", action="store_true", help="only compare the two --n-step-done rules")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the --n-step-done stream, init and batch")
     opts = parser.parse_args()
+    if opts.n_step_done:
+        torch.set_num_threads((opts.threads or [torch.get_num_threads()])[0])
+        compare_n_step_done(seed=opts.seed)
+        sys.exit(0)
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     for threads in opts.threads or [torch.get_num_threads()]:
         torch.set_num_threads(threads)

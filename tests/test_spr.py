@@ -194,10 +194,11 @@ def test_replay_n_step_returns_stacks_and_priorities():
     assert valid[: 30 - n].all() and not valid[30 - n :].any()
     buf.priorities[:] = 0
     buf.priorities[[10, 20]] = [1.0, 4.0]  # p^alpha
-    batch = buf.sample(2000, beta=0.5, n_step=n, jumps=2, gamma=gamma)
+    batch = buf.sample(2000, beta=0.5, n_step=n, jumps=2, gamma=gamma, n_step_done="any")
     assert set(batch["idx"]) == {10, 20} and abs((batch["idx"] == 20).mean() - 0.8) < 0.05
     w = dict(zip(batch["idx"], batch["weights"]))
-    assert w[10] == pytest.approx(1.0) and w[20] == pytest.approx((1 / 4) ** 0.5, rel=1e-4)  # (1/p)^beta / max
+    assert w[10] == pytest.approx(1.0)  # (1 / (p + 1e-5))^beta / max, SPR's 1e-5
+    assert w[20] == pytest.approx(((1 + 1e-5) / (4 + 1e-5)) ** 0.5, rel=1e-9)
     i10, i20 = np.flatnonzero(batch["idx"] == 10)[0], np.flatnonzero(batch["idx"] == 20)[0]
     # t=10: r10=0, r11=1, r12=0 (done at 12: cut after it) -> 0.5; done within n
     assert batch["returns"][i10] == pytest.approx(0 + 0.5 * 1 + 0.25 * 0) and batch["done_n"][i10] == 1
@@ -205,9 +206,100 @@ def test_replay_n_step_returns_stacks_and_priorities():
     np.testing.assert_array_equal(batch["obs"][i20, 0, :, 0, 0], [17, 18, 19, 20])  # stacked frames, oldest first
     np.testing.assert_array_equal(batch["obs"][i10, 2, :, 0, 0], [9, 10, 11, 12])
     assert list(batch["next_obs"][i10, :, 0, 0]) == [0, 0, 13, 14]  # obs 14 after the life lost at 12: zeros before 13
+    ref = buf.batch(np.array([10, 20]), n_step=n, jumps=2, gamma=gamma)  # the default: SPR's runs
+    assert ref["done_n"].tolist() == [0, 0] and ref["returns"].tolist() == [batch["returns"][i10], batch["returns"][i20]]
+    assert list(ref["next_obs"][0, :, 0, 0]) == [9, 10, 11, 12]  # done at t+2 <= K: the bootstrap obs is s_12
     np.testing.assert_array_equal(batch["actions"][i20], [20 % 3, 21 % 3, 22 % 3])
     buf.update_priorities(np.array([10]), np.array([9.0]))
     assert buf.priorities[10] == pytest.approx(3.0)  # stored as p^alpha
+
+
+def life_loss_stream(dones_at, length: int) -> S.ReplayBuffer:
+    """Frame value = step, reward 1 at every step, a done (life loss) after each step in dones_at; the frame stack's
+    position in its life as the training loop keeps it."""
+    buf, pos = S.ReplayBuffer(length + 8, alpha=0.5), 0
+    for t in range(length):
+        buf.add(np.full((84, 84), t, np.uint8), pos, t % 4, 1.0, float(t in dones_at))
+        pos = 0 if t in dones_at else pos + 1
+    return buf
+
+
+def test_n_step_done_reference_and_any_on_a_stream_with_life_losses():
+    n, K, gamma = 10, 5, 0.9
+    buf = life_loss_stream(set(range(19, 240, 20)), 240)  # a life lost every 20 steps: at most one done per window
+    firsts = list(range(10))  # index t with its first done at t + j: t = 19 + 20 j - j
+    idx = np.array([19 + 20 * j - j for j in firsts] + [200, 220])  # and two windows t..t+9 without a done
+    ref, any_ = buf.batch(idx, n, K, gamma), buf.batch(idx, n, K, gamma, "any")
+    np.testing.assert_array_equal(ref["done_n"], [1] + [0] * 11)  # d_t only (rlpyt's stored done_n at SPR's pin)
+    np.testing.assert_array_equal(any_["done_n"], [1] * 10 + [0, 0])  # any(d_t..d_{t+9})
+    for i, (t, j) in enumerate(zip(idx, firsts + [None, None])):
+        want = sum(gamma**k for k in range(n if j is None else j + 1))  # cut after the first done, its reward kept
+        assert ref["returns"][i] == pytest.approx(want) and any_["returns"][i] == pytest.approx(want)
+        frames = list(range(t + n - 3, t + n + 1))  # s_{t+10}: the next life's when the done was at t+6..t+9
+        np.testing.assert_array_equal(any_["next_obs"][i, :, 0, 0], [f if j is None or f > t + j else 0 for f in frames])
+        if j is not None and j <= K:  # sanitize_batch's copy: the obs at the first done, s_{t+j}, the old life's last
+            np.testing.assert_array_equal(ref["next_obs"][i, :, 0, 0], range(t + j - 3, t + j + 1))
+        else:
+            np.testing.assert_array_equal(ref["next_obs"][i], any_["next_obs"][i])
+    two = life_loss_stream({102, 107, 156, 158}, 200).batch(np.array([100, 150]), n, K, gamma)  # two dones per window
+    np.testing.assert_array_equal(two["next_obs"][:, :, 0, 0], [[99, 100, 101, 102], [0, 0, 159, 160]])
+    np.testing.assert_array_equal(two["done_n"], [0, 0])
+    assert two["returns"].tolist() == pytest.approx([1 + gamma + gamma**2, sum(gamma**k for k in range(7))])
+
+
+def sanitized_reference(buf, t: int, n: int, K: int, gamma: float):
+    """One sample as rlpyt at SPR's pin and SPR's sanitize_batch build it, written out as loops: the n-step return
+    cut at the first done, done_n = d_t, then every obs after the first done in d_t..d_{t+K} replaced by that one."""
+    all_obs = [buf.stacks(np.array([t + i]))[0] for i in range(K + 1 + n)]
+    ret, cut = 0.0, False
+    for k in range(n):
+        if not cut:
+            ret += gamma**k * buf.rewards[t + k]
+        cut = cut or bool(buf.dones[t + k])
+    for ind in range(K + 1):
+        if buf.dones[t + ind]:
+            all_obs[ind + 1 :] = [all_obs[ind]] * (len(all_obs) - ind - 1)
+            break
+    return ret, buf.dones[t], all_obs[n]
+
+
+@pytest.mark.parametrize("n,K", [(10, 5), (3, 5)])
+def test_n_step_done_reference_equals_a_literal_sanitize_batch(n, K):
+    rng = np.random.default_rng(0)
+    dones_at = set(np.flatnonzero(rng.random(200) < 0.15).tolist())
+    buf = life_loss_stream(dones_at, 200)
+    buf.rewards[:200] = rng.choice([-1.0, 0.0, 1.0], 200)
+    idx = np.arange(200 - K - n - 1)
+    got, gamma = buf.batch(idx, n, K, 0.99), 0.99
+    for i, t in enumerate(idx):
+        ret, done_n, boot = sanitized_reference(buf, t, n, K, gamma)
+        assert got["returns"][i] == pytest.approx(ret, abs=1e-6) and got["done_n"][i] == done_n, t
+        np.testing.assert_array_equal(got["next_obs"][i], boot, err_msg=str(t))
+    any_ = buf.batch(idx, n, K, gamma, "any")
+    np.testing.assert_array_equal(any_["done_n"], [buf.dones[t : t + n].any() for t in idx])
+    np.testing.assert_array_equal(any_["returns"], got["returns"])
+    differ = (got["done_n"] == 0) & (any_["done_n"] == 1)
+    assert 0.2 < differ.mean() < 0.8  # the stream exercises the difference
+
+
+def test_n_step_done_changes_only_the_targets_it_should():
+    """Same weights, noise and augmentation: the KL priorities agree where both rules agree, differ elsewhere."""
+    torch.manual_seed(0)
+    args = S.Args(hidden_size=32)
+    model = S.SPRModel(4, args)
+    buf = life_loss_stream(set(range(19, 240, 20)), 240)
+    idx = np.array([19 + 20 * j - j for j in range(10)] + [200, 220])
+    kls = []
+    for rule in ("reference", "any"):
+        batch = {k: torch.from_numpy(v).float() if v.dtype != np.uint8 and k != "actions" else torch.from_numpy(v)
+                 for k, v in buf.batch(idx, args.n_step, args.jumps, args.gamma, rule).items() if k != "idx"}  # fmt: skip
+        batch["weights"] = torch.ones(len(idx))
+        torch.manual_seed(1)
+        model.qnet.head.reset_noise()
+        kls.append(S.compute_losses(model, model.qnet, model.qnet, batch, args, torch.linspace(-10, 10, 51))[3])
+    same = torch.isclose(kls[0], kls[1], rtol=1e-5, atol=0)
+    assert same.tolist() == [True] + [False] * 9 + [True, True]  # d_t = 1 or no done: the same target
+    assert S.Args().n_step_done == "reference"
 
 
 def test_replay_wraps_around():
@@ -235,6 +327,7 @@ def test_replay_wraps_around():
         (dict(v_min=10.0), "C51 needs --n-atoms >= 2 and --v-min < --v-max"),
         (dict(gamma=1.5), "--gamma and --momentum-tau must be in (0, 1]"),
         (dict(checkpoint_freq=-1), "--checkpoint-freq must be >= 0"),
+        (dict(n_step_done="all"), "--n-step-done must be reference or any"),
         (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt"),
         (dict(eval_only=True, checkpoint="/no/such/model.pt"), "--eval-only needs --checkpoint pointing to a model.pt"),
         (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
