@@ -85,8 +85,15 @@ class Args:
     2017), folder (any folder of videos or image sequences), none (plain DMC)"""
     background_dir: str | None = None
     """--background davis: a DAVIS 2017 JPEGImages/480p folder; --background folder: a folder of videos"""
+    background_key: Literal["reference", "all-planes"] = "reference"
+    """which pixels show the video. reference: as RePo's colour key on its suite, the sky everywhere, the floor too
+    except on walker, hopper, cheetah and stacker, whose floor is RePo's grey grid and stays; all-planes: the sky
+    and every plane (all floors, reacher's arena border), on the stock blue floor (this script's earlier choice)"""
+    eval_backgrounds: Literal["train", "held-out"] = "train"
+    """videos of the evaluation episodes: train (the reference's: its eval env copies the training source) or
+    held-out (videos never trained on)"""
     num_videos: int = 20
-    """--background procedural: videos generated (a quarter of them held out for evaluation)"""
+    """--background procedural: videos generated (a quarter of them held out, for --eval-backgrounds held-out)"""
     video_frames: int = 500
     """frames per background video (procedural length; the cap for davis and folder videos)"""
     data_dir: str | None = None
@@ -157,10 +164,11 @@ class Args:
 
 SHAPING_ARGS = ("env", "action_repeat", "deter_size", "stoch_size", "hidden_size", "probe_decoder", "plsm", "query_dim",
                 "query_sees_belief")  # fmt: skip
-RESUME_ARGS = ("seed", "episode_length", "background", "background_dir", "num_videos", "video_frames", "learning_starts",
-               "buffer_size", "train_every", "train_steps", "batch_size", "chunk_length", "horizon", "gamma", "gae_lambda",
-               "model_lr", "actor_lr", "value_lr", "grad_clip", "action_entropy", "target_kl", "kl_balance", "init_lagrange",
-               "lagrange_lr", "beta", "eval_freq", "eval_episodes", "checkpoint_buffer")  # fmt: skip
+RESUME_ARGS = ("seed", "episode_length", "background", "background_dir", "background_key", "eval_backgrounds", "num_videos",
+               "video_frames", "learning_starts", "buffer_size", "train_every", "train_steps", "batch_size", "chunk_length",
+               "horizon", "gamma", "gae_lambda", "model_lr", "actor_lr", "value_lr", "grad_clip", "action_entropy",
+               "target_kl", "kl_balance", "init_lagrange", "lagrange_lr", "beta", "eval_freq", "eval_episodes",
+               "checkpoint_buffer")  # fmt: skip
 MODEL_KEYS = ("args", "world_model", "actor", "value", "action_dim", "global_step")
 STATE_KEYS = ("args", "world_model", "actor", "value", "optimizers", "log_lagrange", "rng", "global_step")
 
@@ -223,27 +231,59 @@ def check_args(args: Args) -> None:
 
 
 # TRY NOT TO MODIFY: the environment
-def background_mask(seg: np.ndarray, is_background: np.ndarray) -> np.ndarray:
-    """Background pixels from MuJoCo's segmentation render (ids, object types): the skybox (id -1) and the floor
-    planes. ``is_background`` has one entry per geom plus a last True entry that id -1 indexes."""
+GREY_FLOOR_DOMAINS = ("walker", "hopper", "cheetah", "stacker")  # RePo's suite includes materials_white_floor.xml here
+SUPERSAMPLE = 4  # the segmentation render's resolution, per side, over the observation's
+
+
+def background_geoms(model, domain: str, key: str) -> np.ndarray:
+    """One bool per geom, True for the geoms the video replaces. reference: the suite's blue backdrops that RePo's key
+    (B > G and B > R) replaces, i.e. the grid floor (not on GREY_FLOOR_DOMAINS), the starry backdrop of manipulator
+    and stacker, quadruped's terrain; all-planes: every plane geom. A last True entry is indexed by the skybox's -1."""
+    import mujoco
+
+    if key == "all-planes":
+        return np.append(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE, True)
+    blue = {"background"} if domain in GREY_FLOOR_DOMAINS else {"grid", "background"}
+    blue_material = np.array([m >= 0 and model.id2name(m, "material") in blue for m in model.geom_matid], bool)
+    return np.append(blue_material | (model.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD), True)
+
+
+def grey_floor(physics) -> None:
+    """Give the grid texture the grey of RePo's materials_white_floor.xml (checker .1 / .2, edges .2): the stock
+    texture's red channel holds exactly those values (.1 .2 .3 / .2 .3 .4), so it is copied into green and blue."""
+    m = physics.model
+    tex = m.mat_texid[m.name2id("grid", "material")].max()  # its one texture role in use
+    n = m.tex_nchannel[tex]
+    texels = m.tex_data[m.tex_adr[tex] : m.tex_adr[tex] + m.tex_width[tex] * m.tex_height[tex] * n].reshape(-1, n)
+    texels[:, 1:3] = texels[:, :1]  # a view: this writes the model's texture, before any GL context uploads it
+
+
+def background_mask(seg: np.ndarray, is_background: np.ndarray, factor: int = SUPERSAMPLE) -> np.ndarray:
+    """Background pixels from a segmentation render (ids, object types) ``factor`` times the frame's size: a pixel
+    is background only if all its factor^2 samples show the skybox (id -1) or a background geom, so geoms thinner
+    than a pixel (cartpole's rails, reacher's border), which the RGB render's multisampling still draws, are kept."""
     ids, types = seg[..., 0], seg[..., 1]
-    return is_background[ids] & ((types == 5) | (ids == -1))  # 5 = mjOBJ_GEOM
+    bg = is_background[ids] & ((types == 5) | (ids == -1))  # 5 = mjOBJ_GEOM
+    h, w = bg.shape[0] // factor, bg.shape[1] // factor
+    return bg.reshape(h, factor, w, factor).all((1, 3))
 
 
-def composite(rgb: np.ndarray, mask: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """Paste the grayscale video frame into the background pixels of an (H, W, 3) render."""
-    out = rgb.copy()
-    out[mask] = frame[mask][:, None]
-    return out
+def background_sets(args: Args) -> tuple[list, list]:
+    """(training videos, evaluation videos): the evaluation episodes show the training videos (the reference's
+    choice) or, with --eval-backgrounds held-out, the videos datasets.py holds out."""
+    train, held_out = datasets.background_videos(args.background, args.background_dir, 64, args.num_videos,
+                                                 args.video_frames, seed=0, data_dir=args.data_dir)  # fmt: skip
+    return train, (train if args.eval_backgrounds == "train" else held_out)
 
 
 class DistractingDMC:
     """A DMC task from 64x64 pixels (camera 2 for quadruped, else 0; actions in [-1, 1]), with action repeat, a step
-    limit, and a grayscale video background: a random video and start frame per episode, one frame per env step.
-    Rendering happens once per agent step, after the last repeat. Observations are uint8 (3, 64, 64)."""
+    limit, and a grayscale video background (``key`` as --background-key): a random video and start frame per
+    episode, one frame per env step. Rendering happens once per agent step, after the last repeat (one RGB and one
+    segmentation render). Observations are uint8 (3, 64, 64)."""
 
-    def __init__(self, name: str, seed: int, videos: list, action_repeat: int, episode_length: int, size: int = 64):
-        import mujoco
+    def __init__(self, name: str, seed: int, videos: list, action_repeat: int, episode_length: int, size: int = 64,
+                 key: str = "reference"):  # fmt: skip
         from dm_control import suite
 
         domain, task = parse_env(name)
@@ -253,16 +293,22 @@ class DistractingDMC:
         self.low, self.high, self.action_dim = spec.minimum, spec.maximum, spec.shape[0]
         self.videos, self.repeat, self.limit, self.size = videos, action_repeat, episode_length, size
         self.bg_rng = np.random.default_rng(seed)
-        model = self.env.physics.model
-        self.is_background = np.append(model.geom_type == mujoco.mjtGeom.mjGEOM_PLANE, True)
+        if key == "reference" and domain in GREY_FLOOR_DOMAINS:
+            grey_floor(self.env.physics)
+        self.is_background = background_geoms(self.env.physics.model, domain, key)
         self.video, self.frame, self.t = None, 0, 0
+
+    def mask(self) -> np.ndarray:
+        """(H, W) bool: the pixels the video replaces in the current state."""
+        n = self.size * SUPERSAMPLE
+        return background_mask(self.env.physics.render(n, n, camera_id=self.camera, segmentation=True), self.is_background)
 
     def render(self, plain: bool = False) -> np.ndarray:
         rgb = self.env.physics.render(self.size, self.size, camera_id=self.camera)
-        if plain or not self.videos:
-            return rgb
-        seg = self.env.physics.render(self.size, self.size, camera_id=self.camera, segmentation=True)
-        return composite(rgb, background_mask(seg, self.is_background), self.video[self.frame % len(self.video)])
+        if not plain and self.videos:  # the grayscale video frame pasted into the background pixels
+            mask = self.mask()
+            rgb[mask] = self.video[self.frame % len(self.video)][mask][:, None]
+        return rgb
 
     def reset(self) -> np.ndarray:
         if self.videos:  # PLSM App. J.5: a background video sampled at random per episode
@@ -300,6 +346,8 @@ class DistractingDMC:
 class SequenceBuffer:
     """RePo's SequenceReplayBuffer: rows (o_t, a_t, r_t, done_t); chunks may cross episode ends (done masks them)."""
 
+    FIELDS = ("obs", "actions", "rewards", "dones")
+
     def __init__(self, capacity: int, obs_shape: tuple, action_dim: int):
         self.obs = np.zeros((capacity, *obs_shape), np.uint8)
         self.actions = np.zeros((capacity, action_dim), np.float32)
@@ -324,14 +372,11 @@ class SequenceBuffer:
 
     def state_dict(self) -> dict:
         n = len(self)  # views, not copies: torch.save writes only the filled rows, and 6 GB are not duplicated
-        return {"obs": torch.from_numpy(self.obs[:n]), "actions": torch.from_numpy(self.actions[:n]),
-                "rewards": torch.from_numpy(self.rewards[:n]), "dones": torch.from_numpy(self.dones[:n]),
-                "pos": self.pos, "full": self.full}  # fmt: skip
+        return {**{k: torch.from_numpy(getattr(self, k)[:n]) for k in self.FIELDS}, "pos": self.pos, "full": self.full}
 
     def load_state_dict(self, state: dict) -> None:
-        n = len(state["obs"])
-        self.obs[:n], self.actions[:n] = state["obs"].numpy(), state["actions"].numpy()
-        self.rewards[:n], self.dones[:n] = state["rewards"].numpy(), state["dones"].numpy()
+        for k in self.FIELDS:
+            getattr(self, k)[: len(state[k])] = state[k].numpy()
         self.pos, self.full = state["pos"], state["full"]
 
 
@@ -608,28 +653,22 @@ def write_video(path: Path, frames: list) -> None:
     out.release()
 
 
-def args_from_dict(saved: dict) -> Args:
-    fields = Args.__dataclass_fields__
-    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields})
-
-
 def read_checkpoint(path, keys: tuple) -> dict:
     """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
-        raise SystemExit(
-            f"repo_plsm.py: error: cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})"
-        ) from None
+        kind = type(err).__name__
+        raise SystemExit(f"repo_plsm.py: error: cannot read {path}: corrupt, or not a checkpoint ({kind})") from None
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
         raise SystemExit(f"repo_plsm.py: error: {path} is not a repo_plsm.py checkpoint (it lacks {', '.join(keys)})")
     return ckpt
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+def save_checkpoint(path: Path, state: dict, write=torch.save) -> None:
+    """Write to a temporary file, then rename: a kill during the write leaves the previous file intact."""
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
+    write(state, tmp)
     os.replace(tmp, path)
 
 
@@ -650,12 +689,6 @@ def set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
-
-
-def write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def stop_if_nonfinite(means: dict, global_step: int, checkpoint: Path | None) -> None:
@@ -684,8 +717,8 @@ if __name__ == "__main__":
     resumed = None
     if args.resume:  # the whole training state of the episode boundary the checkpoint closed
         resumed = read_checkpoint(run_dir / "checkpoint.pt", STATE_KEYS)
-        changed = [f"--{k.replace('_', '-')} {resumed['args'][k]} -> {getattr(args, k)}"
-                   for k in (*SHAPING_ARGS, *RESUME_ARGS) if getattr(args, k) != resumed["args"][k]]  # fmt: skip
+        changed = [f"--{k.replace('_', '-')} {resumed['args'].get(k)} -> {getattr(args, k)}"  # None: an older script's
+                   for k in (*SHAPING_ARGS, *RESUME_ARGS) if getattr(args, k) != resumed["args"].get(k)]  # fmt: skip
         if changed:
             raise SystemExit("repo_plsm.py: error: --resume with arguments that differ from the checkpoint's: "
                              + "; ".join(changed))  # fmt: skip
@@ -706,22 +739,23 @@ if __name__ == "__main__":
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
     try:
-        train_videos, eval_videos = datasets.background_videos(args.background, args.background_dir, 64, args.num_videos,
-                                                               args.video_frames, seed=0, data_dir=args.data_dir)  # fmt: skip
+        train_videos, eval_videos = background_sets(args)
     except (FileNotFoundError, ValueError) as err:
         raise SystemExit(f"repo_plsm.py: error: {err}") from None
     try:  # with --eval-only, --env comes from the checkpoint, which check_args has not seen
-        env = DistractingDMC(args.env, args.seed, train_videos, args.action_repeat, args.episode_length)
-        eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, args.action_repeat, args.episode_length)
+        kw = dict(action_repeat=args.action_repeat, episode_length=args.episode_length, key=args.background_key)
+        env = DistractingDMC(args.env, args.seed, train_videos, **kw)
+        eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, **kw)
     except ValueError as err:
         raise SystemExit(f"repo_plsm.py: error: {err}") from None
     action_dim = env.action_dim
     wm = WorldModel(args, action_dim).to(device)
     actor = Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)
     value = mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1).to(device)
+    networks = {"world_model": wm, "actor": actor, "value": value}  # the keys they are saved under
     name = "RePo + PLSM" if args.plsm else "RePo"
-    print(f"{name} on {args.env} ({args.background} backgrounds: {len(train_videos)} train / {len(eval_videos)} eval "
-          f"videos), device {device}, run dir {run_dir}")  # fmt: skip
+    print(f"{name} on {args.env} ({args.background} backgrounds, {args.background_key} key: {len(train_videos)} train "
+          f"videos, eval on {len(eval_videos)} {args.eval_backgrounds} ones), device {device}, run dir {run_dir}")  # fmt: skip
 
     global_step, start_time, eval_curve, skipped, last_eval = 0, time.time(), [], 0, (None, None)
     wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
@@ -729,9 +763,8 @@ if __name__ == "__main__":
     if args.eval_only:
         if ckpt["action_dim"] != action_dim:
             raise SystemExit(f"repo_plsm.py: error: checkpoint has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
-        wm.load_state_dict(ckpt["world_model"])
-        actor.load_state_dict(ckpt["actor"])
-        value.load_state_dict(ckpt["value"])
+        for k, net in networks.items():
+            net.load_state_dict(ckpt[k])
         global_step = ckpt["global_step"]
     else:
         model_opt = torch.optim.Adam(wm.parameters(), lr=args.model_lr)
@@ -746,9 +779,8 @@ if __name__ == "__main__":
         next_ckpt = args.checkpoint_freq or math.inf
         episode = 0
         if resumed:
-            wm.load_state_dict(resumed["world_model"])
-            actor.load_state_dict(resumed["actor"])
-            value.load_state_dict(resumed["value"])
+            for k, net in networks.items():
+                net.load_state_dict(resumed[k])
             with torch.no_grad():
                 log_lagrange.copy_(resumed["log_lagrange"])
             for k, opt in optimizers.items():
@@ -845,12 +877,11 @@ if __name__ == "__main__":
 
             if done and global_step >= next_ckpt and global_step < args.total_timesteps:  # at episode ends only
                 next_ckpt = (global_step // args.checkpoint_freq + 1) * args.checkpoint_freq
-                params = [*wm.parameters(), *actor.parameters(), *value.parameters()]
-                if not all(torch.isfinite(p).all() for p in params):
+                if not all(torch.isfinite(p).all() for net in networks.values() for p in net.parameters()):
                     raise SystemExit(f"repo_plsm.py: error: non-finite parameters at global_step {global_step}; "
                                      "checkpoint not written")  # fmt: skip
-                state = {"args": asdict(args), "world_model": wm.state_dict(), "actor": actor.state_dict(),
-                         "value": value.state_dict(), "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
+                state = {"args": asdict(args), **{k: net.state_dict() for k, net in networks.items()},
+                         "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
                          "log_lagrange": log_lagrange.detach().cpu(), "rng": rng_state(), "env_rng": env.rng_state(),
                          "eval_env_rng": eval_env.rng_state(), "global_step": global_step, "next_train": next_train,
                          "next_eval": next_eval, "next_ckpt": next_ckpt, "eval_curve": eval_curve, "skipped": skipped,
@@ -860,13 +891,12 @@ if __name__ == "__main__":
                 save_checkpoint(run_dir / "checkpoint.pt", state)
 
         if args.save_model:
-            torch.save({"args": asdict(args), "world_model": wm.state_dict(), "actor": actor.state_dict(),
-                        "value": value.state_dict(), "action_dim": action_dim, "global_step": global_step},
-                       run_dir / "model.pt")  # fmt: skip
+            torch.save({"args": asdict(args), **{k: net.state_dict() for k, net in networks.items()},
+                        "action_dim": action_dim, "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
             print(f"model saved to {run_dir / 'model.pt'}")
             loaded = read_checkpoint(run_dir / "model.pt", MODEL_KEYS)  # evaluate what was saved
-            wm.load_state_dict(loaded["world_model"])
-            actor.load_state_dict(loaded["actor"])
+            for k, net in networks.items():
+                net.load_state_dict(loaded[k])
     train_time = time.time() - start_time
 
     if last_eval[0] == global_step:
@@ -882,9 +912,9 @@ if __name__ == "__main__":
         "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
         "args": asdict(args), "eval_return_mean": float(np.mean(eval_returns)), "eval_return_std": float(np.std(eval_returns)),
         "eval_returns": [float(x) for x in eval_returns], "eval_curve": eval_curve, "skipped_batches": skipped,
-        "background": args.background,
+        "background": args.background, "background_key": args.background_key, "eval_backgrounds": args.eval_backgrounds,
     }  # fmt: skip
-    write_json(run_dir / "summary.json", summary)
+    save_checkpoint(run_dir / "summary.json", summary, lambda obj, tmp: tmp.write_text(json.dumps(obj, indent=2)))
     print(f"eval/episodic_return={summary['eval_return_mean']:.1f} +- {summary['eval_return_std']:.1f} over "
           f"{len(eval_returns)} episodes; wrote {run_dir / 'summary.json'}")  # fmt: skip
     writer.close()

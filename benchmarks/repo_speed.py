@@ -3,6 +3,7 @@
     python benchmarks/repo_speed.py                 # CPU: training iteration, env step, projection, checkpoint
     python benchmarks/repo_speed.py --device cuda   # the same on a GPU
     python benchmarks/repo_speed.py --iters 5 --threads 2
+    python benchmarks/repo_speed.py --env-only      # only the env step and its render, mask and composite
 
 One training iteration = one buffer sample + one world-model update (+ dual step) + one actor-critic update in
 imagination, batch 50 x chunk 50, horizon 15, the paper's sizes: what repo_plsm.py does 100 times per 1000 env steps.
@@ -89,7 +90,8 @@ def iteration_times(args: R.Args, device, iters: int) -> tuple[list[float], list
 
 
 def env_step_times(device, steps: int) -> dict:
-    """ms per env step (policy forward + 2 physics steps + one render + segmentation + compositing), walker-run."""
+    """ms per env step (policy forward + 2 physics steps + one render + one 4x-supersampled segmentation render +
+    compositing), walker-run."""
     args = R.Args()
     train, _ = datasets.background_videos("procedural", None, 64, 4, 100, seed=0, data_dir=tempfile.mkdtemp())
     env = R.DistractingDMC("walker-run", 0, train, 2, 1000)
@@ -111,9 +113,13 @@ def env_step_times(device, steps: int) -> dict:
     rgb_ms = (time.perf_counter() - t) / steps * 1e3
     t = time.perf_counter()
     for _ in range(steps):
+        env.mask()
+    mask_ms = (time.perf_counter() - t) / steps * 1e3
+    t = time.perf_counter()
+    for _ in range(steps):
         env.render()
     composited_ms = (time.perf_counter() - t) / steps * 1e3
-    return {"env_step_ms": agent_ms / 2, "env_step_cpu_ms": agent_cpu_ms / 2, "render_ms": rgb_ms,
+    return {"env_step_ms": agent_ms / 2, "env_step_cpu_ms": agent_cpu_ms / 2, "render_ms": rgb_ms, "mask_ms": mask_ms,
             "render_composite_ms": composited_ms}  # fmt: skip
 
 
@@ -155,30 +161,33 @@ if __name__ == "__main__":
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--env-steps", type=int, default=200)
     p.add_argument("--skip-checkpoint", action="store_true")
+    p.add_argument("--env-only", action="store_true", help="time only the env step (no training iteration, checkpoint)")
     cli = p.parse_args()
     torch.set_num_threads(cli.threads)
     device = torch.device(cli.device)
     print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads")
     print(f"matmul calibration: {matmul_gflops(device):.1f} GFLOP/s (1024^2 fp32)")
     results = {}
-    for name, kw in (("PLSM", {}), ("RePo (--no-plsm)", {"plsm": False}), ("PLSM + probe decoder", {"probe_decoder": True})):
+    iterations = () if cli.env_only else (("PLSM", {}), ("RePo (--no-plsm)", {"plsm": False}),
+                                          ("PLSM + probe decoder", {"probe_decoder": True}))  # fmt: skip
+    for name, kw in iterations:
         times, cpu = iteration_times(R.Args(**kw), device, cli.iters)
         results[name] = statistics.median(times)
         print(f"training iteration, {name:<22}: median {results[name]:.2f} s wall over {len(times)} "
               f"(min {min(times):.2f}, max {max(times):.2f}), {statistics.median(cpu):.2f} s CPU; reference "
               f"{REFERENCE['iteration_s']} s wall -> {REFERENCE['iteration_s'] / results[name]:.2f}x")  # fmt: skip
     steps = env_step_times(device, cli.env_steps)
-    print(f"env step (policy + 2 physics + 1 render + segmentation + composite) / 2: {steps['env_step_ms']:.1f} ms "
+    print(f"env step (policy + 2 physics + 1 render + 1 segmentation render + composite) / 2: {steps['env_step_ms']:.1f} ms "
           f"wall ({steps['env_step_cpu_ms']:.1f} ms CPU in this process; Mesa renders in its own threads); "
           f"reference {REFERENCE['env_step_ms']} ms -> {REFERENCE['env_step_ms'] / steps['env_step_ms']:.2f}x")  # fmt: skip
-    print(f"  render 64x64: {steps['render_ms']:.1f} ms; with segmentation + compositing: "
-          f"{steps['render_composite_ms']:.1f} ms")  # fmt: skip
-    for name in ("PLSM", "RePo (--no-plsm)"):
+    print(f"  render 64x64: {steps['render_ms']:.1f} ms; mask (256x256 segmentation, 4x4 blocks): {steps['mask_ms']:.1f} "
+          f"ms; render + mask + compositing: {steps['render_composite_ms']:.1f} ms")  # fmt: skip
+    for name in results.keys() - {"PLSM + probe decoder"}:
         per_env_step = steps["env_step_ms"] / 1e3 + results[name] * 100 / 1000  # 100 iterations per 1000 env steps
         print(f"projected {name}: {per_env_step * 1e4 / 3600:.2f} h per 10k env steps (reference "
               f"{REFERENCE['hours_per_10k']} h), {per_env_step * 1e6 / 3600:.0f} h per 1M env steps, "
               "evaluation excluded")  # fmt: skip
-    if not cli.skip_checkpoint:
+    if not (cli.skip_checkpoint or cli.env_only):
         c = checkpoint_figures()
         print(f"checkpoint.pt at the default config: networks + optimisers {c['nets_mb']:.1f} MB in {c['nets_s']:.2f} s; "
               f"+ full 500k-transition buffer {c['buffer_mb'] / 1024:.2f} GB, about {c['buffer_s']:.0f} s "

@@ -67,14 +67,78 @@ def test_composite_replaces_exactly_the_background():
     value = 77
     env = R.DistractingDMC("cartpole-swingup", 0, [np.full((5, 64, 64), value, np.uint8)], 2, 1000)
     obs = env.reset().transpose(1, 2, 0)
-    plain = env.render(plain=True)
-    seg = env.env.physics.render(64, 64, camera_id=0, segmentation=True)
-    mask = R.background_mask(seg, env.is_background)
+    plain, mask = env.render(plain=True), env.mask()
     np.testing.assert_array_equal(obs[~mask], plain[~mask])  # the robot's pixels are the plain render
     changed = (obs != plain).any(-1)
     assert (obs[changed] == value).all()  # every pixel that differs holds the video's value
     assert changed.mean() > 0.3 and mask[:20].mean() > 0.9  # the sky (top rows) was replaced: a visible share
-    assert not mask[(seg[..., 0] >= 0) & ~env.is_background[seg[..., 0]]].any()  # no robot geom is background
+    ids, types = env.env.physics.render(256, 256, camera_id=0, segmentation=True).transpose(2, 0, 1)
+    robot = ((types == 5) & ~env.is_background[ids]).reshape(64, 4, 64, 4).any((1, 3))  # any part of it a robot geom
+    assert robot.mean() > 0.02 and not mask[robot].any()
+
+
+def rendered(env) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(plain frame, mask, per-pixel geom ids of a 64x64 segmentation render; -1 the skybox) of a fresh episode."""
+    env.reset()
+    seg = env.env.physics.render(64, 64, camera_id=env.camera, segmentation=True)
+    return env.render(plain=True), env.mask(), np.where(seg[..., 1] == 5, seg[..., 0], -1)
+
+
+def geom_ids(env, names: tuple) -> list[int]:
+    m = env.env.physics.model
+    return [i for i in range(m.ngeom) if m.id2name(i, "geom") in names]
+
+
+@pytest.mark.parametrize("name,floor,share", [("walker-run", "floor", 0.3), ("hopper-stand", "floor", 0.2),
+                                              ("cheetah-run", "ground", 0.1)])  # fmt: skip
+def test_grey_floor_kept_and_only_the_sky_replaced(name, floor, share):
+    """RePo's suite gives these domains a grey grid floor (materials_white_floor.xml) that its blue key never
+    touches: the floor, its shadows and reflections stay; the sky becomes video."""
+    env = R.DistractingDMC(name, 0, [np.zeros((2, 64, 64), np.uint8)], 2, 1000)
+    plain, mask, ids = rendered(env)
+    floor_px = np.isin(ids, geom_ids(env, (floor,)))
+    assert floor_px.mean() > share and not mask[floor_px].any()  # the floor: a large share, none of it replaced
+    grey = np.median(plain[floor_px].astype(int), 0)
+    assert np.abs(grey - grey.mean()).max() <= 3  # rendered grey, not the stock blue grid
+    assert mask[ids == -1].mean() > 0.9 and mask[:6].mean() > 0.9  # the sky is replaced (edge pixels stay)
+    old = R.DistractingDMC(name, 0, [np.zeros((2, 64, 64), np.uint8)], 2, 1000, key="all-planes")
+    plain_old, mask_old, _ = rendered(old)
+    assert mask_old[floor_px].mean() > 0.9  # the earlier choice: the (blue) floor is replaced too
+    stock = np.median(plain_old[floor_px].astype(int), 0)
+    assert stock[2] - stock[0] > 10  # and it is the stock blue grid
+
+
+REACHER_BORDER = ("wall_x", "wall_y", "wall_neg_x", "wall_neg_y")
+
+
+@pytest.mark.parametrize("name,floor,thin", [("cartpole-swingup", "floor", ("rail1", "rail2")),
+                                             ("reacher-easy", "ground", REACHER_BORDER)])  # fmt: skip
+def test_blue_floor_replaced_and_thin_geoms_kept(name, floor, thin):
+    """On the stock blue floor the key replaces floor and sky; cartpole's rails and reacher's border, a pixel or less
+    wide, are drawn by the multisampled RGB render and must stay (a 64x64 segmentation misses the rails)."""
+    env = R.DistractingDMC(name, 0, [np.zeros((2, 64, 64), np.uint8)], 2, 1000)
+    _, mask, ids = rendered(env)
+    floor_px = np.isin(ids, geom_ids(env, (floor,)))
+    assert floor_px.mean() > 0.3 and mask[floor_px].mean() > 0.95
+    model, physics = env.env.physics.model, env.env.physics
+    model.light_castshadow[:], model.mat_reflectance[:] = 0, 0  # so hiding the thin geoms changes only their own pixels
+    with_thin = physics.render(64, 64, camera_id=0).astype(int)
+    model.geom_group[geom_ids(env, thin)] = 3  # a group MuJoCo does not draw by default
+    without = physics.render(64, 64, camera_id=0).astype(int)
+    thin_px = np.abs(with_thin - without).max(-1) > 5
+    assert thin_px.sum() >= 50 and not mask[thin_px].any()  # every pixel the thin geoms colour is kept
+    if name == "cartpole-swingup":
+        assert not np.isin(ids, geom_ids(env, thin)).any()  # the rails are thinner than a 64x64 segmentation samples
+
+
+def test_eval_backgrounds_choose_the_frames(tmp_path):
+    kw = dict(background="procedural", num_videos=4, video_frames=6, data_dir=str(tmp_path))
+    train, evals = R.background_sets(tiny_args(**kw))
+    assert len(train) == 3 and len(evals) == 3 and all(e is t for e, t in zip(evals, train))  # the reference's default
+    train2, held = R.background_sets(tiny_args(eval_backgrounds="held-out", **kw))
+    assert all((a == b).all() for a, b in zip(train, train2)) and len(held) == 1
+    assert not any((h == t).all() for h in held for t in train)  # videos never trained on
+    assert R.background_sets(tiny_args(background="none")) == ([], [])
 
 
 def test_video_sampled_per_episode_and_advances_each_step():
@@ -277,7 +341,8 @@ def test_bad_input_end_to_end(run_script, tmp_path, case):
 @pytest.fixture(scope="module")
 def plsm_run(run_script, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("repo") / "plsm"
-    run_script("repo_plsm.py", *TINY, "--checkpoint-freq", "80", "--capture-video", "--run-dir", str(run_dir))
+    proc = run_script("repo_plsm.py", *TINY, "--checkpoint-freq", "80", "--capture-video", "--run-dir", str(run_dir))
+    (run_dir / "stdout.txt").write_text(proc.stdout)
     return run_dir
 
 
@@ -287,6 +352,8 @@ def test_smoke_plsm(plsm_run):
     assert {"env", "seed", "wall_time_s", "sps", "args"} <= set(s) and s["sps"] > 0
     assert len(s["eval_returns"]) == 1 and s["eval_return_mean"] == s["eval_returns"][0] and s["eval_return_std"] == 0
     assert [step for step, _ in s["eval_curve"]] == [120, 240] and 0 <= s["eval_return_mean"] <= 40
+    assert s["background_key"] == "reference" and s["eval_backgrounds"] == "train"
+    assert "3 train videos, eval on 3 train ones" in (plsm_run / "stdout.txt").read_text()  # --num-videos 4: 3 + 1 held out
     tb = scalars(plsm_run)
     for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/reward_loss", "losses/kl_loss",
                 "losses/kl_div", "losses/lagrange_multiplier", "losses/lagrange_loss", "losses/actor_loss",
