@@ -9,6 +9,7 @@ Trained from flattened DeepMind Control states; actions come from MPPI planning 
 import copy
 import functools
 import json
+import math
 import os
 import random
 import time
@@ -64,6 +65,8 @@ class Args:
     checks every update, which costs a host sync per update on a GPU"""
     compile: bool = False
     """torch.compile the model's forward passes (plan and update); pays off on a GPU"""
+    progress_interval: float = 10.0
+    """seconds between progress lines on the terminal (training, seeding updates, evaluation); 0 prints them all"""
 
     # Environment arguments
     env: str = "acrobot-swingup"
@@ -143,6 +146,23 @@ class Args:
     """weight of the PLSM regulariser beta * ||h||^2; default 0.1, and 0.001 for humanoid (the paper's choices)"""
 
 
+# The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
+# check_args enforces it, and docs/tdmpc_plsm.md lists it (tests/test_flags.py checks both against this table).
+BOUNDS = {
+    "seed": "[0, 4294957295]",  # numpy seeds are < 2^32, and the eval env's seed adds 10000
+    "momentum": "[0, 1)",  # 1 would never move the sampling mean
+    "min_std": "(0, 2]",  # the planner clamps its std to [floor, 2]
+    "beta": "[0, inf)",  # PLSM:
+    "checkpoint_freq": "[0, inf)", "progress_interval": "[0, inf)", "action_repeat": "[1, inf)",
+    "episode_length": "[1, inf)", "total_timesteps": "[1, inf)", "learning_starts": "[0, inf)", "eval_freq": "[1, inf)",
+    "eval_episodes": "[1, inf)", "buffer_size": "[1, inf)", "batch_size": "[1, inf)", "learning_rate": "(0, inf)",
+    "latent_dim": "[1, inf)", "mlp_dim": "[1, inf)", "enc_dim": "[1, inf)", "horizon": "[1, inf)",
+    "iterations": "[1, inf)", "num_samples": "[1, inf)", "num_elites": "[1, inf)", "mixture_coef": "[0, 1]",
+    "temperature": "(0, inf)", "std_schedule_steps": "[1, inf)", "discount": "(0, 1]", "rho": "(0, 1]",
+    "consistency_coef": "[0, inf)", "reward_coef": "[0, inf)", "value_coef": "[0, inf)", "grad_clip_norm": "(0, inf)",
+    "tau": "(0, 1]", "update_freq": "[1, inf)", "per_alpha": "[0, 1]", "per_beta": "[0, 1]",
+}  # fmt: skip
+
 # tdmpc:cfgs/tasks/*.yaml (every other domain uses tasks/default.yaml: action repeat 4) and the paper's humanoid beta
 TASK_DEFAULTS = {
     "cartpole": {"action_repeat": 8},
@@ -155,10 +175,12 @@ BASE_DEFAULTS = {"action_repeat": 4, "latent_dim": 50, "iterations": 6, "batch_s
 # what --eval-only reads from the command line; everything else comes from the checkpoint, so it plans as the run did
 EVAL_FROM_CLI = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
                  "capture_video", "run_dir", "save_model", "eval_only", "checkpoint", "checkpoint_freq",
-                 "checkpoint_buffer", "resume", "skip_nonfinite", "compile", "episode_length", "eval_episodes")  # fmt: skip
+                 "checkpoint_buffer", "resume", "skip_nonfinite", "compile", "episode_length", "eval_episodes",
+                 "progress_interval")  # fmt: skip
 # arguments a resumed run may change; any other difference is refused, since it would change the run
 RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_freq", "checkpoint_buffer", "resume", "run_dir", "track",
-                     "wandb_project_name", "wandb_entity", "save_model", "capture_video", "cuda", "compile")  # fmt: skip
+                     "wandb_project_name", "wandb_entity", "save_model", "capture_video", "cuda", "compile",
+                     "progress_interval")  # fmt: skip
 
 
 def fail(message: str):
@@ -196,20 +218,31 @@ def replay_capacity(args: Args) -> int:
     return max(1, min(args.buffer_size, args.total_timesteps) // args.episode_length)
 
 
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
+    problems = []
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        value = getattr(args, name)
+        if value is None:  # not resolved yet: resolve_defaults fills it
+            continue
+        above = low < value if interval[0] == "(" else low <= value
+        below = value < high if interval[-1] == ")" else value <= high
+        inside = above and below
+        if not (inside and math.isfinite(value)):
+            kind = "a finite number" if isinstance(value, float) else "an integer"
+            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
 def check_args(args: Args) -> None:
     """Stop with one clear line on bad input, before any work is done."""
-    problems = []
-    if args.beta < 0:
-        problems.append(f"--beta must be >= 0, got {args.beta}")
-    positive = ("action_repeat", "episode_length", "total_timesteps", "eval_freq", "eval_episodes", "buffer_size",
-                "batch_size", "learning_rate", "latent_dim", "mlp_dim", "enc_dim", "horizon", "iterations", "num_samples",
-                "num_elites", "temperature", "std_schedule_steps", "grad_clip_norm", "update_freq", "min_std")  # fmt: skip
-    for name in positive:
-        if getattr(args, name) <= 0:
-            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("learning_starts", "checkpoint_freq", "mixture_coef", "momentum", "per_alpha", "per_beta"):
-        if getattr(args, name) < 0:
-            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    problems = out_of_bounds(args)
+    if problems:  # the checks below assume every value is in range
+        fail("; ".join(problems))
+    if parse_env(args.env)[0] == "lqr":
+        problems.append(f"--env {args.env}: lqr's actions are unbounded (+-1e10) and its episodes end early, while "
+                        "TD-MPC's tanh policy acts in [-1, 1] on fixed-length episodes; pick another task")  # fmt: skip
     if args.episode_length % args.action_repeat or args.episode_length // args.action_repeat <= args.horizon:
         problems.append(f"--episode-length {args.episode_length} must be a multiple of --action-repeat "
                         f"{args.action_repeat} and longer than --horizon {args.horizon} agent steps")  # fmt: skip
@@ -222,8 +255,6 @@ def check_args(args: Args) -> None:
                         f"windows than --batch-size {args.batch_size}")  # fmt: skip
     if args.num_elites > args.num_samples + int(args.mixture_coef * args.num_samples):
         problems.append(f"--num-elites {args.num_elites} exceeds the sequences sampled per iteration")
-    if not 0 < args.tau <= 1 or not 0 < args.discount <= 1 or not 0 < args.rho <= 1:
-        problems.append(f"--tau, --discount and --rho must be in (0, 1], got {args.tau}, {args.discount}, {args.rho}")
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
@@ -243,7 +274,8 @@ class DMCEnv:
         self.action_repeat, self.episode_length = action_repeat, episode_length
         self.camera_id = 2 if domain == "quadruped" else 0  # drqv2 / tdmpc's camera choice
         spec = self.env.action_spec()
-        assert np.all(spec.minimum == -1) and np.all(spec.maximum == 1), "DMC actions are in [-1, 1]"
+        if not (np.all(spec.minimum == -1) and np.all(spec.maximum == 1)):
+            fail(f"{domain}-{task}'s actions are not in [-1, 1], where TD-MPC's tanh policy acts")
         self.action_dim = spec.shape[0]
         self.obs_dim = sum(int(np.prod(s.shape)) for s in self.env.observation_spec().values())
         self.t = 0
@@ -313,7 +345,8 @@ class ReplayBuffer:
         """obs (B, obs), next_obs (H+1, B, obs), action (H+1, B, act), reward (H+1, B, 1), idxs, importance weights (B,)"""
         full = self.episodes >= self.capacity
         n = min(self.episodes, self.capacity) * self.ep_len
-        p = self.priority[:n] ** self.alpha
+        # zero stays zero at any alpha (0 ** 0 is 1): the episode tails must never start a window, even at --per-alpha 0
+        p = torch.where(self.priority[:n] > 0, self.priority[:n] ** self.alpha, 0.0)
         idxs = torch.multinomial(p, batch_size, replacement=not full)  # as tdmpc: without replacement once full
         probs = p[idxs] / p.sum()
         weights = (n * probs) ** (-self.beta)
@@ -635,22 +668,49 @@ def set_rng_state(state: dict, envs) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+class Progress:
+    """Progress lines on the terminal at most every `interval` seconds, each phase with an ETA from its measured rate."""
+
+    def __init__(self, interval: float):
+        self.interval, self.last = interval, time.time()
+
+    def due(self, force: bool = False) -> bool:
+        now = time.time()
+        if force or now - self.last >= self.interval:
+            self.last = now
+            return True
+        return False
+
+
+def eta(done: float, total: float, since: float) -> str:
+    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
+    if done <= 0:
+        return "?"
+    left = int(max(total - done, 0) * (time.time() - since) / done)
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
 def write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=2))
     os.replace(tmp, path)
 
 
-def evaluate(model, env, args, agent_step, std_floor, device, plan_fn=plan, video_path: Path | None = None):
+def evaluate(model, env, args, agent_step, std_floor, device, plan_fn=plan, video_path: Path | None = None,
+             progress: Progress | None = None):  # fmt: skip
     """tdmpc's evaluate: --eval-episodes episodes planning without exploration noise, at the training horizon."""
     horizon = int(min(args.horizon, linear_schedule(1, args.horizon, args.std_schedule_steps, agent_step)))
-    returns = []
+    returns, start = [], time.time()
     for ep in range(args.eval_episodes):
         obs, done, ret, mean, frames = env.reset(), False, 0.0, None, []
         while not done:
             action, mean, _ = plan_fn(model, torch.as_tensor(obs, device=device), mean, horizon, std_floor, args, False)
             obs, reward, done = env.step(action.cpu().numpy())
             ret += reward
+            if progress is not None and progress.due():
+                done_steps, all_steps = ep * args.episode_length + env.t, args.eval_episodes * args.episode_length
+                print(f"  eval episode {ep + 1}/{args.eval_episodes}, env step {env.t}/{args.episode_length}, "
+                      f"eval ETA {eta(done_steps, all_steps, start)}", flush=True)  # fmt: skip
             if video_path is not None and ep == 0:
                 frames.append(env.render())
         returns.append(ret)
@@ -738,11 +798,12 @@ if __name__ == "__main__":
           f"run dir {run_dir}")  # fmt: skip
 
     start_time, wall_before, global_step, step_base = time.time(), 0.0, 0, 0
+    progress = Progress(args.progress_interval)
     if args.eval_only:
         model.load_state_dict(saved["model"])
         global_step, std_floor = saved["global_step"], saved["plan_std"]
         video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-        returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video)
+        returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video, progress)
         eval_curve, skipped = [[global_step, float(np.mean(returns))]], 0
     else:
         optim, pi_optim = make_optimizers(model, args)
@@ -761,7 +822,7 @@ if __name__ == "__main__":
             eval_curve, returns, std_floor = resumed["eval_curve"], resumed["eval_returns"], resumed["std_floor"]
             wall_before = resumed["train_time"]
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
-        step_base, last_print = global_step, 0.0
+        step_base = global_step
         while global_step < args.total_timesteps:
             # ALGO LOGIC: collect one episode, planning from the end of seeding on
             start = global_step // AR  # tdmpc's schedules count agent steps, from the episode's start
@@ -781,6 +842,11 @@ if __name__ == "__main__":
                 ep_obs.append(obs)
                 ep_act.append(action)
                 ep_rew.append(reward)
+                if progress.due():  # an episode of planning takes minutes on a CPU
+                    now = global_step + env.t
+                    print(f"global_step={now}, {'seeding, ' if seeding else ''}SPS="
+                          f"{int((now - step_base) / (time.time() - start_time))}, "
+                          f"ETA {eta(now - step_base, args.total_timesteps - step_base, start_time)}", flush=True)  # fmt: skip
             if len(ep_act) != ep_len:  # an lqr task, or an --episode-length past the task's time limit
                 fail(f"an episode of {args.env} ended after {env.t} env steps, before --episode-length "
                      f"{args.episode_length}; TD-MPC's replay needs episodes of one fixed length")  # fmt: skip
@@ -795,7 +861,7 @@ if __name__ == "__main__":
                 first = global_step - args.episode_length < args.learning_starts
                 num_updates = args.learning_starts // AR if first and args.learning_starts else ep_len
                 base = args.learning_starts // AR if first else start  # tdmpc: update(buffer, step + i)
-                history = []
+                history, phase_start = [], time.time()
                 for i in range(num_updates):
                     std_floor = linear_schedule(0.5, args.min_std, args.std_schedule_steps, base + i)
                     stats = update(model, target, optim, pi_optim, buffer, args, n_updates, loss_fn)
@@ -807,6 +873,10 @@ if __name__ == "__main__":
                     history.append(stats)
                     if len(history) > 50:
                         history = compact(history)
+                    if progress.due():  # the end of seeding runs one update per seed step: 25 minutes on 2 cores
+                        print(f"{'seeding ' if first else ''}updates {i + 1}/{num_updates} at global_step={global_step}, "
+                              f"{(i + 1) / (time.time() - phase_start):.1f} updates/s, "
+                              f"ETA {eta(i + 1, num_updates, phase_start)} for these updates", flush=True)  # fmt: skip
                 if history:
                     means = episode_means(history, n_updates, global_step, args.checkpoint_freq > 0)
                     for k, v in means.items():
@@ -818,17 +888,17 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/horizon", horizon, global_step)
             sps = int((global_step - step_base) / (time.time() - start_time))
             writer.add_scalar("charts/SPS", sps, global_step)
-            if time.time() - last_print > 10 or global_step >= args.total_timesteps:
-                last_print = time.time()
-                print(f"global_step={global_step}, episodic_return={episodic_return:.1f}, SPS={sps}, updates={n_updates}",
-                      flush=True)  # fmt: skip
+            if progress.due(force=global_step >= args.total_timesteps):
+                run_eta = eta(global_step - step_base, args.total_timesteps - step_base, start_time)
+                print(f"global_step={global_step}, episodic_return={episodic_return:.1f}, SPS={sps}, updates={n_updates}, "
+                      f"ETA {run_eta}", flush=True)  # fmt: skip
 
             # evaluate every --eval-freq env steps and at the end
             if global_step // args.eval_freq > (global_step - args.episode_length) // args.eval_freq or (
                 global_step >= args.total_timesteps
             ):
                 video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-                returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video)
+                returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video, progress)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
                 print(f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "

@@ -1,6 +1,7 @@
 import copy
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -50,6 +51,17 @@ def test_replay_windows_never_cross_episode_ends():
         torch.testing.assert_close(action[..., 0], obs[None, :, 0] + steps)
         torch.testing.assert_close(reward[..., 0], obs[None, :, 0] + steps)
     assert (buf.priority.view(3, 10)[:, -3:] == 0).all()  # the tails can never start a window
+
+
+def test_uniform_replay_never_samples_the_episode_tails():
+    """--per-alpha 0 (uniform replay): 0 ** 0 is 1, so the zero-priority tails must be kept out explicitly, or windows
+    would cross episode ends (the reference has this flaw)."""
+    buf = filled_buffer()  # full: 3 episodes of 10 steps, 7 of each can start a window of 4
+    buf.alpha = 0.0
+    torch.manual_seed(0)
+    obs, *_, weights = buf.sample(21)  # without replacement once full: every start-able step exactly once
+    assert sorted(obs[:, 0].tolist()) == [100 * e + t for e in (1, 2, 3) for t in range(7)]
+    torch.testing.assert_close(weights, torch.ones(21))  # uniform: all weights equal
 
 
 def test_importance_weights_are_per_sample():
@@ -219,13 +231,17 @@ def test_task_defaults():
 
 
 BAD_ARGS = [
-    ({"beta": -0.1}, "--beta must be >= 0"),
-    ({"batch_size": 0}, "--batch-size must be > 0"),
-    ({"batch_size": -4}, "--batch-size must be > 0"),
-    ({"total_timesteps": 0}, "--total-timesteps must be > 0"),
-    ({"total_timesteps": -100}, "--total-timesteps must be > 0"),
-    ({"learning_starts": -1}, "--learning-starts must be >= 0"),
-    ({"eval_episodes": 0}, "--eval-episodes must be > 0"),
+    ({"beta": -0.1}, r"--beta must be a finite number in \[0, inf\), got -0.1"),
+    ({"batch_size": 0}, r"--batch-size must be an integer in \[1, inf\), got 0"),
+    ({"batch_size": -4}, r"--batch-size must be an integer in \[1, inf\), got -4"),
+    ({"learning_rate": float("nan")}, r"--learning-rate must be a finite number in \(0, inf\), got nan"),
+    ({"min_std": 3.0}, r"--min-std must be a finite number in \(0, 2\]"),  # the planner would clamp it to 2
+    ({"seed": 2**32 - 10_000}, r"--seed must be an integer in \[0, 4294957295\]"),  # the eval env adds 10000
+    ({"env": "lqr-lqr_2_1"}, "lqr's actions are unbounded"),
+    ({"total_timesteps": 0}, "--total-timesteps must be an integer in"),
+    ({"total_timesteps": -100}, "--total-timesteps must be an integer in"),
+    ({"learning_starts": -1}, "--learning-starts must be an integer in"),
+    ({"eval_episodes": 0}, "--eval-episodes must be an integer in"),
     ({"episode_length": 1001}, "must be a multiple of --action-repeat"),
     ({"num_elites": 10_000}, "--num-elites 10000 exceeds"),
     ({"buffer_size": 1000, "total_timesteps": 100_000}, "holds fewer windows than --batch-size 512"),
@@ -357,3 +373,18 @@ def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     assert (e["args"]["num_samples"], e["args"]["num_elites"], e["args"]["iterations"]) == (32, 8, 2)
     assert e["args"]["episode_length"] == 160 and e["args"]["eval_episodes"] == 2  # run control from the command line
     assert (eval_dir / "videos" / "eval_3200.mp4").stat().st_size > 1000
+
+
+def test_progress_lines_in_every_long_phase(run_script, tmp_path):
+    """The end-of-seeding updates (5000 at the defaults, about 25 minutes on 2 cores), the planned episodes and the
+    evaluation each print progress lines with an ETA; --progress-interval 0 prints them all."""
+    flags = [*TINY, "--total-timesteps", "1200", "--eval-freq", "1200", "--progress-interval", "0"]
+    out = run_script("tdmpc_plsm.py", *flags, "--run-dir", str(tmp_path / "run")).stdout.splitlines()
+    seeding = [line for line in out if line.startswith("seeding updates ")]
+    assert len(seeding) == 800 // 8 and seeding[-1].startswith("seeding updates 100/100 at global_step=800, ")
+    assert all(re.search(r"updates/s, ETA \d+:\d\d:\d\d for these updates$", line) for line in seeding)
+    assert any(line.startswith("global_step=") and "seeding, SPS=" in line and "ETA " in line for line in out)
+    assert any(line.startswith("updates 50/50 at global_step=1200") for line in out)  # one update per agent step
+    assert any(re.match(r"  eval episode 1/1, env step \d+/400, eval ETA \d+:\d\d:\d\d$", line) for line in out)
+    final = [line for line in out if line.startswith("global_step=1200, episodic_return=")]
+    assert len(final) == 1 and re.search(r", ETA 0:00:00$", final[0])
