@@ -8,6 +8,7 @@ parsing); one subprocess per script shows the same from the shell.
 """
 
 import dataclasses
+import importlib
 import math
 import re
 import subprocess
@@ -18,9 +19,9 @@ import typing
 import pytest
 from conftest import ROOT
 
-import tdmpc_plsm
-
-SCRIPTS = {"tdmpc_plsm.py": tdmpc_plsm}
+ALL_SCRIPTS = ("cwm_plsm.py", "tdmpc_plsm.py", "spr_plsm.py", "repo_plsm.py")
+# TRANSITIONAL, while the scripts gain their tables one by one: only those that already declare BOUNDS
+SCRIPTS = {name: module for name in ALL_SCRIPTS if hasattr(module := importlib.import_module(name[:-3]), "BOUNDS")}
 
 
 def numeric_fields(args_class) -> dict:
