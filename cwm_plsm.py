@@ -81,10 +81,10 @@ class Args:
     # Algorithm specific arguments
     epochs: int | None = None
     """training epochs; default 100, and 200 for Atari (c-swm)"""
-    batch_size: int = 512
-    """the batch size (the paper's Table 2)"""
-    learning_rate: float = 1e-3
-    """Adam's learning rate (the paper's Table 2)"""
+    batch_size: int | None = None
+    """the batch size; default 512 (the paper's Table 2), 1024 for --arch slots (c-swm's train.py)"""
+    learning_rate: float | None = None
+    """Adam's learning rate; default 1e-3 (the paper's Table 2), 5e-4 for --arch slots (c-swm's train.py)"""
     encoder: Literal["cnn", "small"] = "cnn"
     """cnn: the paper's App. J.2 CNN + MLP; small: c-swm's 10x10 stride-10 object extractor + MLP (CPU scale)"""
     small_maps: int = 9
@@ -95,8 +95,12 @@ class Args:
     """|z|"""
     margin: float = 1.0
     """hinge margin lambda"""
-    hinge: Literal["prediction", "state", "next"] = "prediction"
-    """what the negative is compared with: prediction (Eq. 9), state z_t (c-swm's code), next z_{t+1} (c-swm's paper)"""
+    hinge: Literal["prediction", "state", "next"] | None = None
+    """what the negative is compared with: prediction (Eq. 9), state z_t (c-swm's code), next z_{t+1} (c-swm's paper);
+    default prediction, state for --arch slots (c-swm's train.py)"""
+    keep: Literal["best", "final"] | None = None
+    """the model evaluated and saved: best = the model after the epoch of lowest mean training loss (c-swm's
+    train.py), final = the model after the last epoch; default final, best for --arch slots"""
 
     # Model variants (the paper's App. B, C, G, H)
     arch: Literal["flat", "slots", "hybrid"] = "flat"
@@ -142,7 +146,8 @@ class Args:
     eval_noise: tuple[float, ...] = ()
     """also score eval images with Gaussian pixel noise of these sigmas (the paper: 0.1 0.2 on dsprites)"""
     eval_chunk: int = 512
-    """rows of the eval distance matrix computed at once (memory: rows x eval episodes floats)"""
+    """eval episodes encoded and rolled forward at once, and rows of the distance matrix ranked at once (memory:
+    about chunk x (eval episodes + slots^2 x hidden) floats)"""
     log_freq: int = 20
     """training steps between logged losses"""
 
@@ -160,7 +165,7 @@ DATA_DEFAULTS = {
     "wall": (1000, 20, 1000, 100),
 }
 EVAL_LENGTH = 10
-RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "margin", "hinge", "beta",
+RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "margin", "hinge", "keep", "beta",
                "dynamics_weight_decay", "z_l1", "z_l2", "dsprites_path", "movi_dir")  # fmt: skip
 SHAPING_ARGS = (
     "env",
@@ -182,8 +187,21 @@ SHAPING_ARGS = (
 )
 
 
+# The training settings each --arch defaults to: the paper's Table 2 for the flat models; c-swm's train.py for
+# C-SWM, and for PLSM on C-SWM too, since App. H builds it on C-SWM (c-swm's hinge, lr, batch, kept model)
+ARCH_DEFAULTS = {
+    "flat": dict(learning_rate=1e-3, batch_size=512, hinge="prediction", keep="final"),
+    "hybrid": dict(learning_rate=1e-3, batch_size=512, hinge="prediction", keep="final"),
+    "slots": dict(learning_rate=5e-4, batch_size=1024, hinge="state", keep="best"),
+}
+
+
 def resolve_defaults(args: Args) -> Args:
-    """Fill the per-dataset defaults of the slot model, so that a saved model records concrete values."""
+    """Fill the per-architecture and per-dataset defaults, so that a saved model records concrete values; a value the
+    user passed is kept."""
+    for name, value in ARCH_DEFAULTS[args.arch].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
     atari = args.env in ("pong", "spaceinvaders")
     if args.extractor == "auto":
         args.extractor = {"shapes": "small", "cubes": "large"}.get(args.env, "medium" if atari else "small")
@@ -214,7 +232,7 @@ def check_args(args: Args) -> None:
     if args.beta < 0:
         problems.append(f"--beta must be >= 0, got {args.beta}")
     for name in ("batch_size", "learning_rate", "hidden_dim", "latent_dim", "query_dim", "eval_chunk", "log_freq"):
-        if getattr(args, name) <= 0:
+        if getattr(args, name) is not None and getattr(args, name) <= 0:
             problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
     for name in ("epochs", "train_episodes", "eval_episodes"):
         if getattr(args, name) is not None and getattr(args, name) <= 0:
@@ -295,6 +313,15 @@ def mlp(inp: int, out: int, hidden: int) -> nn.Sequential:
     )
 
 
+def output_shape(cnn: nn.Module, obs_shape: tuple) -> torch.Size:
+    """The CNN's output shape for one observation, probed in eval mode: a train-mode probe would move BatchNorm's
+    running statistics away from their initial 0 / 1 before training starts."""
+    with torch.no_grad():
+        out = cnn.eval()(torch.zeros(1, *obs_shape))
+    cnn.train()
+    return out.shape[1:]
+
+
 class Encoder(nn.Module):
     """z = e(s): a CNN over the (stacked) frames, then an MLP to |z|."""
 
@@ -310,8 +337,7 @@ class Encoder(nn.Module):
             )  # fmt: skip
         else:  # c-swm's small object extractor: one 10x10 patch per grid cell
             self.cnn = object_extractor("small", c, small_maps)
-        with torch.no_grad():
-            n = self.cnn(torch.zeros(1, *obs_shape)).numel()
+        n = output_shape(self.cnn, obs_shape).numel()
         self.mlp = mlp(n, latent_dim, hidden)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -385,8 +411,7 @@ class SlotEncoder(nn.Module):
     def __init__(self, obs_shape: tuple, extractor: str, num_slots: int, slot_dim: int, hidden: int):
         super().__init__()
         self.cnn = object_extractor(extractor, obs_shape[0], num_slots)
-        with torch.no_grad():
-            hw = self.cnn(torch.zeros(1, *obs_shape))[0, 0].numel()
+        hw = output_shape(self.cnn, obs_shape)[1:].numel()
         self.mlp = mlp(hw, slot_dim, hidden)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -462,6 +487,26 @@ def regularizers(z: torch.Tensor, h: torch.Tensor | None, args: Args) -> dict:
     return terms
 
 
+def step_losses(encoder, transition, obs, next_obs, actions, neg_idx, args: Args, energy_scale: float):
+    """One training batch's loss terms, as the training loop computes them: ``(terms, z, h)``.
+
+    The encoder runs on obs and then on next_obs, in two passes as c-swm's ``contrastive_loss`` does: in train mode
+    each BatchNorm normalises each with its own batch statistics and updates its running statistics twice.
+    """
+    z, z_next = encoder(obs), encoder(next_obs)
+    z_pred, h = transition(z, actions)
+    terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
+    terms.update(regularizers(z, h, args))
+    return terms, z, h
+
+
+def xavier_conv_init(module: nn.Module) -> None:
+    """c-swm's ``utils.weights_init``: Xavier-uniform convolution weights and zero biases (other layers untouched)."""
+    if isinstance(module, nn.Conv2d):
+        nn.init.xavier_uniform_(module.weight)
+        nn.init.zeros_(module.bias)
+
+
 def build_model(args: Args, obs_shape: tuple, num_actions: int, device: torch.device):
     """The encoder and transition model that ``args`` describe."""
     if args.arch == "slots":
@@ -469,6 +514,7 @@ def build_model(args: Args, obs_shape: tuple, num_actions: int, device: torch.de
             raise SystemExit(f"cwm_plsm.py: error: {num_actions} actions do not split over {args.num_slots} slots; "
                              "pass --copy-action or set --num-slots")  # fmt: skip
         encoder = SlotEncoder(obs_shape, args.extractor, args.num_slots, args.slot_dim, args.hidden_dim)
+        encoder.apply(xavier_conv_init)  # as c-swm's train.py
         transition = SlotTransition(args.slot_dim, num_actions, args.num_slots, args.hidden_dim, args.plsm, args.copy_action)
     else:
         encoder = Encoder(obs_shape, args.encoder, args.small_maps, args.hidden_dim, args.latent_dim)
@@ -501,27 +547,43 @@ def load_model(path: str | Path, device: torch.device):
     return encoder, transition, ckpt
 
 
-def ranks_from_distances(dist: torch.Tensor, offset: int = 0) -> torch.Tensor:
-    """Rank of each row's own column ``offset + i`` among its row: #{j : dist[i, j] < dist[i, i]}; ties count as hits."""
-    rows = torch.arange(dist.shape[0], device=dist.device)
-    own = dist[rows, rows + offset]
-    return (dist < own[:, None]).sum(dim=1)
+def squared_distances(target: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
+    """c-swm's ``pairwise_distance_matrix`` entries for paired rows: sum_d (target - pred)^2, no square root."""
+    return (target - pred).pow(2).sum(-1)
+
+
+def ranks(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> torch.Tensor:
+    """c-swm's rank of each target's own prediction among every sample's: #{j : d_ij < d_ii} with its squared
+    distances d, so ties go to the correct match; a NaN target or prediction gets the worst rank (a miss).
+
+    The rows are computed ``chunk`` at a time (chunk x samples floats, not c-swm's samples^2 x |z| broadcast). A
+    float32 ``cdist`` brackets the ranks fast, but its square root merges distinct squared distances into ties, so
+    every pair whose distance lies within its rounding error of the row's own is decided by the squared distance.
+    """
+    own = squared_distances(target, pred)
+    tol = 4 * target.shape[1] * torch.finfo(target.dtype).eps  # > twice cdist's and the squared sum's relative error
+    out = []
+    for i in range(0, len(target), chunk):
+        dist = torch.cdist(target[i : i + chunk], pred, compute_mode="donot_use_mm_for_euclid_dist")
+        rows = torch.arange(len(dist), device=dist.device)
+        own_dist = dist[rows, rows + i][:, None]
+        near = (dist - own_dist).abs() <= tol * own_dist
+        rank = ((dist < own_dist) & ~near).sum(dim=1)
+        r, j = near.nonzero(as_tuple=True)
+        step = max(1, 2**22 // target.shape[1])  # bounds memory where many pairs are near (a collapsed encoder: all)
+        for k in range(0, len(r), step):
+            rk, jk = r[k : k + step], j[k : k + step]
+            rank.index_add_(0, rk, (squared_distances(target[i + rk], pred[jk]) < own[i + rk]).long())
+        out.append(rank)
+    out = torch.cat(out)
+    out[torch.isnan(target).any(1) | torch.isnan(pred).any(1)] = len(pred)  # c-swm's ranking would count a NaN a hit
+    return out
 
 
 def ranking_metrics(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> dict:
-    """Hits@1 and MRR of c-swm's protocol: each target ranked against every sample's prediction.
-
-    The rows are computed ``chunk`` at a time, so 10,000 samples need chunk x 10,000 floats, not c-swm's
-    10,000^2 x |z| broadcast. Distances are exact Euclidean ones (no matmul identity, which perturbs ties);
-    ranking by them equals ranking by c-swm's squared distances.
-    """
-    ranks = []
-    for i in range(0, len(target), chunk):
-        dist = torch.cdist(target[i : i + chunk], pred, compute_mode="donot_use_mm_for_euclid_dist")
-        ranks.append(ranks_from_distances(dist, offset=i))
-    ranks = torch.cat(ranks).double()
-    ranks[torch.isnan(target).any(1) | torch.isnan(pred).any(1)] = len(pred)  # a NaN prediction is a miss, not a tie
-    return {"hits_at_1": (ranks == 0).double().mean().item(), "mrr": (1.0 / (ranks + 1)).mean().item()}
+    """Hits@1 and MRR of c-swm's protocol, from ``ranks``."""
+    r = ranks(target, pred, chunk).double()
+    return {"hits_at_1": (r == 0).double().mean().item(), "mrr": (1.0 / (r + 1)).mean().item()}
 
 
 @torch.no_grad()
@@ -531,18 +593,26 @@ def encode(encoder: nn.Module, obs: np.ndarray, device: torch.device, batch: int
 
 @torch.no_grad()
 def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chunk: int) -> dict:
-    """c-swm's evaluation: one sample per eval episode from step 0, rolled forward with the episode's actions."""
+    """c-swm's evaluation: one sample per eval episode from step 0, rolled forward with the episode's actions.
+
+    ``chunk`` episodes are encoded and rolled forward at a time, so that memory does not grow with the eval set: the
+    slot GNN's edge MLP alone holds episodes x K^2 x hidden floats per layer (1.7 GB at 10,000 episodes and 9 slots).
+    BatchNorm uses its running statistics here, so the chunking does not change the latents.
+    """
     encoder.eval(), transition.eval()
-    pred = encode(encoder, data.observations(0), device)
-    actions = torch.from_numpy(data.actions).to(device)
-    results = {}
-    for t in range(max(horizons)):
-        pred, _ = transition(pred, actions[:, t])
-        if t + 1 in horizons:
-            target = encode(encoder, data.observations(t + 1), device)
-            results[str(t + 1)] = ranking_metrics(target.flatten(1), pred.flatten(1), chunk)
+    horizons = sorted(set(horizons))
+    preds, targets = {h: [] for h in horizons}, {h: [] for h in horizons}
+    for i in range(0, data.num_episodes, chunk):
+        part = datasets.Episodes(data.frames[i : i + chunk], data.actions[i : i + chunk], data.num_actions, data.stack)
+        pred = encoder(torch.from_numpy(part.observations(0)).to(device))
+        actions = torch.from_numpy(part.actions).to(device)
+        for t in range(horizons[-1]):
+            pred, _ = transition(pred, actions[:, t])
+            if t + 1 in preds:
+                preds[t + 1].append(pred.flatten(1))
+                targets[t + 1].append(encoder(torch.from_numpy(part.observations(t + 1)).to(device)).flatten(1))
     encoder.train(), transition.train()
-    return results
+    return {str(h): ranking_metrics(torch.cat(targets[h]), torch.cat(preds[h]), chunk) for h in horizons}
 
 
 def read_checkpoint(path, keys: tuple) -> dict:
@@ -573,6 +643,22 @@ def save_checkpoint(path: Path, state: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
+
+
+def state_copy(module: nn.Module) -> dict:
+    """A detached copy of the module's state_dict (the kept model must not change with further training)."""
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def keep_best(best: dict | None, epoch: int, epoch_loss: float, encoder: nn.Module, transition: nn.Module) -> dict | None:
+    """c-swm's train.py rule: keep the model after an epoch whose mean training loss is below every earlier epoch's.
+
+    The mean is over the epoch's batches of each batch's loss before its update; c-swm divides the same sum by the
+    dataset's size, a constant, so the order of epochs is the same. An epoch with no finite loss is never kept.
+    """
+    if math.isfinite(epoch_loss) and (best is None or epoch_loss < best["loss"]):
+        return {"epoch": epoch, "loss": epoch_loss, "encoder": state_copy(encoder), "transition": state_copy(transition)}
+    return best
 
 
 def rng_state() -> dict:
@@ -637,8 +723,9 @@ if __name__ == "__main__":
     resumed = None
     if args.resume:  # the training state, RNGs included, of the epoch the checkpoint closed
         resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "encoder", "optimizer", "rng", "epoch"))
-        changed = [f"--{k.replace('_', '-')} {resumed['args'][k]} -> {getattr(args, k)}" for k in (*SHAPING_ARGS, *RESUME_ARGS)
-                   if (list(v) if isinstance(v := getattr(args, k), tuple) else v) != resumed["args"][k]]  # fmt: skip
+        was = resumed["args"]
+        changed = [f"--{k.replace('_', '-')} {was.get(k)} -> {getattr(args, k)}" for k in (*SHAPING_ARGS, *RESUME_ARGS)
+                   if (list(v) if isinstance(v := getattr(args, k), tuple) else v) != was.get(k)]  # fmt: skip
         if changed:
             raise SystemExit(
                 "cwm_plsm.py: error: --resume with arguments that differ from the checkpoint's: " + "; ".join(changed)
@@ -648,7 +735,8 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] if resumed else None)
+    # a resumed run drops the killed run's events after the checkpoint, not those logged at its step (epoch's end)
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
 
     # TRY NOT TO MODIFY: seeding
@@ -668,7 +756,7 @@ if __name__ == "__main__":
     model = model_name(args)
     print(f"{model} on {args.env}: obs {obs_shape}, {num_actions} actions, device {device}, run dir {run_dir}")
 
-    global_step, start_time = 0, time.time()
+    global_step, start_time, best = 0, time.time(), None  # best: the kept model of --keep best
     wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
     if args.eval_only:
         if tuple(ckpt["obs_shape"]) != obs_shape or ckpt["num_actions"] != num_actions:
@@ -686,7 +774,7 @@ if __name__ == "__main__":
             optimizer.load_state_dict(resumed["optimizer"])
             set_rng_state(resumed["rng"])
             start_epoch, global_step, step = resumed["epoch"] + 1, resumed["global_step"], resumed["step"]
-            skipped = resumed["skipped"]
+            skipped, best = resumed["skipped"], resumed.get("best")
             print(f"resumed from {run_dir / 'checkpoint.pt'} after epoch {resumed['epoch']} (global_step={global_step})")
         step_base = global_step
         energy_scale = 2.0 / args.num_slots if args.arch == "slots" else 1.0  # c-swm: 0.5 / sigma^2, mean over slots
@@ -699,15 +787,13 @@ if __name__ == "__main__":
         for epoch in range(start_epoch, epochs + 1):
             order = torch.randperm(n, device=device)
             sums, count = None, 0
+            epoch_sum, epoch_batches = torch.zeros((), device=device), 0
             for i in range(0, n, args.batch_size):
                 idx = order[i : i + args.batch_size]
                 e, t = idx // T, idx % T
-                obs = torch.cat([stack_obs(frames, e, t, stack), stack_obs(frames, e, t + 1, stack)])
-                z, z_next = encoder(obs).chunk(2)
-                z_pred, h = transition(z, actions[e, t])
+                obs, next_obs = stack_obs(frames, e, t, stack), stack_obs(frames, e, t + 1, stack)
                 neg_idx = torch.randperm(len(idx), device=device)
-                terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
-                terms.update(regularizers(z, h, args))
+                terms, z, h = step_losses(encoder, transition, obs, next_obs, actions[e, t], neg_idx, args, energy_scale)
                 loss = sum(terms.values())
                 if args.skip_nonfinite and not torch.isfinite(loss):
                     skipped += 1
@@ -718,6 +804,7 @@ if __name__ == "__main__":
                 optimizer.step()
                 global_step += len(idx)
                 step += 1
+                epoch_sum, epoch_batches = epoch_sum + loss.detach(), epoch_batches + 1  # the loss before the update
 
                 terms = {"total": loss, **terms, "z_norm": z.detach().flatten(1).norm(dim=-1).mean()}
                 if h is not None:
@@ -736,6 +823,10 @@ if __name__ == "__main__":
                         last_print = time.time()
                         terms_str = " ".join(f"{k}={v:.4f}" for k, v in means.items())
                         print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={sps} {terms_str}", flush=True)
+            epoch_loss = (epoch_sum / epoch_batches).item() if epoch_batches else math.nan  # one host sync per epoch
+            writer.add_scalar("charts/epoch_loss", epoch_loss, global_step)
+            if args.keep == "best":
+                best = keep_best(best, epoch, epoch_loss, encoder, transition)
             if args.checkpoint_freq and epoch % args.checkpoint_freq == 0 and epoch < epochs:
                 params = [*encoder.parameters(), *transition.parameters()]
                 if not all(torch.isfinite(p).all() for p in params):
@@ -743,11 +834,16 @@ if __name__ == "__main__":
                 save_checkpoint(run_dir / "checkpoint.pt", {
                     "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
                     "optimizer": optimizer.state_dict(), "rng": rng_state(), "epoch": epoch, "global_step": global_step,
-                    "step": step, "skipped": skipped, "train_time": wall_before + time.time() - start_time,
+                    "step": step, "skipped": skipped, "train_time": wall_before + time.time() - start_time, "best": best,
                 })  # fmt: skip
+        if best is not None:  # evaluate and save the kept model, as c-swm's eval.py loads its model.pt
+            encoder.load_state_dict(best["encoder"])
+            transition.load_state_dict(best["transition"])
+            print(f"kept the model after epoch {best['epoch']} (mean training loss {best['loss']:.6f})")
         if args.save_model:
             torch.save({"args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
-                        "obs_shape": list(obs_shape), "num_actions": num_actions, "global_step": global_step},
+                        "obs_shape": list(obs_shape), "num_actions": num_actions, "global_step": global_step,
+                        "kept_epoch": best["epoch"] if best else None},
                        run_dir / "model.pt")  # fmt: skip
             print(f"model saved to {run_dir / 'model.pt'}")
     train_time = time.time() - start_time
@@ -773,6 +869,7 @@ if __name__ == "__main__":
         "script": "cwm_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
         "model": model, "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
         "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
+        "kept_epoch": best["epoch"] if best else ckpt.get("kept_epoch") if args.eval_only else None,
         "args": asdict(args), **evals,
     }  # fmt: skip
     write_json(run_dir / "summary.json", summary)

@@ -2,7 +2,8 @@
 
     python benchmarks/cwm_benchmarks.py datagen    # generation time, peak memory and disk size of each default dataset
     python benchmarks/cwm_benchmarks.py train      # training throughput (transitions/s), paper CNN and small extractor
-    python benchmarks/cwm_benchmarks.py eval       # evaluation time and peak memory at 10,000 eval episodes
+    python benchmarks/cwm_benchmarks.py eval       # evaluation time and peak memory at 10,000 eval episodes, flat
+                                                   # models and the 9-slot C-SWM (PLSM) model
     python benchmarks/cwm_benchmarks.py checkpoint # checkpoint.pt size and write time at the default config
 
 Each measurement runs in a fresh subprocess (peak RSS is that process's own) with a fresh data cache.
@@ -41,13 +42,15 @@ import cwm_plsm as C, datasets as D
 data = D.shapes(10000, 10, seed=2, data_dir={d!r})
 rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 torch.manual_seed(0)
-enc, tr = C.Encoder(data.obs_shape, {encoder!r}, 9, 512, 50), C.Transition(50, 36, 512, True, 50)
+args = C.resolve_defaults(C.Args(env="shapes", encoder={encoder!r}, arch={arch!r}))
+enc, tr = C.build_model(args, data.obs_shape, data.num_actions, torch.device("cpu"))
 t = time.time()
-C.evaluate(enc, tr, data, (1, 5, 10), torch.device("cpu"), chunk=512)
+C.evaluate(enc, tr, data, (1, 5, 10), torch.device("cpu"), chunk=args.eval_chunk)
 total = time.time() - t
-z = torch.randn(10000, 50)
+dim = 9 * args.slot_dim if args.arch == "slots" else args.latent_dim
+z = torch.randn(10000, dim)
 t = time.time()
-C.ranking_metrics(z, z + torch.randn(10000, 50), chunk=512)
+C.ranking_metrics(z, z + torch.randn(10000, dim), chunk=args.eval_chunk)
 print(total, time.time() - t, rss0, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)
 """
 
@@ -104,10 +107,13 @@ if __name__ == "__main__":
             print(f"checkpoint.pt (shapes, paper CNN): {path.stat().st_size / 2**20:.1f} MiB, {time.perf_counter() - t:.2f} s")
     else:
         print(
-            "| encoder | evaluate(), 10,000 episodes, h = 1, 5, 10 (s) | ranking alone, 10,000 x 10,000 (s) "
+            "| model | evaluate(), 10,000 episodes, h = 1, 5, 10 (s) | ranking alone, 10,000 x 10,000 (s) "
             "| RSS with data (GiB) | peak RSS (GiB) |\n|---|---|---|---|---|"
         )
-        with tempfile.TemporaryDirectory() as d:
-            for encoder in ("cnn", "small"):
-                total, rank, rss0, rss = python(EVAL.format(root=str(ROOT), d=d, encoder=encoder))
-                print(f"| {encoder} | {total:.1f} | {rank:.1f} | {rss0:.2f} | {rss:.2f} |", flush=True)
+        with tempfile.TemporaryDirectory() as d:  # generated first, so that every row's peak is its evaluation's
+            subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, {str(ROOT)!r}); import datasets; "
+                            f"datasets.shapes(10000, 10, seed=2, data_dir={d!r})"], check=True)  # fmt: skip
+            for arch, encoder, name in (("flat", "cnn", "flat, cnn"), ("flat", "small", "flat, small"),
+                                        ("slots", "cnn", "cswm-plsm: slots, 9 x 2, small extractor")):  # fmt: skip
+                total, rank, rss0, rss = python(EVAL.format(root=str(ROOT), d=d, encoder=encoder, arch=arch))
+                print(f"| {name} | {total:.1f} | {rank:.1f} | {rss0:.2f} | {rss:.2f} |", flush=True)

@@ -4,25 +4,21 @@ import math
 import numpy as np
 import pytest
 import torch
+import tyro
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import cwm_plsm as C
+import datasets
 
 TINY = ["--epochs", "2", "--batch-size", "64", "--hidden-dim", "64", "--eval-episodes", "40", "--train-episodes", "4"]
 
 
-def test_ranks_from_distances_ties_go_to_the_match():
-    dist = torch.tensor(
-        [
-            [0.5, 0.9, 0.7],  # own distance is smallest: rank 0
-            [0.1, 0.4, 0.2],  # two predictions are closer: rank 2
-            [0.3, 0.3, 0.3],  # a three-way tie: rank 0, ties count as hits
-            [0.2, 0.5, 0.5],  # tie with one, beaten by one: rank 1
-        ]
-    )
-    # rows 0-2 compare with their own column i; row 3, as the first row of a chunk starting at 2, with column 2
-    np.testing.assert_array_equal(C.ranks_from_distances(dist[:3]), [0, 2, 0])
-    np.testing.assert_array_equal(C.ranks_from_distances(dist[3:], offset=2), [1])
+def test_ranks_ties_go_to_the_match():
+    pred = torch.tensor([[0.0], [1.0], [2.0], [3.0]])
+    target = torch.tensor([[0.0], [-0.5], [1.0], [1.5]])
+    # row 0: own distance smallest; row 1: one closer; row 2: one closer, one tie; row 3: two closer, one tie
+    for chunk in (1, 3, 4):  # a chunk of 3 compares row 3 with its own column 3 from a chunk that starts there
+        np.testing.assert_array_equal(C.ranks(target, pred, chunk), [0, 1, 1, 2])
 
 
 def test_ranking_metrics_chunks_and_ties():
@@ -70,6 +66,14 @@ def test_loss_terms():
     assert C.regularizers(z, h, C.Args(bottleneck="topk")) == {}  # top-k replaces the penalty
     noquery = C.regularizers(z, None, C.Args(bottleneck="z-l2", beta=0.5))  # ablation: the penalty falls on z
     torch.testing.assert_close(noquery["plsm_reg"], 0.5 * (z**2).sum(-1).mean())
+    # slots: beta sums ||h_k||^2 over the 9 slots, while c-swm's energy is 0.5 / sigma^2 = 2 times the slot mean, so
+    # on equal tensors the penalty (beta = 1) is K / 2 = 4.5 times the positive term
+    x = torch.randn(8, 9, 2, generator=g)
+    slot_reg = C.regularizers(x, x, C.Args(arch="slots", beta=1.0))["plsm_reg"]
+    torch.testing.assert_close(slot_reg, (x**2).sum((1, 2)).mean())
+    slot_pos = C.contrastive_loss(x, x, 2 * x, perm, 1.0, "state", energy_scale=2.0 / 9)["contrastive_pos"]
+    torch.testing.assert_close(slot_pos, 2 * (x**2).sum(-1).mean(-1).mean())
+    torch.testing.assert_close(slot_reg / slot_pos, torch.tensor(4.5))
     norms = C.regularizers(z, None, C.Args(plsm=False, z_l1=0.2, z_l2=0.3))  # App. B's latent-norm baselines
     torch.testing.assert_close(norms["z_l1"], 0.2 * z.abs().sum(-1).mean())
     torch.testing.assert_close(norms["z_l2"], 0.3 * (z**2).sum(-1).mean())
@@ -122,7 +126,7 @@ def test_hybrid_free_half_never_sees_h():
 
 
 def test_weight_decay_falls_on_the_dynamics_alone():
-    args = C.Args(dynamics_weight_decay=1e-3, hidden_dim=32)
+    args = C.resolve_defaults(C.Args(dynamics_weight_decay=1e-3, hidden_dim=32))
     encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
     opt = C.make_optimizer(encoder, transition, args)
     rest, dyn = opt.param_groups
@@ -370,3 +374,137 @@ def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
     (tmp_path / "file").write_text("")
     proc = run_script("cwm_plsm.py", "--run-dir", str(tmp_path / "file" / "run"), check=False, timeout=60)
     assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_training_defaults_follow_the_arch_and_a_passed_value_wins():
+    flat, slots = C.resolve_defaults(C.Args()), C.resolve_defaults(C.Args(arch="slots"))
+    picked = ("learning_rate", "batch_size", "hinge", "keep")
+    assert [getattr(flat, k) for k in picked] == [1e-3, 512, "prediction", "final"]  # the paper's Table 2
+    assert [getattr(slots, k) for k in picked] == [5e-4, 1024, "state", "best"]  # c-swm's train.py, with or without PLSM
+    assert C.resolve_defaults(C.Args(arch="slots", plsm=False)).learning_rate == 5e-4
+    assert C.resolve_defaults(C.Args(arch="hybrid")).batch_size == 512
+    passed = C.resolve_defaults(C.Args(arch="slots", learning_rate=1e-3, batch_size=512, hinge="prediction", keep="final"))
+    assert [getattr(passed, k) for k in picked] == [1e-3, 512, "prediction", "final"]
+    cli = C.resolve_defaults(tyro.cli(C.Args, args=["--arch", "slots", "--batch-size", "256"]))
+    assert (cli.batch_size, cli.learning_rate) == (256, 5e-4)
+
+
+def test_slot_convolutions_get_cswm_init():
+    torch.manual_seed(0)
+    encoder, _ = C.build_model(C.resolve_defaults(C.Args(arch="slots", hidden_dim=32)), (3, 50, 50), 36, torch.device("cpu"))
+    convs = [m for m in encoder.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 2
+    for conv in convs:  # Xavier-uniform: U(-b, b), b = sqrt(6 / (fan_in + fan_out)); zero biases
+        fan_in, fan_out = conv.weight[0].numel(), conv.weight.shape[0] * conv.weight[0, 0].numel()
+        bound = math.sqrt(6 / (fan_in + fan_out))
+        assert (conv.bias == 0).all() and 0.9 * bound < conv.weight.abs().max() <= bound
+    flat, _ = C.build_model(C.resolve_defaults(C.Args(hidden_dim=32)), (3, 50, 50), 36, torch.device("cpu"))
+    assert flat.cnn[0].bias.abs().sum() > 0  # the flat model keeps PyTorch's default init
+
+
+def test_ranking_is_exact_where_float32_cdist_ties():
+    # squared distances 1 + 2^-23 (own) and 1 (another prediction): distinct in float32, but both square roots round
+    # to 1.0, so a ranking by float32 cdist counts sample 0 as a hit
+    target = torch.tensor([[0.0, 0.0], [1.0, 0.0]])
+    pred = torch.tensor([[1.0, 3 * 2.0**-13], [1.0, 0.0]])
+    sq = ((target[:, None] - pred[None]) ** 2).sum(-1)
+    assert sq[0, 0] == 1 + 2.0**-23 and sq[0, 1] == 1.0
+    dist = torch.cdist(target, pred, compute_mode="donot_use_mm_for_euclid_dist")
+    assert dist[0, 0] == dist[0, 1] and dist[1, 1] < dist[1, 0]  # a tie in row 0: its rank would be 0
+    np.testing.assert_array_equal(C.ranks(target, pred, chunk=2), [1, 0])
+    for chunk in (1, 2):
+        assert C.ranking_metrics(target, pred, chunk) == {"hits_at_1": 0.5, "mrr": 0.75}  # sample 0 has rank 1
+    # the same pair among 200 random samples, in a chunk that does not start at row 0: every rank equals the rank by
+    # squared distances computed in full
+    g = torch.Generator().manual_seed(0)
+    target, pred = torch.randn(200, 2, generator=g) + 10, torch.randn(200, 2, generator=g) + 10
+    target[150], pred[150], pred[151] = torch.tensor([0.0, 0.0]), torch.tensor([1.0, 3 * 2.0**-13]), torch.tensor([1.0, 0.0])
+    sq = ((target[:, None] - pred[None]) ** 2).sum(-1)
+    ranks = (sq < sq.diagonal()[:, None]).sum(1).double()
+    assert ranks[150] == 1
+    expected = {"hits_at_1": (ranks == 0).double().mean().item(), "mrr": (1 / (ranks + 1)).mean().item()}
+    assert C.ranking_metrics(target, pred, chunk=64) == expected
+
+
+def test_chunked_eval_equals_one_pass_over_all_episodes():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    data = datasets.Episodes(rng.integers(0, 256, (30, 11, 3, 50, 50), dtype=np.uint8), rng.integers(0, 36, (30, 10)), 36, 1)
+    for arch in ("slots", "flat"):
+        args = C.resolve_defaults(C.Args(arch=arch, encoder="small", hidden_dim=32))
+        encoder, transition = C.build_model(args, data.obs_shape, 36, torch.device("cpu"))
+        for p in transition.parameters():  # large updates, so that the predictions are not all hits
+            p.data.mul_(30.0)
+        chunked = C.evaluate(encoder, transition, data, (1, 5, 10), torch.device("cpu"), chunk=7)
+        whole = C.evaluate(encoder, transition, data, (10, 1, 5), torch.device("cpu"), chunk=30)
+        assert chunked == whole and list(chunked) == ["1", "5", "10"]
+        with torch.no_grad():  # the unchunked protocol, with c-swm's full matrix of squared distances
+            encoder.eval(), transition.eval()
+            pred = encoder(torch.from_numpy(data.observations(0)))
+            for t in range(5):
+                pred = transition(pred, torch.from_numpy(data.actions[:, t]))[0]
+            target = encoder(torch.from_numpy(data.observations(5))).flatten(1)
+        sq = ((target[:, None] - pred.flatten(1)[None]) ** 2).sum(-1)
+        ranks = (sq < sq.diagonal()[:, None]).sum(1).double()
+        assert 0 < (ranks == 0).double().mean().item() < 1, arch
+        assert chunked["5"] == {"hits_at_1": (ranks == 0).double().mean().item(), "mrr": (1 / (ranks + 1)).mean().item()}
+
+
+def test_step_runs_the_encoder_on_obs_and_next_obs_separately():
+    torch.manual_seed(0)
+    args = C.resolve_defaults(C.Args(arch="slots", plsm=False, hidden_dim=32, num_slots=5))
+    encoder, transition = C.build_model(args, (3, 50, 50), 20, torch.device("cpu"))
+    obs, next_obs = (torch.randint(0, 256, (8, 3, 50, 50), dtype=torch.uint8) for _ in range(2))
+    actions, neg_idx = torch.randint(0, 20, (8,)), torch.tensor([3, 7, 5, 6, 2, 1, 0, 4])
+    conv, bn = encoder.cnn[0], encoder.cnn[1]
+    with torch.no_grad():  # each pass's batch statistics, per channel, over N x H x W
+        x, x_next = conv(obs.float() / 255), conv(next_obs.float() / 255)
+    terms, z, h = C.step_losses(encoder, transition, obs, next_obs, actions, neg_idx, args, 2.0 / 5)
+    assert bn.num_batches_tracked == 2 and h is None
+    mean, mean_next = x.mean((0, 2, 3)), x_next.mean((0, 2, 3))
+    var, var_next = x.var((0, 2, 3)), x_next.var((0, 2, 3))  # the running variance takes the unbiased one
+    torch.testing.assert_close(bn.running_mean, 0.9 * 0.1 * mean + 0.1 * mean_next)
+    torch.testing.assert_close(bn.running_var, 0.9 * (0.9 + 0.1 * var) + 0.1 * var_next)
+    other = torch.randint(0, 256, (8, 3, 50, 50), dtype=torch.uint8)  # z_t normalises with obs's statistics alone
+    _, z_other, _ = C.step_losses(encoder, transition, obs, other, actions, neg_idx, args, 2.0 / 5)
+    torch.testing.assert_close(z_other, z)
+    z_next = encoder(next_obs)
+    z_pred = transition(z, actions)[0]
+    torch.testing.assert_close(terms["contrastive_pos"], 0.4 * ((z_pred - z_next) ** 2).sum((1, 2)).mean())
+    torch.testing.assert_close(terms["contrastive_neg"], torch.relu(1 - 0.4 * ((z[neg_idx] - z) ** 2).sum((1, 2))).mean())
+
+
+def test_keep_best_keeps_the_lowest_loss_model():
+    encoder, transition = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    best = None
+    for epoch, loss in enumerate([3.0, 1.0, 2.0, 1.0, math.nan], start=1):
+        torch.nn.init.constant_(encoder.weight, epoch)
+        best = C.keep_best(best, epoch, loss, encoder, transition)
+    # the strict improvement of c-swm's train.py: epoch 4 ties epoch 2 and is not kept; a NaN epoch never is
+    assert best["epoch"] == 2 and best["loss"] == 1.0 and (best["encoder"]["weight"] == 2).all()
+    assert C.keep_best(None, 1, math.nan, encoder, transition) is None
+
+
+def test_slots_keep_the_lowest_loss_model_through_resume_and_save(run_script, tmp_path):
+    flags = ["--env", "shapes", "--arch", "slots", *TINY[2:], "--checkpoint-freq", "1", "--save-model"]
+    run_script("cwm_plsm.py", *flags, "--epochs", "2", "--run-dir", str(tmp_path))
+    s = check_summary(tmp_path, "shapes", plsm=True)
+    losses = read_scalars(tmp_path)["charts/epoch_loss"]
+    assert len(losses) == 2 and s["kept_epoch"] == 1 + int(np.argmin(losses))  # the first epoch of lowest loss
+    assert torch.load(tmp_path / "model.pt", weights_only=True)["kept_epoch"] == s["kept_epoch"]
+    # checkpoint.pt (after epoch 1) carries the kept model; make it unbeatable, and the resumed run must keep it
+    ckpt = torch.load(tmp_path / "checkpoint.pt", weights_only=True)
+    assert ckpt["epoch"] == 1 and ckpt["best"]["epoch"] == 1
+    ckpt["best"]["loss"] = -1.0
+    torch.save(ckpt, tmp_path / "checkpoint.pt")
+    run_script("cwm_plsm.py", *flags, "--epochs", "3", "--resume", "--run-dir", str(tmp_path))
+    resumed = check_summary(tmp_path, "shapes", plsm=True)
+    assert resumed["kept_epoch"] == 1 and resumed["global_step"] == 3 * 400
+    assert len(read_scalars(tmp_path)["charts/epoch_loss"]) == 3
+    saved = torch.load(tmp_path / "model.pt", weights_only=True)
+    for part in ("encoder", "transition"):
+        assert all(torch.equal(saved[part][k], v) for k, v in ckpt["best"][part].items()), part
+    run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "model.pt"), "--eval-episodes", "40",
+               "--run-dir", str(tmp_path / "e"))  # fmt: skip
+    e = check_summary(tmp_path / "e", "shapes", plsm=True)
+    assert e["eval"] == resumed["eval"] and e["kept_epoch"] == 1  # the kept model was evaluated
