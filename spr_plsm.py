@@ -67,6 +67,9 @@ class Args:
     """skip an update whose loss is not finite (counted in charts/skipped_updates) instead of stopping the run"""
     log_freq: int = 100
     """log averaged losses to TensorBoard every N agent steps"""
+    progress_interval: float = 10.0
+    """seconds between progress lines on the terminal (training, the random prefill, evaluation, checkpoint writes);
+    0 prints them all"""
 
     # Algorithm specific arguments
     env: str = "Pong"
@@ -138,6 +141,22 @@ class Args:
     """epsilon of evaluation actions (noisy nets off)"""
 
 
+# The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
+# check_args enforces it, and docs/spr_plsm.md lists it (tests/test_flags.py checks both against this table).
+BOUNDS = {
+    "seed": "[0, 4294967295]",  # numpy's seeds are < 2^32 (the eval envs' seed + 10000 + i goes to gymnasium: any size)
+    "beta": "[0, inf)", "query_channels": "[1, inf)",  # PLSM:
+    "n_atoms": "[2, inf)",  # C51's support needs two atoms for a spacing
+    "pri_alpha": "[0, 1]",  # PER's range: 0 is uniform, 1 proportional to the priority
+    "v_min": "(-inf, inf)", "v_max": "(-inf, inf)",  # v_min < v_max is a cross-field check
+    "clip_grad_norm": "(0, inf)",  # 0 would zero every gradient: a run that never learns
+    "checkpoint_freq": "[0, inf)", "log_freq": "[1, inf)", "progress_interval": "[0, inf)", "total_timesteps": "[1, inf)",
+    "learning_starts": "[0, inf)", "buffer_size": "[1, inf)", "batch_size": "[1, inf)", "updates_per_step": "[1, inf)",
+    "learning_rate": "(0, inf)", "adam_eps": "(0, inf)", "gamma": "(0, 1]", "n_step": "[1, inf)", "pri_beta0": "[0, 1]",
+    "pri_beta_steps": "[1, inf)", "hidden_size": "[1, inf)", "noisy_std": "[0, inf)", "jumps": "[1, inf)",
+    "spr_weight": "[0, inf)", "momentum_tau": "(0, 1]", "eval_episodes": "[1, inf)", "eval_freq": "[0, inf)",
+    "eval_freq_episodes": "[1, inf)", "eval_envs": "[1, inf)", "eval_max_steps": "[1, inf)", "eval_epsilon": "[0, 1]",
+}  # fmt: skip
 # Random and human scores: mila-iqia/spr src/rlpyt_utils.py (Wang et al. 2016)
 GAMES = {
     "Alien": (227.8, 7127.7), "Amidar": (5.8, 1719.5), "Assault": (222.4, 742.0), "Asterix": (210.0, 8503.3),
@@ -151,11 +170,16 @@ GAMES = {
 # Arguments a resumed run must share with its checkpoint (everything that shapes the model, the data or the numbers)
 FREE_ARGS = ("exp_name", "cuda", "track", "wandb_project_name", "wandb_entity", "capture_video", "run_dir", "save_model",
              "eval_only", "checkpoint", "checkpoint_freq", "checkpoint_buffer", "resume", "skip_nonfinite",
-             "log_freq")  # fmt: skip
+             "log_freq", "progress_interval")  # fmt: skip
 # The training loop's own state, saved in checkpoint.pt beside the environment's
 LOOP_KEYS = ("stack", "lives", "life_pos", "ep_return", "ep_length", "last_return", "skipped", "updates", "sums", "count")
 SHAPING_ARGS = ("env", "plsm", "query_channels", "n_atoms", "v_min", "v_max", "hidden_size", "noisy_std")
 EPS = 1e-6
+STEP_BYTES = 84 * 84 + 1 + 8 + 4 + 4 + 8  # one replay step: frame, pos, action, reward, done, priority
+
+
+def fail(message: str):
+    raise SystemExit(f"spr_plsm.py: error: {message}")
 
 
 def game_name(env: str) -> str | None:
@@ -169,37 +193,47 @@ def human_normalized_score(game: str, score: float) -> float:
     return (score - random_score) / (human_score - random_score)
 
 
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
+    problems = []
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        value = getattr(args, name)
+        above = low < value if interval[0] == "(" else low <= value
+        below = value < high if interval[-1] == ")" else value <= high
+        if not (above and below and math.isfinite(value)):
+            kind = "a finite number" if isinstance(value, float) else "an integer"
+            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
 def check_args(args: Args) -> None:
     """Stop with one clear line on bad input, before any work is done."""
-    problems = []
+    problems = out_of_bounds(args)
+    if problems:  # the checks below assume every value is in range
+        fail("; ".join(problems))
     if not args.eval_only and game_name(args.env) is None:
         problems.append(f"--env {args.env} is not an Atari 100k game; choose one of {', '.join(GAMES)}")
-    if args.beta < 0:
-        problems.append(f"--beta must be >= 0, got {args.beta}")
-    for name in ("total_timesteps", "batch_size", "buffer_size", "learning_rate", "adam_eps", "n_step", "jumps",
-                 "updates_per_step", "eval_episodes", "eval_freq_episodes", "eval_envs", "eval_max_steps", "log_freq",
-                 "hidden_size", "query_channels", "pri_beta_steps"):  # fmt: skip
-        if getattr(args, name) <= 0:
-            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("learning_starts", "eval_freq", "checkpoint_freq", "spr_weight", "clip_grad_norm", "noisy_std"):
-        if getattr(args, name) < 0:
-            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if args.n_step_done not in ("reference", "any"):
         problems.append(f"--n-step-done must be reference or any, got {args.n_step_done}")
-    if args.n_atoms < 2 or args.v_min >= args.v_max:
-        problems.append(f"C51 needs --n-atoms >= 2 and --v-min < --v-max, got {args.n_atoms}, {args.v_min}, {args.v_max}")
-    if not 0 < args.gamma <= 1 or not 0 < args.momentum_tau <= 1:
-        problems.append(f"--gamma and --momentum-tau must be in (0, 1], got {args.gamma}, {args.momentum_tau}")
-    if not 0 <= args.eval_epsilon <= 1 or not 0 <= args.pri_alpha or not 0 <= args.pri_beta0 <= 1:
-        problems.append("--eval-epsilon and --pri-beta0 must be in [0, 1] and --pri-alpha >= 0")
+    if not args.v_min < args.v_max or not math.isfinite(args.v_max - args.v_min):
+        problems.append(f"C51 needs --v-min < --v-max, a finite span apart, got {args.v_min}, {args.v_max}")
+    capacity = min(args.buffer_size, args.total_timesteps)
     if args.buffer_size <= max(args.n_step, args.jumps) + 4:
         problems.append(f"--buffer-size must exceed --n-step / --jumps + 4, got {args.buffer_size}")
+    elif args.learning_starts > capacity:  # the buffer never holds --learning-starts steps: no update would run
+        problems.append(f"--learning-starts {args.learning_starts} exceeds the replay capacity {capacity} (the smaller "
+                        "of --buffer-size and --total-timesteps): the run would never update")  # fmt: skip
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if not args.eval_only and capacity * STEP_BYTES > memory:
+        problems.append(f"the replay buffer of {capacity} steps needs {capacity * STEP_BYTES / 2**30:.1f} GiB, more than "
+                        f"this machine's {memory / 2**30:.1f} GiB; lower --buffer-size")  # fmt: skip
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
         problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
     if problems:
-        raise SystemExit("spr_plsm.py: error: " + "; ".join(problems))
+        fail("; ".join(problems))
 
 
 # ---------------------------------------------------------------- environment
@@ -538,11 +572,34 @@ def update(model: SPRModel, learner: dict, optimizer, np_batch: dict, args: Args
 
 
 # ---------------------------------------------------------------- evaluation, checkpoints, outputs
+class Progress:
+    """Progress lines on the terminal at most every `interval` seconds, each phase with an ETA from its measured rate."""
+
+    def __init__(self, interval: float):
+        self.interval, self.last = interval, time.time()
+
+    def due(self, force: bool = False) -> bool:
+        now = time.time()
+        if force or now - self.last >= self.interval:
+            self.last = now
+            return True
+        return False
+
+
+def eta(done: float, total: float, since: float) -> str:
+    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
+    if done <= 0:
+        return "?"
+    left = int(max(total - done, 0) * (time.time() - since) / done)
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
 @torch.no_grad()
-def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, device, video: Path | None = None) -> list:
+def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, device, video: Path | None = None,
+             progress: Progress | None = None) -> list:  # fmt: skip
     """Full games, raw scores, noise off, epsilon 0.001, cut at --eval-max-steps; one episode per environment, seeded
     by the episode index, so the numbers do not depend on the training state of the RNGs."""
-    returns = []
+    returns, began, batches = [], time.time(), -(-episodes // args.eval_envs)
     for start in range(0, episodes, args.eval_envs):
         n = min(args.eval_envs, episodes - start)
         envs = [make_env(game, render=video is not None and start + i == 0) for i in range(n)]
@@ -550,7 +607,12 @@ def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, devi
         first = [e.reset(seed=args.seed + 10_000 + start + i)[0] for i, e in enumerate(envs)]
         stacks = [push_frame(np.zeros((4, 84, 84), np.uint8), f) for f in first]
         score, alive, frames = np.zeros(n), np.ones(n, bool), []
-        for _ in range(args.eval_max_steps):
+        for t in range(args.eval_max_steps):
+            if progress is not None and progress.due():  # 25 games side by side run for minutes on a CPU
+                done = start // args.eval_envs * args.eval_max_steps + t  # as if every game ran to the cut
+                print(f"  eval episodes {start + 1}-{start + n}/{episodes}, step {t}/{args.eval_max_steps}, "
+                      f"{alive.sum()} playing, eval ETA at most {eta(done, batches * args.eval_max_steps, began)}",
+                      flush=True)  # fmt: skip
             active = np.flatnonzero(alive)
             obs = torch.from_numpy(np.stack([stacks[i] for i in active])).to(device).float() / 255.0
             greedy = (F.softmax(qnet(obs, noise=False), -1) @ support).argmax(-1).cpu().numpy()
@@ -584,16 +646,41 @@ def read_checkpoint(path, keys: tuple) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as err:
         why = f"corrupt, or not a checkpoint ({type(err).__name__})"
-        raise SystemExit(f"spr_plsm.py: error: cannot read {path}: {why}") from None
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
-        raise SystemExit(f"spr_plsm.py: error: {path} is not a spr_plsm.py checkpoint (it lacks {', '.join(keys)})")
+        fail(f"cannot read {path}: {why}")
+    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys) or not isinstance(ckpt["args"], dict):
+        fail(f"{path} is not a spr_plsm.py checkpoint (it lacks {', '.join(keys)})")
     return ckpt
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
+class ProgressFile:
+    """The file torch.save writes to, in 16 MiB pieces with a progress line when one is due (766 MiB at 100k steps)."""
+
+    def __init__(self, file, total: int, progress: Progress):
+        self.file, self.total, self.progress, self.written, self.began = file, total, progress, 0, time.time()
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        for i in range(0, len(view), 2**24):
+            before, self.written = self.written, self.written + self.file.write(view[i : i + 2**24])
+            if self.written // 2**24 > before // 2**24 and self.progress.due():  # at most one line per 16 MiB
+                print(f"  writing checkpoint.pt: {self.written / 2**20:.0f} of about {self.total / 2**20:.0f} MiB, "
+                      f"ETA {eta(self.written, self.total, self.began)}", flush=True)  # fmt: skip
+        return len(view)
+
+    def flush(self) -> None:
+        self.file.flush()
+
+
+def tensor_bytes(obj) -> int:
+    obj = list(obj.values()) if isinstance(obj, dict) else obj
+    return obj.nbytes if isinstance(obj, torch.Tensor) else sum(map(tensor_bytes, obj)) if isinstance(obj, list | tuple) else 0
+
+
+def save_checkpoint(path: Path, state: dict, progress: Progress) -> None:
     """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
+    with open(tmp, "wb") as f:
+        torch.save(state, ProgressFile(f, tensor_bytes(state), progress))
     os.replace(tmp, path)
 
 
@@ -626,10 +713,13 @@ def write_json(path: Path, obj: dict) -> None:
     os.replace(tmp, path)
 
 
-def stop_nonfinite(values: dict, global_step: int, checkpoint: Path | None) -> None:
-    term = next(k for k, v in values.items() if not math.isfinite(v))
+def finite_parameters(model: nn.Module) -> bool:
+    return bool(torch.stack([torch.isfinite(p).all() for p in model.parameters()]).all())
+
+
+def stop_nonfinite(what: str, checkpoint: Path | None):
     kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
-    raise SystemExit(f"spr_plsm.py: error: non-finite loss term {term} at global_step {global_step}; {kept}")
+    fail(f"{what}; {kept}")
 
 
 if __name__ == "__main__":
@@ -637,8 +727,12 @@ if __name__ == "__main__":
     check_args(args)
     if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
         ckpt = read_checkpoint(args.checkpoint, ("args", "model", "num_actions", "global_step"))
+        if any(k not in ckpt["args"] for k in SHAPING_ARGS):
+            fail(f"{args.checkpoint} lacks the model's shape in its args ({', '.join(SHAPING_ARGS)})")
         for k in SHAPING_ARGS:
             setattr(args, k, ckpt["args"][k])
+        if problems := out_of_bounds(args) + ([] if game_name(args.env) else [f"--env {args.env} is not a game here"]):
+            fail(f"{args.checkpoint} holds arguments that no run of spr_plsm.py accepts: {'; '.join(problems)}")
     game = game_name(args.env)
     run_dir = Path(args.run_dir or f"runs/{game}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
@@ -646,16 +740,14 @@ if __name__ == "__main__":
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        raise SystemExit(f"spr_plsm.py: error: cannot write to --run-dir {run_dir}: {err.strerror}") from None
+        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
     resumed = None
     if args.resume:
         resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "model", "optimizer", "rng", "env", "global_step"))
-        changed = [f"--{k.replace('_', '-')} {resumed['args'][k]} -> {v}" for k, v in asdict(args).items()
+        changed = [f"--{k.replace('_', '-')} {resumed['args'].get(k)} -> {v}" for k, v in asdict(args).items()
                    if k not in FREE_ARGS and resumed["args"].get(k) != v]  # fmt: skip
         if changed:
-            raise SystemExit(
-                f"spr_plsm.py: error: --resume with arguments that differ from the checkpoint's: {'; '.join(changed)}"
-            )
+            fail(f"--resume with arguments that differ from the checkpoint's: {'; '.join(changed)}")
     if args.track:
         import wandb
 
@@ -678,11 +770,17 @@ if __name__ == "__main__":
     print(f"{'SPR+PLSM' if args.plsm else 'SPR'} on {game}: {num_actions} actions, device {device}, run dir {run_dir}")
 
     global_step, start_time, wall_before, eval_curve = 0, time.time(), 0.0, []
+    progress = Progress(args.progress_interval)
     if args.eval_only:
         if ckpt["num_actions"] != num_actions:
-            raise SystemExit(f"spr_plsm.py: error: {args.checkpoint} has {ckpt['num_actions']} actions, {game} {num_actions}")
-        model.load_state_dict(ckpt["model"])
+            fail(f"{args.checkpoint} has {ckpt['num_actions']} actions, {game} {num_actions}")
+        try:
+            model.load_state_dict(ckpt["model"])
+        except (RuntimeError, TypeError, AttributeError) as err:  # missing, extra or reshaped tensors
+            fail(f"{args.checkpoint}'s weights do not fit the model its args describe ({type(err).__name__})")
         global_step = ckpt["global_step"]
+        if not finite_parameters(model):
+            fail(f"{args.checkpoint} holds non-finite weights")
     else:
         target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
         for p in (*target_q.parameters(), *spr_target.parameters()):
@@ -712,8 +810,9 @@ if __name__ == "__main__":
             global_step, wall_before, eval_curve = resumed["global_step"], resumed["train_time"], resumed["eval_curve"]
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}"
                   + ("" if "buffer" in resumed else " with an empty replay buffer (--no-checkpoint-buffer)"))  # fmt: skip
-        step_base, last_print = global_step, time.time()
-        checkpoint_path = run_dir / "checkpoint.pt" if args.checkpoint_freq else None
+        step_base, checkpoint_path = global_step, run_dir / "checkpoint.pt" if args.checkpoint_freq else None
+        learn_since = None  # (agent step, time) of this process's first update: the rate the run's ETA comes from
+        period = (global_step, updates, skipped)  # since the last evaluation: a period of nothing but skipped updates
 
         while global_step < args.total_timesteps:
             # ALGO LOGIC: uniformly random actions before learning starts, then NoisyNets (epsilon 0)
@@ -740,6 +839,7 @@ if __name__ == "__main__":
 
             ready = global_step >= args.learning_starts and buffer.size >= args.learning_starts
             if ready and buffer.valid_mask(max(args.n_step, args.jumps)).any():
+                learn_since = learn_since or (global_step - 1, time.time())
                 prog = (global_step - args.learning_starts) / max(1, args.pri_beta_steps - args.learning_starts)
                 prog = min(1.0, max(0.0, prog))
                 beta_is = args.pri_beta0 + (1 - args.pri_beta0) * prog
@@ -747,8 +847,12 @@ if __name__ == "__main__":
                     np_batch = buffer.sample(args.batch_size, beta_is, args.n_step, args.jumps, args.gamma, args.n_step_done)
                     kl, values = update(model, learner, optimizer, np_batch, args, support, device)
                     if kl is None:
+                        if not finite_parameters(model):  # the previous Adam step: no later batch can be finite
+                            helps = " (--skip-nonfinite cannot help)" if args.skip_nonfinite else ""
+                            stop_nonfinite(f"non-finite parameters at global_step {global_step}{helps}", checkpoint_path)
                         if not args.skip_nonfinite:
-                            stop_nonfinite(values, global_step, checkpoint_path)
+                            term = next(k for k, v in values.items() if not math.isfinite(v))
+                            stop_nonfinite(f"non-finite loss term {term} at global_step {global_step}", checkpoint_path)
                         skipped += 1
                         writer.add_scalar("charts/skipped_updates", skipped, global_step)  # rare: logged when it happens
                         continue
@@ -757,26 +861,35 @@ if __name__ == "__main__":
                     sums = {k: v + sums.get(k, 0.0) for k, v in values.items()}
                     count += 1
 
+            sps = int((global_step - step_base) / (time.time() - start_time))
+            if progress.due(force=global_step == args.total_timesteps):  # checked every step: 100 steps take minutes
+                if learn_since is None:  # the random prefill runs 1000x faster than training: its own ETA
+                    left = max(args.learning_starts - global_step, args.learning_starts - buffer.size)
+                    when = f"random prefill, ETA {eta(global_step - step_base, global_step - step_base + left, start_time)}"
+                else:
+                    done, since = global_step - learn_since[0], learn_since[1]
+                    when = f"ETA {eta(done, args.total_timesteps - learn_since[0], since)}"
+                terms_str = "".join(f" {k}={v / count:.4f}" for k, v in sums.items() if "step" not in k)
+                print(f"global_step={global_step} SPS={sps} episodic_return={last_return}{terms_str}, {when}", flush=True)
             if global_step % args.log_freq == 0 or global_step == args.total_timesteps:
-                sps = int((global_step - step_base) / (time.time() - start_time))
                 writer.add_scalar("charts/SPS", sps, global_step)
                 for k, v in sums.items():
                     writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v / count, global_step)
-                if time.time() - last_print > 10 or global_step == args.total_timesteps:
-                    last_print = time.time()
-                    terms_str = " ".join(f"{k}={v / count:.4f}" for k, v in sums.items() if "step" not in k)
-                    print(f"global_step={global_step} SPS={sps} episodic_return={last_return} {terms_str}", flush=True)
                 sums, count = {}, 0
-            if args.eval_freq and global_step % args.eval_freq == 0 and global_step < args.total_timesteps:
-                returns = evaluate(model.qnet, game, args, args.eval_freq_episodes, support, device)
+            evaluating = args.eval_freq and global_step % args.eval_freq == 0 or global_step == args.total_timesteps
+            checkpointing = args.checkpoint_freq and global_step % args.checkpoint_freq == 0
+            if (evaluating or checkpointing) and not finite_parameters(model):  # no later loss checks the last step
+                stop_nonfinite(f"non-finite parameters at global_step {global_step}", checkpoint_path)
+            if evaluating and updates == period[1] and skipped > period[2]:  # --skip-nonfinite skipped the whole period
+                stop_nonfinite(f"--skip-nonfinite skipped all {skipped - period[2]} updates from global_step {period[0]} "
+                               f"to {global_step}: the loss is not finite on any batch", checkpoint_path)  # fmt: skip
+            period = (global_step, updates, skipped) if evaluating else period
+            if evaluating and global_step < args.total_timesteps:
+                returns = evaluate(model.qnet, game, args, args.eval_freq_episodes, support, device, None, progress)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
                 print(f"eval at global_step={global_step}: {eval_curve[-1][1]:.2f} over {len(returns)} episodes", flush=True)
-            if args.checkpoint_freq and global_step % args.checkpoint_freq == 0 and global_step < args.total_timesteps:
-                if not all(torch.isfinite(p).all() for p in model.parameters()):
-                    raise SystemExit(
-                        f"spr_plsm.py: error: non-finite parameters at global_step {global_step}; no checkpoint written"
-                    )
+            if checkpointing and global_step < args.total_timesteps:
                 values = (stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count)
                 loop = {"env": env_state(env), **dict(zip(LOOP_KEYS, values))}
                 state = {"args": asdict(args), "model": model.state_dict(), "target_q": target_q.state_dict(),
@@ -785,7 +898,7 @@ if __name__ == "__main__":
                          "train_time": wall_before + time.time() - start_time}  # fmt: skip
                 if args.checkpoint_buffer:
                     state["buffer"] = buffer.state_dict()
-                save_checkpoint(run_dir / "checkpoint.pt", state)
+                save_checkpoint(run_dir / "checkpoint.pt", state, progress)
         if args.save_model:
             torch.save({"args": asdict(args), "model": model.state_dict(), "num_actions": num_actions,
                         "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
@@ -795,7 +908,7 @@ if __name__ == "__main__":
 
     print(f"evaluating over {args.eval_episodes} episodes (cut at {args.eval_max_steps} steps)", flush=True)
     video = run_dir / "videos" / "eval.mp4" if args.capture_video else None
-    returns = evaluate(model.qnet, game, args, args.eval_episodes, support, device, video)
+    returns = evaluate(model.qnet, game, args, args.eval_episodes, support, device, video, progress)
     mean_return = float(np.mean(returns))
     eval_curve.append([global_step, mean_return])
     writer.add_scalar("eval/episodic_return", mean_return, global_step)

@@ -112,14 +112,16 @@ def bench_checkpoint() -> None:
     buf = S.ReplayBuffer(100_000, 0.5)
     buf.size = buf.capacity
     for with_buffer in (True, False):
-        state = {"args": vars(args), "model": model.state_dict(), "target_q": model.qnet.state_dict(),
-                 "spr_target": model.qnet.state_dict(), "optimizer": optimizer.state_dict(), "rng": S.rng_state()}  # fmt: skip
+        # the targets are copies, as in the script: the same tensors would be stored once (torch.save shares storage)
+        state = {"args": vars(args), "model": model.state_dict(), "target_q": copy.deepcopy(model.qnet).state_dict(),
+                 "spr_target": copy.deepcopy(model.qnet).state_dict(), "optimizer": optimizer.state_dict(),
+                 "rng": S.rng_state()}  # fmt: skip
         if with_buffer:
             state["buffer"] = buf.state_dict()
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "checkpoint.pt"
             t = time.perf_counter()
-            S.save_checkpoint(path, state)
+            S.save_checkpoint(path, state, S.Progress(10.0))
             secs = time.perf_counter() - t
             print(f"checkpoint {'with' if with_buffer else 'without'} the 100k buffer: {path.stat().st_size / 2**20:.1f} MiB, "
                   f"written in {secs:.2f} s")  # fmt: skip

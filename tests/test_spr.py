@@ -1,6 +1,8 @@
+import dataclasses
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -312,26 +314,48 @@ def test_replay_wraps_around():
     np.testing.assert_array_equal(buf.stacks(np.array([0]))[0, :, 0, 0], [17, 18, 19, 20])
 
 
+NAN, INF = float("nan"), float("inf")
+
+
 @pytest.mark.parametrize(
     "overrides,message",
     [
         (dict(env="Atlantis"), "--env Atlantis is not an Atari 100k game; choose one of Alien, Amidar"),
-        (dict(beta=-1.0), "--beta must be >= 0"),
-        (dict(batch_size=0), "--batch-size must be > 0"),
-        (dict(batch_size=-4), "--batch-size must be > 0"),
-        (dict(total_timesteps=0), "--total-timesteps must be > 0"),
-        (dict(total_timesteps=-5), "--total-timesteps must be > 0"),
-        (dict(learning_starts=-1), "--learning-starts must be >= 0"),
-        (dict(eval_episodes=0), "--eval-episodes must be > 0"),
+        (dict(beta=-1.0), "--beta must be a finite number in [0, inf), got -1.0"),
+        (dict(batch_size=0), "--batch-size must be an integer in [1, inf), got 0"),
+        (dict(batch_size=-4), "--batch-size must be an integer in [1, inf), got -4"),
+        (dict(total_timesteps=0), "--total-timesteps must be an integer in [1, inf)"),
+        (dict(total_timesteps=-5), "--total-timesteps must be an integer in [1, inf)"),
+        (dict(learning_starts=-1), "--learning-starts must be an integer in [0, inf)"),
+        (dict(eval_episodes=0), "--eval-episodes must be an integer in [1, inf)"),
         (dict(buffer_size=8), "--buffer-size must exceed"),
-        (dict(v_min=10.0), "C51 needs --n-atoms >= 2 and --v-min < --v-max"),
-        (dict(gamma=1.5), "--gamma and --momentum-tau must be in (0, 1]"),
-        (dict(checkpoint_freq=-1), "--checkpoint-freq must be >= 0"),
+        (dict(v_min=10.0), "C51 needs --v-min < --v-max"),
+        (dict(gamma=1.5), "--gamma must be a finite number in (0, 1], got 1.5"),
+        (dict(checkpoint_freq=-1), "--checkpoint-freq must be an integer in [0, inf)"),
         (dict(n_step_done="all"), "--n-step-done must be reference or any"),
         (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt"),
         (dict(eval_only=True, checkpoint="/no/such/model.pt"), "--eval-only needs --checkpoint pointing to a model.pt"),
         (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
         (dict(resume=True), "--resume needs --run-dir holding a checkpoint.pt"),
+        # issue 16's table: each was accepted and stopped only at the first update (step 2000), or a numpy traceback
+        (dict(seed=-1), "--seed must be an integer in [0, 4294967295], got -1"),
+        (dict(seed=2**32), "--seed must be an integer in [0, 4294967295], got 4294967296"),
+        (dict(adam_eps=NAN), "--adam-eps must be a finite number in (0, inf), got nan"),
+        (dict(learning_rate=NAN), "--learning-rate must be a finite number in (0, inf), got nan"),
+        (dict(beta=NAN), "--beta must be a finite number in [0, inf), got nan"),
+        (dict(beta=INF), "--beta must be a finite number in [0, inf), got inf"),
+        (dict(v_min=NAN), "--v-min must be a finite number in (-inf, inf), got nan"),
+        (dict(noisy_std=NAN), "--noisy-std must be a finite number in [0, inf), got nan"),
+        # cross-field checks, and ranges the old checks did not have
+        (dict(v_min=-1e308, v_max=1e308), "C51 needs --v-min < --v-max, a finite span apart"),  # delta_z would be inf
+        (dict(buffer_size=1000), "--learning-starts 2000 exceeds the replay capacity 1000"),  # it would never update
+        (dict(total_timesteps=1500), "--learning-starts 2000 exceeds the replay capacity 1500"),
+        (dict(total_timesteps=10**13, buffer_size=10**13), "the replay buffer of 10000000000000 steps needs 6"),
+        (dict(clip_grad_norm=0.0), "--clip-grad-norm must be a finite number in (0, inf), got 0.0"),  # zero gradients
+        (dict(pri_alpha=1.5), "--pri-alpha must be a finite number in [0, 1], got 1.5"),
+        (dict(n_atoms=1), "--n-atoms must be an integer in [2, inf), got 1"),
+        (dict(jumps=0), "--jumps must be an integer in [1, inf), got 0"),
+        (dict(progress_interval=-1.0), "--progress-interval must be a finite number in [0, inf), got -1.0"),
     ],
 )
 def test_bad_input_gives_one_clear_line(overrides, message):
@@ -339,6 +363,13 @@ def test_bad_input_gives_one_clear_line(overrides, message):
         S.check_args(S.Args(**overrides))
     text = str(err.value)
     assert text.startswith("spr_plsm.py: error: ") and message in text and "\n" not in text
+
+
+def test_every_range_problem_in_one_line_before_the_other_checks():
+    with pytest.raises(SystemExit) as err:
+        S.check_args(S.Args(seed=-1, beta=INF, env="Atlantis"))
+    assert str(err.value) == ("spr_plsm.py: error: --seed must be an integer in [0, 4294967295], got -1; "
+                              "--beta must be a finite number in [0, inf), got inf")  # fmt: skip
 
 
 def test_bad_env_and_run_dir_from_the_command_line(run_script, tmp_path):
@@ -350,19 +381,44 @@ def test_bad_env_and_run_dir_from_the_command_line(run_script, tmp_path):
     assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
 
 
-@pytest.mark.parametrize("kind", ["garbage", "not-a-model"])
-def test_corrupt_checkpoint_gives_one_clear_line(kind, run_script, tmp_path):
-    bad = tmp_path / "model.pt"
-    if kind == "garbage":
-        bad.write_bytes(b"not a checkpoint")
-    else:
-        torch.save({"weights": torch.zeros(3)}, bad)
+def bad_model_file(kind: str) -> dict | bytes:
+    args = dataclasses.asdict(S.Args(env="Breakout", hidden_size=32))
+    weights = S.SPRModel(4, S.Args(**args)).state_dict()
+    return {"garbage": b"not a checkpoint", "not-a-model": {"weights": torch.zeros(3)},
+            "empty-args": {"args": {}, "model": weights, "num_actions": 4, "global_step": 0},
+            "foreign-weights": {"args": args, "model": {"w": torch.zeros(3)}, "num_actions": 4, "global_step": 0},
+            "nan-weights": {"args": args, "model": {k: v.float() * math.nan for k, v in weights.items()},
+                            "num_actions": 4, "global_step": 0}}[kind]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "kind,message",
+    [("garbage", "cannot read "), ("not-a-model", " is not a spr_plsm.py checkpoint (it lacks args, model"),
+     ("empty-args", " lacks the model's shape in its args"), ("foreign-weights", "'s weights do not fit the model"),
+     ("nan-weights", " holds non-finite weights")],
+)  # fmt: skip
+def test_bad_model_file_gives_one_clear_line(kind, message, run_script, tmp_path):
+    bad, content = tmp_path / "model.pt", bad_model_file(kind)
+    bad.write_bytes(content) if isinstance(content, bytes) else torch.save(content, bad)
     proc = run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(bad), check=False, timeout=60)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr and str(bad) in proc.stderr.strip().splitlines()[-1]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and last.startswith("spr_plsm.py: error: ")
+    assert message in last and str(bad) in last, last
+
+
+def test_corrupt_checkpoint_on_resume_gives_one_clear_line(run_script, tmp_path):
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "checkpoint.pt").write_bytes(b"\x00" * 64)
     proc = run_script("spr_plsm.py", *TINY, "--resume", "--run-dir", str(tmp_path / "run"), check=False, timeout=60)
     assert proc.returncode != 0 and "Traceback" not in proc.stderr and "cannot read" in proc.stderr
+
+
+def test_the_issue_table_from_the_command_line(run_script):
+    """Issue 16's rows, as a user types them: numpy's seed traceback, and a non-finite beta accepted until step 2000."""
+    for flags in (["--seed", "4294967296"], ["--beta", "inf"]):
+        proc = run_script("spr_plsm.py", *flags, check=False, timeout=60)
+        last = proc.stderr.strip().splitlines()[-1]
+        assert proc.returncode != 0 and "Traceback" not in proc.stderr and last.startswith(f"spr_plsm.py: error: {flags[0]}")
 
 
 # ---------------------------------------------------------------- runs
@@ -415,13 +471,49 @@ def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
     assert (tmp_path / "e" / "videos" / "eval.mp4").stat().st_size > 1000
 
 
-def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
-    flags = [*TINY, "--total-timesteps", "150", "--learning-rate", "1e30"]  # Adam at lr 1e30 diverges at once
-    proc = run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "stop"), check=False)
+# 10 random steps, then 2 updates per step; an evaluation at step 25 ends the first period of --skip-nonfinite
+NONFINITE = [*TINY, "--learning-starts", "20", "--total-timesteps", "30", "--eval-freq", "25", "--eval-freq-episodes", "1",
+             "--eval-max-steps", "20"]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    "flags,message",
+    [  # 1e39 is inf in float32: the SPR weight makes the loss term inf, the learning rate the parameters after one step
+        (["--spr-weight", "1e39"], "non-finite loss term spr at global_step 20; no checkpoint was written"),
+        (["--learning-rate", "1e39", "--skip-nonfinite"], "non-finite parameters at global_step 20 (--skip-nonfinite"),
+        (["--spr-weight", "1e39", "--skip-nonfinite"], "--skip-nonfinite skipped all 12 updates from global_step 0 to 25"),
+        # one good update (parameters near 1e30, finite), then an overflowing loss on every batch: the first period
+        # (steps 20-25) had a good update and is evaluated, the second (26-30) had none
+        (["--learning-rate", "1e30", "--skip-nonfinite"], "--skip-nonfinite skipped all 10 updates from global_step 25"),
+    ],
+)
+def test_nonfinite_values_stop_with_one_line(flags, message, run_script, tmp_path):
+    proc = run_script("spr_plsm.py", *NONFINITE, *flags, "--run-dir", str(tmp_path / "run"), check=False)
     lines = proc.stderr.strip().splitlines()
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    assert lines[-1].startswith("spr_plsm.py: error: non-finite loss term ") and "global_step 140" in lines[-1]
-    assert not (tmp_path / "stop" / "summary.json").exists()
-    run_script("spr_plsm.py", *flags, "--skip-nonfinite", "--run-dir", str(tmp_path / "skip"))
-    skipped = read_scalars(tmp_path / "skip")["charts/skipped_updates"]
-    assert skipped[-1][1] > 0
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr and lines[-1].startswith("spr_plsm.py: error: ")
+    assert message in lines[-1] and not (tmp_path / "run" / "summary.json").exists(), lines[-1]
+    if "1e30" in flags:
+        assert "eval at global_step=25: " in proc.stdout  # the first period went on
+        assert read_scalars(tmp_path / "run")["charts/skipped_updates"][-1] == (30, 21.0)
+
+
+def test_progress_lines_in_every_long_phase(run_script, tmp_path):
+    """--progress-interval 0 prints every progress line: each agent step of the random prefill (with its own ETA) and
+    of training (with the run's ETA, from the rate since the updates began), each step of an evaluation, and each
+    16 MiB of checkpoint.pt (90 MiB at this config)."""
+    flags = [*NONFINITE, "--checkpoint-freq", "25", "--progress-interval", "0"]
+    out = run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "run")).stdout.splitlines()
+    steps = [line for line in out if line.startswith("global_step=")]
+    assert [int(line.split()[0].removeprefix("global_step=")) for line in steps] == list(range(1, 31))
+    assert all(re.search(r" episodic_return=nan, random prefill, ETA (\d+:\d\d:\d\d|\?)$", line) for line in steps[:19])
+    training = r" episodic_return=nan total=\S+ td=\S+ spr=\S+ plsm_reg=\S+ z_norm=\S+ h_norm=\S+, ETA \d+:\d\d:\d\d$"
+    assert all(re.search(training, line) for line in steps[19:]) and steps[-1].endswith(", ETA 0:00:00")
+    evals = [line for line in out if line.startswith("  eval episodes ")]
+    assert [line.split(",")[0:2] for line in evals] == [["  eval episodes 1-1/1", f" step {t}/20"] for t in range(20)] + [
+        ["  eval episodes 1-2/2", f" step {t}/20"] for t in range(20)
+    ]  # the evaluation at step 25 (1 episode), then the final one (2 side by side), each cut at 20 steps
+    assert all(re.search(r", [12] playing, eval ETA at most (\d+:\d\d:\d\d|\?)$", line) for line in evals)
+    writes = [line for line in out if line.startswith("  writing checkpoint.pt: ")]
+    size = (tmp_path / "run" / "checkpoint.pt").stat().st_size
+    assert len(writes) == size // 2**24 >= 5
+    assert all(re.fullmatch(r"  writing checkpoint.pt: \d+ of about \d\d MiB, ETA \d+:\d\d:\d\d", line) for line in writes)
