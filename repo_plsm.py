@@ -72,6 +72,8 @@ class Args:
     skip_nonfinite: bool = False
     """skip a gradient step whose loss is not finite (counted in charts/skipped_batches) instead of stopping; this
     checks every step, one host sync each"""
+    progress_interval: float = 10.0
+    """seconds between progress lines on the terminal (acting, training phases, evaluation); 0 prints them all"""
 
     # Environment arguments
     env: str = "walker-run"
@@ -79,7 +81,7 @@ class Args:
     action_repeat: int = 2
     """env steps per agent decision (PLSM App. J.5: 2 on every task)"""
     episode_length: int = 1000
-    """env steps per episode (DMC's time limit is 1000)"""
+    """env steps per episode (at most DMC's time limit, 1000)"""
     background: Literal["procedural", "davis", "folder", "none"] = "procedural"
     """distracting background videos: procedural (generated offline by datasets.py), davis (the paper's DAVIS
     2017), folder (any folder of videos or image sequences), none (plain DMC)"""
@@ -162,6 +164,23 @@ class Args:
     """let the query also see the deterministic belief, h = f(b, s, a); default h = f(s, a)"""
 
 
+# The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
+# check_args enforces it, and docs/repo_plsm.md lists it (tests/test_flags.py checks both against this table).
+BOUNDS = {
+    "seed": "[0, 4294957295]",  # numpy / dm_control seeds are < 2^32, and the eval env's seed adds 10000
+    "episode_length": "[1, 1000]",  # DMC ends every task's episodes at 1000 env steps (lqr aside)
+    "chunk_length": "[2, inf)",  # a chunk's first step only starts the filter: losses need a second one
+    "horizon": "[3, inf)",  # lambda-returns need two imagined steps
+    "beta": "[0, inf)",  # PLSM:
+    "checkpoint_freq": "[0, inf)", "progress_interval": "[0, inf)", "action_repeat": "[1, inf)", "num_videos": "[1, inf)",
+    "video_frames": "[1, inf)", "total_timesteps": "[1, inf)", "learning_starts": "[0, inf)", "buffer_size": "[1, inf)",
+    "train_every": "[1, inf)", "train_steps": "[1, inf)", "batch_size": "[1, inf)", "gamma": "(0, 1]",
+    "gae_lambda": "[0, 1]", "model_lr": "(0, inf)", "actor_lr": "(0, inf)", "value_lr": "(0, inf)", "grad_clip": "(0, inf)",
+    "action_entropy": "[0, inf)", "target_kl": "(0, inf)", "kl_balance": "[0, 1]", "init_lagrange": "(0, inf)",
+    "lagrange_lr": "(0, inf)", "deter_size": "[1, inf)", "stoch_size": "[1, inf)", "hidden_size": "[1, inf)",
+    "eval_freq": "[0, inf)", "eval_episodes": "[1, inf)", "query_dim": "[1, inf)",
+}  # fmt: skip
+OBS_BYTES = 3 * 64 * 64  # one uint8 observation in the replay buffer
 SHAPING_ARGS = ("env", "action_repeat", "deter_size", "stoch_size", "hidden_size", "probe_decoder", "plsm", "query_dim",
                 "query_sees_belief")  # fmt: skip
 RESUME_ARGS = ("seed", "episode_length", "background", "background_dir", "background_key", "eval_backgrounds", "num_videos",
@@ -186,32 +205,40 @@ def parse_env(name: str) -> tuple[str, str]:
     raise ValueError(f"unknown --env {name!r}; choose one of: {valid}")
 
 
+def fail(message: str):
+    raise SystemExit(f"repo_plsm.py: error: {message}")
+
+
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
+    problems = []
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        value = getattr(args, name)
+        above = low < value if interval[0] == "(" else low <= value
+        below = value < high if interval[-1] == ")" else value <= high
+        if not (above and below and math.isfinite(value)):
+            kind = "a finite number" if isinstance(value, float) else "an integer"
+            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
 def check_args(args: Args) -> None:
     """Stop with one clear line on bad input, before any work is done."""
-    problems = []
+    problems = out_of_bounds(args)
+    if problems:  # the checks below assume every value is in range
+        fail("; ".join(problems))
     if not args.eval_only:
         try:
-            parse_env(args.env)
+            if parse_env(args.env)[0] == "lqr":
+                problems.append(f"--env {args.env}: lqr's actions are unbounded (+-1e10), the policy's [-1, 1] is scaled "
+                                "onto them and the rewards overflow; pick another task")  # fmt: skip
         except ValueError as err:
             problems.append(str(err))
-    if args.beta < 0:
-        problems.append(f"--beta must be >= 0, got {args.beta}")
-    positive = ("action_repeat", "episode_length", "num_videos", "video_frames", "total_timesteps", "buffer_size",
-                "train_every", "train_steps", "batch_size", "chunk_length", "horizon", "model_lr", "actor_lr", "value_lr",
-                "grad_clip", "target_kl", "init_lagrange", "lagrange_lr", "deter_size", "stoch_size", "hidden_size",
-                "eval_episodes", "query_dim")  # fmt: skip
-    for name in positive:
-        if getattr(args, name) <= 0:
-            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("learning_starts", "eval_freq", "checkpoint_freq", "action_entropy"):
-        if getattr(args, name) < 0:
-            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if args.horizon < 3:
-        problems.append(f"--horizon must be >= 3 (lambda-returns need two imagined steps), got {args.horizon}")
-    if not 0 <= args.kl_balance <= 1:
-        problems.append(f"--kl-balance must be in [0, 1], got {args.kl_balance}")
-    if not 0 < args.gamma <= 1 or not 0 <= args.gae_lambda <= 1:
-        problems.append(f"--gamma must be in (0, 1] and --gae-lambda in [0, 1], got {args.gamma}, {args.gae_lambda}")
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if not args.eval_only and args.buffer_size * OBS_BYTES > memory:  # numpy would raise a MemoryError
+        problems.append(f"--buffer-size {args.buffer_size} needs {args.buffer_size * OBS_BYTES / 2**30:.1f} GiB for its "
+                        f"observations alone, more than this machine's {memory / 2**30:.1f} GiB of memory")  # fmt: skip
     if not args.eval_only and args.learning_starts // args.action_repeat <= args.chunk_length:
         problems.append(f"--learning-starts must exceed --chunk-length x --action-repeat = "
                         f"{args.chunk_length * args.action_repeat} env steps, so a first batch can be sampled")  # fmt: skip
@@ -227,7 +254,7 @@ def check_args(args: Args) -> None:
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
         problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
     if problems:
-        raise SystemExit("repo_plsm.py: error: " + "; ".join(problems))
+        fail("; ".join(problems))
 
 
 # TRY NOT TO MODIFY: the environment
@@ -320,6 +347,8 @@ class DistractingDMC:
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, int]:
         """One agent step: (obs, summed reward, episode over, env steps taken)."""
+        if not np.isfinite(action).all():  # MuJoCo would raise a PhysicsError (mjWARN_BADCTRL)
+            fail(f"the policy's action is not finite ({action}) at env step {self.t} of an episode: the model diverged")
         action = self.low + (np.clip(action, -1, 1) + 1) * 0.5 * (self.high - self.low)
         reward, start = 0.0, self.t
         for _ in range(self.repeat):
@@ -519,9 +548,15 @@ class Actor(nn.Module):
         return torch.tanh(x.gather(0, best[None, :, None].expand(1, *mean.shape))[0])
 
 
+def normal(mean: torch.Tensor, std) -> Normal:
+    """A Normal that takes non-finite parameters (torch's check would raise a ValueError at once): a divergence then
+    reaches the training phase's finiteness check and its one line, whichever op met the NaN first."""
+    return Normal(mean, std, validate_args=False)
+
+
 def tanh_normal_log_prob(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
     """log pi(tanh(x)) of the pre-tanh sample x, with RePo's TanhBijector log-det 2 (log 2 - x - softplus(-2x))."""
-    return (Normal(mean, std).log_prob(x) - 2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))).sum(-1)
+    return (normal(mean, std).log_prob(x) - 2.0 * (math.log(2.0) - x - F.softplus(-2.0 * x))).sum(-1)
 
 
 def tanh_normal_entropy(mean: torch.Tensor, std: torch.Tensor, samples: int = 100) -> torch.Tensor:
@@ -552,8 +587,8 @@ def lambda_return(reward, value, discount, bootstrap, lam: float) -> torch.Tenso
 
 def balanced_kl(post_mean, post_std, prior_mean, prior_std, alpha: float) -> torch.Tensor:
     """alpha KL(sg(post) || prior) + (1 - alpha) KL(post || sg(prior)), summed over the state, averaged over (T, B)."""
-    kl_prior = kl_divergence(Normal(post_mean.detach(), post_std.detach()), Normal(prior_mean, prior_std)).sum(-1).mean()
-    kl_post = kl_divergence(Normal(post_mean, post_std), Normal(prior_mean.detach(), prior_std.detach())).sum(-1).mean()
+    kl_prior = kl_divergence(normal(post_mean.detach(), post_std.detach()), normal(prior_mean, prior_std)).sum(-1).mean()
+    kl_post = kl_divergence(normal(post_mean, post_std), normal(prior_mean.detach(), prior_std.detach())).sum(-1).mean()
     return alpha * kl_prior + (1 - alpha) * kl_post
 
 
@@ -578,13 +613,13 @@ def model_losses(wm: WorldModel, log_lagrange, obs, actions, rewards, dones, arg
     feat = torch.cat([post["belief"], post["state"]], -1)
     reward_pred = wm.reward(feat).squeeze(-1)
     mask = nonterms[:-1, :, 0]
-    terms = {"reward_loss": (-Normal(reward_pred, 1.0).log_prob(rewards[:-1]) * mask).mean()}
+    terms = {"reward_loss": (-normal(reward_pred, 1.0).log_prob(rewards[:-1]) * mask).mean()}
     kl = balanced_kl(post["post_mean"], post["post_std"], post["prior_mean"], post["prior_std"], args.kl_balance)
     terms["kl_loss"] = log_lagrange.exp().detach() * (kl - args.target_kl)
     stats = {"kl_div": kl.detach(), "z_norm": post["state"].detach().norm(dim=-1).mean()}
     if wm.decoder is not None:  # a probe: trained on detached features, its gradient stops there
         recon = wm.decoder(feat.detach().flatten(0, 1))
-        terms["probe_obs_loss"] = -Normal(recon, 1.0).log_prob(x).sum((1, 2, 3)).mean()
+        terms["probe_obs_loss"] = -normal(recon, 1.0).log_prob(x).sum((1, 2, 3)).mean()
     if post["h"] is not None:  # PLSM:
         terms["plsm_reg"] = args.beta * post["h"].pow(2).sum(-1).mean()  # PLSM: beta * ||h||^2
         stats["h_norm"] = post["h"].detach().norm(dim=-1).mean()  # PLSM: how much the query still carries
@@ -602,7 +637,7 @@ def behaviour_losses(wm: WorldModel, actor: Actor, value: nn.Module, belief, sta
     returns = lambda_return(reward_pred[:-1], value_pred[:-1], discount, value_pred[-1], args.gae_lambda)
     entropy = tanh_normal_entropy(*actor(feat.flatten(0, 1)))
     actor_loss = -returns.mean() - args.action_entropy * entropy
-    value_loss = -Normal(value(feat[:-1].detach()).squeeze(-1), 1.0).log_prob(returns.detach()).mean()
+    value_loss = -normal(value(feat[:-1].detach()).squeeze(-1), 1.0).log_prob(returns.detach()).mean()
     return {"actor_loss": actor_loss, "value_loss": value_loss, "action_entropy": entropy.detach()}
 
 
@@ -624,9 +659,9 @@ def initial_latent(args: Args, action_dim: int, device) -> tuple:
             torch.zeros(1, action_dim, device=device))  # fmt: skip
 
 
-def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_path: Path | None = None) -> list[float]:
+def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_path: Path | None, progress: "Progress") -> list:
     """--eval-episodes episodes with the policy's mode; optionally write the first one's frames as a video."""
-    returns = []
+    returns, start = [], time.time()
     for episode in range(args.eval_episodes):
         obs, done, total, latent, frames = env.reset(), False, 0.0, initial_latent(args, env.action_dim, device), []
         while not done:
@@ -635,6 +670,10 @@ def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_path: Pat
             latent = act(wm, actor, latent, obs, device, explore=False)
             obs, reward, done, _ = env.step(latent[2][0].cpu().numpy())
             total += reward
+            if progress.due():  # 15 episodes of 500 agent steps take minutes on a CPU
+                done_steps, all_steps = episode * args.episode_length + env.t, args.eval_episodes * args.episode_length
+                print(f"  eval episode {episode + 1}/{args.eval_episodes}, env step {env.t}/{args.episode_length}, "
+                      f"eval ETA {eta(done_steps, all_steps, start)}", flush=True)  # fmt: skip
         returns.append(total)
         if frames:
             write_video(video_path, frames)
@@ -658,10 +697,9 @@ def read_checkpoint(path, keys: tuple) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
-        kind = type(err).__name__
-        raise SystemExit(f"repo_plsm.py: error: cannot read {path}: corrupt, or not a checkpoint ({kind})") from None
+        fail(f"cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})")
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
-        raise SystemExit(f"repo_plsm.py: error: {path} is not a repo_plsm.py checkpoint (it lacks {', '.join(keys)})")
+        fail(f"{path} is not a repo_plsm.py checkpoint (it lacks {', '.join(keys)})")
     return ckpt
 
 
@@ -691,13 +729,61 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def stop_if_nonfinite(means: dict, global_step: int, checkpoint: Path | None) -> None:
-    """Stop with one line naming the first non-finite loss term; the last good checkpoint stays on disk."""
-    bad = [k for k, v in means.items() if not math.isfinite(v)]
-    if bad:
-        kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
-        raise SystemExit(f"repo_plsm.py: error: non-finite loss term {bad[0]} in the training phase ending at "
-                         f"global_step {global_step}; {kept}")  # fmt: skip
+def first_nonfinite(networks: dict) -> str | None:
+    """The name of the first parameter holding a NaN or an infinity (e.g. world_model.reward.0.weight), one host sync."""
+    named = [(f"{k}.{name}", p) for k, net in networks.items() for name, p in net.named_parameters()]
+    finite = torch.stack([torch.isfinite(p).all() for _, p in named]).tolist()
+    return next((name for (name, _), ok in zip(named, finite) if not ok), None)
+
+
+def stop_diverged(what: str, global_step: int, checkpoint: Path | None) -> None:
+    """Stop with one line saying what went non-finite; the last good checkpoint stays on disk."""
+    kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
+    fail(f"{what} at global_step {global_step}; {kept}")
+
+
+def check_period(period: list, global_step: int, checkpoint: Path | None) -> list:
+    """At an evaluation: stop if --skip-nonfinite skipped every gradient step of the period (period = [tried, taken]),
+    since the run has diverged; else start the next period."""
+    if period[0] and not period[1]:
+        stop_diverged(f"--skip-nonfinite skipped all {period[0]} gradient steps (non-finite losses) of the evaluation "
+                      "period ending", global_step, checkpoint)  # fmt: skip
+    return [0, 0]
+
+
+class Progress:
+    """Progress lines on the terminal at most every `interval` seconds. The whole run's ETA adds two measured rates,
+    since a gradient step costs as much as hundreds of env steps: wall time per env step (acting, rendering,
+    evaluating) and per gradient step (train_s over grad_steps, counted by the training phases)."""
+
+    def __init__(self, interval: float):
+        self.interval, self.last, self.train_s, self.grad_steps = interval, time.time(), 0.0, 0
+
+    def due(self, force: bool = False) -> bool:
+        now = time.time()
+        if force or now - self.last >= self.interval:
+            self.last = now
+            return True
+        return False
+
+    def run_eta(self, args: Args, global_step: int, step_base: int, since: float, next_train: float) -> str:
+        """ETA of the run: the env steps left at their rate, plus the training phases left at the gradient steps'."""
+        phases = (args.total_timesteps - next_train) // args.train_every + 1 if next_train <= args.total_timesteps else 0
+        if global_step <= step_base or (phases and not self.grad_steps):
+            return "?"  # no gradient step timed yet
+        env_s = (time.time() - since - self.train_s) / (global_step - step_base)
+        grad_s = self.train_s / self.grad_steps if self.grad_steps else 0.0
+        return hms(env_s * (args.total_timesteps - global_step) + grad_s * phases * args.train_steps)
+
+
+def hms(seconds: float) -> str:
+    seconds = int(max(seconds, 0))
+    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
+
+
+def eta(done: float, total: float, since: float) -> str:
+    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
+    return hms((total - done) * (time.time() - since) / done) if done > 0 else "?"
 
 
 if __name__ == "__main__":
@@ -713,15 +799,14 @@ if __name__ == "__main__":
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        raise SystemExit(f"repo_plsm.py: error: cannot write to --run-dir {run_dir}: {err.strerror}") from None
+        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
     resumed = None
     if args.resume:  # the whole training state of the episode boundary the checkpoint closed
         resumed = read_checkpoint(run_dir / "checkpoint.pt", STATE_KEYS)
         changed = [f"--{k.replace('_', '-')} {resumed['args'].get(k)} -> {getattr(args, k)}"  # None: an older script's
                    for k in (*SHAPING_ARGS, *RESUME_ARGS) if getattr(args, k) != resumed["args"].get(k)]  # fmt: skip
         if changed:
-            raise SystemExit("repo_plsm.py: error: --resume with arguments that differ from the checkpoint's: "
-                             + "; ".join(changed))  # fmt: skip
+            fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
     if args.track:
         import wandb
 
@@ -738,16 +823,13 @@ if __name__ == "__main__":
     torch.backends.cudnn.benchmark = False
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
 
-    try:
-        train_videos, eval_videos = background_sets(args)
-    except (FileNotFoundError, ValueError) as err:
-        raise SystemExit(f"repo_plsm.py: error: {err}") from None
     try:  # with --eval-only, --env comes from the checkpoint, which check_args has not seen
+        train_videos, eval_videos = background_sets(args)
         kw = dict(action_repeat=args.action_repeat, episode_length=args.episode_length, key=args.background_key)
         env = DistractingDMC(args.env, args.seed, train_videos, **kw)
         eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, **kw)
-    except ValueError as err:
-        raise SystemExit(f"repo_plsm.py: error: {err}") from None
+    except (FileNotFoundError, ValueError) as err:
+        fail(err)
     action_dim = env.action_dim
     wm = WorldModel(args, action_dim).to(device)
     actor = Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)
@@ -758,13 +840,16 @@ if __name__ == "__main__":
           f"videos, eval on {len(eval_videos)} {args.eval_backgrounds} ones), device {device}, run dir {run_dir}")  # fmt: skip
 
     global_step, start_time, eval_curve, skipped, last_eval = 0, time.time(), [], 0, (None, None)
+    progress = Progress(args.progress_interval)
     wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
     video_dir = run_dir / "videos" if args.capture_video else None
     if args.eval_only:
         if ckpt["action_dim"] != action_dim:
-            raise SystemExit(f"repo_plsm.py: error: checkpoint has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
+            fail(f"checkpoint has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
         for k, net in networks.items():
             net.load_state_dict(ckpt[k])
+        if bad := first_nonfinite(networks):
+            fail(f"{args.checkpoint} holds non-finite parameters ({bad})")
         global_step = ckpt["global_step"]
     else:
         model_opt = torch.optim.Adam(wm.parameters(), lr=args.model_lr)
@@ -777,7 +862,7 @@ if __name__ == "__main__":
         refill_until = 0  # a resume without the buffer trains again once it holds a full prefill's worth
         next_train, next_eval = args.learning_starts, args.eval_freq or math.inf
         next_ckpt = args.checkpoint_freq or math.inf
-        episode = 0
+        episode, episode_return, period = 0, None, [0, 0]  # gradient steps tried / taken since the last evaluation
         if resumed:
             for k, net in networks.items():
                 net.load_state_dict(resumed[k])
@@ -794,14 +879,14 @@ if __name__ == "__main__":
             eval_env.set_rng_state(resumed["eval_env_rng"])
             global_step, next_train, next_eval = resumed["global_step"], resumed["next_train"], resumed["next_eval"]
             next_ckpt, eval_curve, skipped = resumed["next_ckpt"], resumed["eval_curve"], resumed["skipped"]
-            episode = resumed["episode"]
+            episode, period = resumed["episode"], resumed.get("period", [0, 0])
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
-        step_base, done, last_print = global_step, True, 0.0
+        step_base, done, checkpoint = global_step, True, run_dir / "checkpoint.pt" if args.checkpoint_freq else None
 
         # TRY NOT TO MODIFY: start the game
         while global_step < args.total_timesteps:
             if done:
-                obs, done, episode_return, episode_len = env.reset(), False, 0.0, 0
+                obs, done, ret, episode_len = env.reset(), False, 0.0, 0
                 latent = initial_latent(args, action_dim, device)
             # ALGO LOGIC: put action logic here
             if global_step < args.learning_starts:
@@ -811,25 +896,30 @@ if __name__ == "__main__":
                 action = latent[2][0].cpu().numpy()
             next_obs, reward, done, taken = env.step(action)
             buffer.add(obs, action, reward, float(done))
-            obs, episode_return, episode_len = next_obs, episode_return + reward, episode_len + taken
+            obs, ret, episode_len = next_obs, ret + reward, episode_len + taken
             global_step += taken
+            sps = int((global_step - step_base) / (time.time() - start_time))
             if done:
-                episode += 1
+                episode, episode_return = episode + 1, ret
                 writer.add_scalar("charts/episodic_return", episode_return, global_step)
                 writer.add_scalar("charts/episodic_length", episode_len, global_step)
-                sps = int((global_step - step_base) / (time.time() - start_time))
                 writer.add_scalar("charts/SPS", sps, global_step)
-                if time.time() - last_print > 10 or global_step >= args.total_timesteps:
-                    last_print = time.time()
-                    print(f"global_step={global_step} episode={episode} episodic_return={episode_return:.1f} SPS={sps}",
-                          flush=True)  # fmt: skip
+            if progress.due(force=global_step >= args.total_timesteps):  # the prefill and episodes take minutes
+                last = f" episodic_return={episode_return:.1f}" if episode_return is not None else ""
+                prefill = " (prefill)" if global_step < args.learning_starts else ""
+                print(f"global_step={global_step}{prefill} episode={episode}{last} SPS={sps} "
+                      f"ETA {progress.run_eta(args, global_step, step_base, start_time, next_train)}", flush=True)  # fmt: skip
 
             # ALGO LOGIC: training
             if global_step >= next_train:
                 next_train += args.train_every
                 if global_step >= refill_until:
-                    sums, count = {}, 0
-                    for _ in range(args.train_steps):
+                    sums, count, phase_start = {}, 0, time.time()
+                    for i in range(args.train_steps):
+                        if i and progress.due():  # a gradient step takes seconds on a CPU: a phase, many minutes
+                            print(f"  gradient step {i}/{args.train_steps} at global_step={global_step}, "
+                                  f"{(time.time() - phase_start) / i:.1f} s/step, phase ETA "
+                                  f"{eta(i, args.train_steps, phase_start)}", flush=True)  # fmt: skip
                         batch = buffer.sample(args.batch_size, args.chunk_length)
                         o, a, r, d = (torch.from_numpy(x).to(device) for x in batch)
                         terms, stats, (belief, state) = model_losses(wm, log_lagrange, o, a, r, d, args)
@@ -856,20 +946,27 @@ if __name__ == "__main__":
                         behaviour["value_loss"].backward()
                         nn.utils.clip_grad_norm_(value.parameters(), args.grad_clip)
                         value_opt.step()
-                        logged = {"model_loss": model_loss, **terms, **behaviour, **stats, "lagrange_loss": lagrange_loss,
+                        logged = {**terms, "model_loss": model_loss, **behaviour, **stats, "lagrange_loss": lagrange_loss,
                                   "lagrange_multiplier": log_lagrange.detach().exp()}  # fmt: skip
                         sums = {k: v.detach() + sums.get(k, 0) for k, v in logged.items()}
                         count += 1
+                    progress.train_s += time.time() - phase_start
+                    progress.grad_steps += args.train_steps
+                    period = [period[0] + args.train_steps, period[1] + count]
                     if count:
                         means = dict(zip(sums, (torch.stack(list(sums.values())) / count).tolist()))  # one sync per phase
-                        stop_if_nonfinite(means, global_step, run_dir / "checkpoint.pt" if args.checkpoint_freq else None)
+                        if bad := ", ".join(k for k, v in means.items() if not math.isfinite(v)):  # the terms first
+                            stop_diverged(f"non-finite {bad} in the training phase ending", global_step, checkpoint)
                         for k, v in means.items():
                             writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
+                    if bad := first_nonfinite(networks):  # e.g. a finite loss with an infinite gradient
+                        stop_diverged(f"non-finite parameter {bad} after the training phase ending", global_step, checkpoint)
 
             if global_step >= next_eval:
                 next_eval += args.eval_freq
+                period = check_period(period, global_step, checkpoint)
                 path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
-                returns = evaluate(eval_env, wm, actor, args, device, path)
+                returns = evaluate(eval_env, wm, actor, args, device, path, progress)
                 last_eval = (global_step, returns)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
@@ -877,19 +974,18 @@ if __name__ == "__main__":
 
             if done and global_step >= next_ckpt and global_step < args.total_timesteps:  # at episode ends only
                 next_ckpt = (global_step // args.checkpoint_freq + 1) * args.checkpoint_freq
-                if not all(torch.isfinite(p).all() for net in networks.values() for p in net.parameters()):
-                    raise SystemExit(f"repo_plsm.py: error: non-finite parameters at global_step {global_step}; "
-                                     "checkpoint not written")  # fmt: skip
                 state = {"args": asdict(args), **{k: net.state_dict() for k, net in networks.items()},
                          "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
                          "log_lagrange": log_lagrange.detach().cpu(), "rng": rng_state(), "env_rng": env.rng_state(),
                          "eval_env_rng": eval_env.rng_state(), "global_step": global_step, "next_train": next_train,
                          "next_eval": next_eval, "next_ckpt": next_ckpt, "eval_curve": eval_curve, "skipped": skipped,
-                         "episode": episode, "train_time": wall_before + time.time() - start_time}  # fmt: skip
+                         "episode": episode, "period": period,
+                         "train_time": wall_before + time.time() - start_time}  # fmt: skip
                 if args.checkpoint_buffer:
                     state["buffer"] = buffer.state_dict()
                 save_checkpoint(run_dir / "checkpoint.pt", state)
 
+        check_period(period, global_step, checkpoint)  # the steps since the last evaluation, before the final one
         if args.save_model:
             torch.save({"args": asdict(args), **{k: net.state_dict() for k, net in networks.items()},
                         "action_dim": action_dim, "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
@@ -903,7 +999,7 @@ if __name__ == "__main__":
         eval_returns = last_eval[1]  # the periodic evaluation at the last step is the final one
     else:
         path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
-        eval_returns = evaluate(eval_env, wm, actor, args, device, path)
+        eval_returns = evaluate(eval_env, wm, actor, args, device, path, progress)
         eval_curve.append([global_step, float(np.mean(eval_returns))])
         writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
     summary = {

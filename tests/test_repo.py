@@ -1,5 +1,6 @@
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -292,12 +293,23 @@ def test_probe_decoder_gets_no_gradient_into_the_model():
 
 BAD_ARGS = [
     (dict(env="walker-fly"), "unknown --env 'walker-fly'; choose one of"),
-    (dict(beta=-1.0), "--beta must be >= 0"),
-    (dict(batch_size=0), "--batch-size must be > 0"),
-    (dict(batch_size=-3), "--batch-size must be > 0"),
-    (dict(total_timesteps=0), "--total-timesteps must be > 0"),
-    (dict(learning_starts=-1), "--learning-starts must be >= 0"),
-    (dict(checkpoint_freq=-5), "--checkpoint-freq must be >= 0"),
+    (dict(env="lqr-lqr_2_1"), "--env lqr-lqr_2_1: lqr's actions are unbounded (+-1e10)"),  # reward overflow at 40 steps
+    (dict(beta=-1.0), r"--beta must be a finite number in [0, inf), got -1.0"),
+    (dict(beta=math.inf, skip_nonfinite=True), r"--beta must be a finite number in [0, inf), got inf"),  # ran to exit 0
+    (dict(model_lr=math.nan), "--model-lr must be a finite number in (0, inf), got nan"),  # was Adam's traceback
+    (dict(seed=-1), "--seed must be an integer in [0, 4294957295], got -1"),  # was numpy's traceback
+    (dict(seed=2**32 - 10_000), "--seed must be an integer in [0, 4294957295]"),  # the eval env's seed adds 10000
+    (dict(chunk_length=1), "--chunk-length must be an integer in [2, inf), got 1"),  # was a reshape traceback
+    (dict(buffer_size=10**9), "--buffer-size 1000000000 needs 11444.1 GiB for its observations alone, more than"),
+    (dict(episode_length=1001), "--episode-length must be an integer in [1, 1000]"),  # DMC would end it at 1000
+    (dict(horizon=2), "--horizon must be an integer in [3, inf), got 2"),
+    (dict(batch_size=0), "--batch-size must be an integer in [1, inf), got 0"),
+    (dict(batch_size=-3), "--batch-size must be an integer in [1, inf), got -3"),
+    (dict(total_timesteps=0), "--total-timesteps must be an integer in [1, inf), got 0"),
+    (dict(learning_starts=-1), "--learning-starts must be an integer in [0, inf), got -1"),
+    (dict(checkpoint_freq=-5), "--checkpoint-freq must be an integer in [0, inf), got -5"),
+    (dict(learning_starts=16), "--learning-starts must exceed --chunk-length x --action-repeat = 16 env steps"),
+    (dict(buffer_size=8), "--buffer-size must exceed --chunk-length, got 8"),
     (dict(background="davis", background_dir="/nonexistent/davis"), "needs --background-dir pointing to a DAVIS 2017"),
     (dict(background="folder"), "--background folder needs --background-dir pointing to a folder of videos"),
     (dict(eval_only=True, checkpoint="/nonexistent/model.pt"), "--eval-only needs --checkpoint"),
@@ -335,13 +347,68 @@ def test_bad_input_end_to_end(run_script, tmp_path, case):
     assert proc.returncode != 0 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
 
 
+def test_non_finite_parameters_reach_the_losses_not_a_traceback():
+    """torch's Normal raises a ValueError on a NaN mean (the traceback a diverged run used to end in); the script's
+    losses let it through to the training phase's finiteness check and its one line, and first_nonfinite names the
+    parameter that checks the weights."""
+    args = tiny_args(deter_size=16, stoch_size=4, hidden_size=16, query_dim=4, horizon=3)
+    wm, actor, value = R.WorldModel(args, 1), R.Actor(20, 16, 1), R.mlp(20, 16, 3, 1)
+    assert R.first_nonfinite({"world_model": wm, "actor": actor, "value": value}) is None
+    with torch.no_grad():
+        wm.reward[0].weight[0, 0] = math.nan
+    obs, zeros = torch.zeros(4, 2, 3, 64, 64, dtype=torch.uint8), torch.zeros(4, 2)
+    terms, _, (belief, state) = R.model_losses(wm, torch.tensor(0.0), obs, zeros[..., None], zeros, zeros, args)
+    finite = {k: bool(torch.isfinite(v)) for k, v in terms.items()}
+    assert finite == {"reward_loss": False, "kl_loss": True, "plsm_reg": True}
+    behaviour = R.behaviour_losses(wm, actor, value, belief, state, args)
+    assert torch.isnan(behaviour["actor_loss"]) and torch.isnan(behaviour["value_loss"])
+    assert R.first_nonfinite({"actor": actor, "world_model": wm, "value": value}) == "world_model.reward.0.weight"
+    with torch.no_grad():
+        actor.net[0].bias[0] = math.inf
+    assert torch.isnan(actor.mode(torch.zeros(1, 20))).all()  # the mode's log-probs: no ValueError either
+
+
+def test_a_non_finite_action_ends_in_one_line():
+    """A policy with NaN weights acts NaN; MuJoCo raised a PhysicsError traceback (mjWARN_BADCTRL)."""
+    env = R.DistractingDMC("cartpole-swingup", 0, [], 2, 40)
+    env.reset()
+    with pytest.raises(SystemExit, match=r"^repo_plsm.py: error: the policy's action is not finite \(\[nan\]\) at env step"):
+        env.step(np.array([np.nan], np.float32))
+
+
+# in range and finite, yet h^2 times 1e300 overflows float32: the world-model loss is infinite from the first step
+DIVERGE = [*TINY, "--background", "none", "--total-timesteps", "120", "--beta", "1e300"]
+
+
+@pytest.mark.parametrize("skip", [False, True], ids=["stop", "skip-nonfinite"])
+def test_divergence_ends_in_one_line(run_script, tmp_path, skip):
+    """A loss that overflows stops the run at the end of its training phase with one line naming the non-finite
+    terms, whichever op meets the NaN first (the NaN weights of the step after used to raise torch's Normal ValueError);
+    with --skip-nonfinite every gradient step is skipped, and the evaluation at 120 stops the run (it exited 0)."""
+    flags = [*DIVERGE, *(["--skip-nonfinite"] if skip else ["--train-steps", "1"]), "--run-dir", str(tmp_path / "r")]
+    proc = run_script("repo_plsm.py", *flags, check=False, timeout=120)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    last = proc.stderr.strip().splitlines()[-1]
+    if skip:
+        assert last == (
+            "repo_plsm.py: error: --skip-nonfinite skipped all 6 gradient steps (non-finite losses) of the "
+            "evaluation period ending at global_step 120; no checkpoint was written (--checkpoint-freq 0)"
+        )
+    else:
+        assert last.startswith("repo_plsm.py: error: non-finite plsm_reg, model_loss, ") and (
+            last.endswith(" in the training phase ending at global_step 40; no checkpoint was written (--checkpoint-freq 0)")
+        )
+    assert not (tmp_path / "r" / "summary.json").exists()
+
+
 # ---- smoke runs ------------------------------------------------------------------------------------------------
 
 
 @pytest.fixture(scope="module")
 def plsm_run(run_script, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("repo") / "plsm"
-    proc = run_script("repo_plsm.py", *TINY, "--checkpoint-freq", "80", "--capture-video", "--run-dir", str(run_dir))
+    flags = [*TINY, "--checkpoint-freq", "80", "--capture-video", "--progress-interval", "0"]  # progress: every line
+    proc = run_script("repo_plsm.py", *flags, "--run-dir", str(run_dir))
     (run_dir / "stdout.txt").write_text(proc.stdout)
     return run_dir
 
@@ -366,7 +433,26 @@ def test_smoke_plsm(plsm_run):
         "eval_120.mp4", "eval_240.mp4"]  # fmt: skip
 
 
+def test_progress_lines_in_every_long_phase(plsm_run):
+    """--progress-interval 0 prints every progress line: each agent step of acting (prefill marked, the whole run's
+    ETA once a gradient step is timed), each gradient step of a training phase after the first, each eval step."""
+    out = (plsm_run / "stdout.txt").read_text().splitlines()
+    acting = [line for line in out if line.startswith("global_step=") and " SPS=" in line]
+    assert [int(re.match(r"global_step=(\d+)", line)[1]) for line in acting] == list(range(2, 241, 2))  # 120 steps
+    assert all(re.fullmatch(r"global_step=\d+ \(prefill\) episode=0 SPS=\d+ ETA \?", line) for line in acting[:19])
+    assert all(" (prefill)" not in line and re.search(r" ETA \d+:\d\d:\d\d$", line) for line in acting[20:])
+    assert re.fullmatch(r"global_step=240 episode=6 episodic_return=\d+\.\d SPS=\d+ ETA \d+:\d\d:\d\d", acting[-1])
+    training = [line for line in out if line.startswith("  gradient step ")]  # --train-steps 2: one line per phase
+    assert [line.split(" s/step")[0].rsplit(", ", 1)[0] for line in training] == [
+        f"  gradient step 1/2 at global_step={step}" for step in range(40, 241, 40)]  # fmt: skip
+    assert all(re.search(r", \d+\.\d s/step, phase ETA \d+:\d\d:\d\d$", line) for line in training)
+    evals = [line for line in out if line.startswith("  eval episode ")]
+    assert [line.split(",")[1] for line in evals] == [f" env step {t}/40" for t in range(2, 41, 2)] * 2  # at 120, 240
+    assert all(re.fullmatch(r"  eval episode 1/1, env step \d+/40, eval ETA \d+:\d\d:\d\d", line) for line in evals)
+
+
 def test_same_seed_same_numbers(plsm_run, run_script, tmp_path):
+    """...and the progress lines change nothing: this run prints only every 10 s."""
     run_script("repo_plsm.py", *TINY, "--run-dir", str(tmp_path / "again"))  # no checkpoints: they draw no randomness
     a, b = summary(plsm_run), summary(tmp_path / "again")
     assert {k: a[k] for k in EVAL_KEYS} == {k: b[k] for k in EVAL_KEYS}
