@@ -58,7 +58,7 @@ class Args:
     checkpoint_freq: int = 0
     """write the whole training state to {run_dir}/checkpoint.pt every N agent steps, atomically (0: never)"""
     checkpoint_buffer: bool = True
-    """include the replay buffer in checkpoint.pt (up to 0.7 GB at 100k steps); without it a resumed run starts with
+    """include the replay buffer in checkpoint.pt (675 of its 766 MiB at 100k steps); without it a resumed run starts with
     an empty buffer, collects --learning-starts steps with its current policy before updating again, and no longer
     matches an uninterrupted run"""
     resume: bool = False
