@@ -65,6 +65,9 @@ class Args:
     checks every update, which costs a host sync per update on a GPU"""
     compile: bool = False
     """torch.compile the model's forward passes (plan and update); pays off on a GPU"""
+    bf16: bool = False
+    """autocast the matmuls to bfloat16 (a CPU's AMX units, a GPU's tensor cores); master weights, Adam's state, losses,
+    targets, priorities and the MPPI scores stay fp32. The paper's precision, the default, is fp32"""
     progress_interval: float = 10.0
     """seconds between progress lines on the terminal (training, seeding updates, evaluation); 0 prints them all"""
 
@@ -438,22 +441,23 @@ class TOLD(nn.Module):
         self._pi = mlp(L, M, act_dim)
         self._Q = Heads(L + act_dim, M, (1, 1), ln_tanh=True, zero_last=(0, 1))
 
+    # every output comes back in its input's dtype (a no-op without --bf16), so only the matmuls run in bfloat16
     def h(self, obs: torch.Tensor) -> torch.Tensor:
-        return self._encoder(obs)
+        return self._encoder(obs).to(obs.dtype)
 
     def next(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(z', reward, h): the one place that PLSM changes. h is None for TD-MPC."""
         x = torch.cat([z, a], dim=-1)
-        out, reward = self._next(x)
+        out, reward = (y.to(z.dtype) for y in self._next(x))
         if not self.plsm:  # PLSM: TD-MPC's absolute z' = d(z, a)
             return out, reward, None
         h = out  # PLSM: the query h = f(z, a)
-        return z + self._dynamics(torch.cat([h, a], dim=-1)), reward, h  # PLSM: z' = z + d(h, a)
+        return z + self._dynamics(torch.cat([h, a], dim=-1)).to(z.dtype), reward, h  # PLSM: z' = z + d(h, a)
 
     def pi(self, z: torch.Tensor, std: float = 0.0) -> torch.Tensor:
         """tanh policy; with std > 0 a truncated-normal sample (noise clipped to +-0.3, action clamped to (-1, 1) with a
         straight-through gradient), as tdmpc's TruncatedNormal.sample(clip=0.3)."""
-        mu = torch.tanh(self._pi(z))
+        mu = torch.tanh(self._pi(z).to(z.dtype))
         if std <= 0:
             return mu
         x = mu + (torch.randn_like(mu) * std).clamp(-0.3, 0.3)
@@ -461,10 +465,15 @@ class TOLD(nn.Module):
 
     def Q(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """(N, 2): Q1 and Q2"""
-        return torch.cat(self._Q(torch.cat([z, a], dim=-1)), dim=-1)
+        return torch.cat(self._Q(torch.cat([z, a], dim=-1)), dim=-1).to(z.dtype)
 
 
 # planning and update
+def autocast(args: Args, device: torch.device) -> torch.autocast:
+    """--bf16: TOLD's matmuls in bfloat16 under autocast; its outputs come back in fp32 (TOLD's methods cast them)."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
+
+
 @torch.no_grad()
 def estimate_value(model: TOLD, z: torch.Tensor, actions: torch.Tensor, args: Args) -> torch.Tensor:
     """sum_t gamma^t R(z_t, a_t) + gamma^H min(Q1, Q2)(z_H, pi(z_H)) for every sequence: (N,)"""
@@ -481,35 +490,36 @@ def plan(model: TOLD, obs: torch.Tensor, prev_mean: torch.Tensor | None, horizon
          explore: bool, value_fn=estimate_value):  # fmt: skip
     """tdmpc's TDMPC.plan: MPPI over Gaussian sequences plus policy trajectories. Returns (action, mean for the next
     step's warm start, stats). No host sync: the elite is drawn on the device."""
-    act_dim = model._pi[-1].out_features
-    num_pi = int(args.mixture_coef * args.num_samples)
-    z = model.h(obs[None])
-    pi_actions = torch.empty(horizon, num_pi, act_dim, device=obs.device)
-    zp = z.expand(num_pi, -1)
-    for t in range(horizon):  # the policy's trajectories, rolled out once
-        pi_actions[t] = model.pi(zp, args.min_std)
-        zp, _, _ = model.next(zp, pi_actions[t])
-    z = z.expand(args.num_samples + num_pi, -1)
-    mean = torch.zeros(horizon, act_dim, device=obs.device)
-    std = torch.full((horizon, act_dim), 2.0, device=obs.device)
-    if prev_mean is not None:
-        mean[:-1] = prev_mean[1:]  # warm start from the previous step's plan, shifted by one
-    for _ in range(args.iterations):
-        noise = torch.randn(horizon, args.num_samples, act_dim, device=obs.device)
-        actions = torch.cat([(mean[:, None] + std[:, None] * noise).clamp(-1, 1), pi_actions], dim=1)
-        value = value_fn(model, z, actions, args).nan_to_num_(0)  # tdmpc's NaN guard (00523f3)
-        elite_value, elite_idx = torch.topk(value, args.num_elites)
-        elite_actions = actions[:, elite_idx]
-        score = torch.exp(args.temperature * (elite_value - elite_value.max()))
-        score = score / score.sum()
-        new_mean = (score[None, :, None] * elite_actions).sum(1) / (score.sum() + 1e-9)
-        new_std = ((score[None, :, None] * (elite_actions - new_mean[:, None]) ** 2).sum(1) / (score.sum() + 1e-9)).sqrt()
-        std = new_std.clamp(std_floor, 2)
-        mean = args.momentum * mean + (1 - args.momentum) * new_mean
-    action = elite_actions[0, torch.multinomial(score, 1)[0]]  # one elite, drawn by its score; its first action
-    if explore:
-        action = action + std[0] * torch.randn(act_dim, device=obs.device)  # stored unclamped, as tdmpc
-    return action, mean, {"plan_elite_value": elite_value.mean(), "plan_std": std[0].mean()}
+    with autocast(args, obs.device):
+        act_dim = model._pi[-1].out_features
+        num_pi = int(args.mixture_coef * args.num_samples)
+        z = model.h(obs[None])
+        pi_actions = torch.empty(horizon, num_pi, act_dim, device=obs.device)
+        zp = z.expand(num_pi, -1)
+        for t in range(horizon):  # the policy's trajectories, rolled out once
+            pi_actions[t] = model.pi(zp, args.min_std)
+            zp, _, _ = model.next(zp, pi_actions[t])
+        z = z.expand(args.num_samples + num_pi, -1)
+        mean = torch.zeros(horizon, act_dim, device=obs.device)
+        std = torch.full((horizon, act_dim), 2.0, device=obs.device)
+        if prev_mean is not None:
+            mean[:-1] = prev_mean[1:]  # warm start from the previous step's plan, shifted by one
+        for _ in range(args.iterations):
+            noise = torch.randn(horizon, args.num_samples, act_dim, device=obs.device)
+            actions = torch.cat([(mean[:, None] + std[:, None] * noise).clamp(-1, 1), pi_actions], dim=1)
+            value = value_fn(model, z, actions, args).nan_to_num_(0)  # tdmpc's NaN guard (00523f3)
+            elite_value, elite_idx = torch.topk(value, args.num_elites)
+            elite_actions = actions[:, elite_idx]
+            score = torch.exp(args.temperature * (elite_value - elite_value.max()))
+            score = score / score.sum()
+            new_mean = (score[None, :, None] * elite_actions).sum(1) / (score.sum() + 1e-9)
+            new_std = ((score[None, :, None] * (elite_actions - new_mean[:, None]) ** 2).sum(1) / (score.sum() + 1e-9)).sqrt()
+            std = new_std.clamp(std_floor, 2)
+            mean = args.momentum * mean + (1 - args.momentum) * new_mean
+        action = elite_actions[0, torch.multinomial(score, 1)[0]]  # one elite, drawn by its score; its first action
+        if explore:
+            action = action + std[0] * torch.randn(act_dim, device=obs.device)  # stored unclamped, as tdmpc
+        return action, mean, {"plan_elite_value": elite_value.mean(), "plan_std": std[0].mean()}
 
 
 def model_loss(model: TOLD, target: TOLD, batch, args: Args):
@@ -576,7 +586,8 @@ def update(model, target, optim, pi_optim, buffer, args: Args, n_updates: int, l
     """One TD-MPC update: the model step, priorities, the policy step with Q frozen, and the target EMA every
     --update-freq updates. Returns the stats as tensors (no host sync unless --skip-nonfinite)."""
     batch = buffer.sample(args.batch_size)
-    weighted, priority, stats, zs, _ = loss_fn(model, target, batch, args)
+    with autocast(args, batch[0].device):
+        weighted, priority, stats, zs, _ = loss_fn(model, target, batch, args)
     if args.skip_nonfinite and not torch.isfinite(weighted):
         return None
     optim.zero_grad(set_to_none=True)
@@ -586,7 +597,8 @@ def update(model, target, optim, pi_optim, buffer, args: Args, n_updates: int, l
     buffer.update_priorities(batch[4], priority[:, 0])
 
     pi_params = list(model._pi.parameters())
-    pi_loss = policy_loss(model, zs, args)
+    with autocast(args, zs.device):
+        pi_loss = policy_loss(model, zs, args)
     for p, g in zip(pi_params, torch.autograd.grad(pi_loss, pi_params)):  # gradients reach pi alone: Q stays frozen
         p.grad = g
     torch.nn.utils.clip_grad_norm_(pi_params, args.grad_clip_norm)

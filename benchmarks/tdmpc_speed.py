@@ -1,23 +1,27 @@
 """Speed of tdmpc_plsm.py's plan() and update() at the default acrobot-swingup config; prints figures, asserts nothing.
 
-    python benchmarks/tdmpc_speed.py                    # CPU (or the GPU, when there is one), eager
+    python benchmarks/tdmpc_speed.py                    # CPU (or the GPU, when there is one): fp32, --bf16, reference
     python benchmarks/tdmpc_speed.py --compile          # also the torch.compile'd forward passes
     python benchmarks/tdmpc_speed.py --env humanoid-walk
+    python benchmarks/tdmpc_speed.py --end-to-end       # a short run: 500 seeding updates, then 100 planned steps
 
 For --plsm and --no-plsm it prints the median wall time of one plan() (full horizon 5, 512 samples + 25 policy
 trajectories, 6 iterations) and one update() (batch 512, horizon 5), the env steps/s they imply after seeding
-(action repeat / (plan + update)), and the achieved FLOP/s, counted from the layer shapes, next to the fp32 matmul peak
-measured in the same run. A re-statement of the reference's step-by-step structure (separate MLPs, one Q at a time, TD
-targets per step; `reference` rows) runs on the same weights, so the comparison with tdmpc's layout is back to back on
-this machine, and checks that both compute the same values.
+(action repeat / (plan + update)), and the achieved FLOP/s, counted from the layer shapes, next to the fp32 and the
+bf16 matmul peaks measured in the same run (each figure against its own precision's peak). The variants run
+interleaved (A, B, C, A, B, C, ...) on the same weights, and every ratio is taken within this run: `bf16` is
+`--bf16`; `reference` re-states the reference's step-by-step structure (separate MLPs, one Q at a time, TD targets
+per step, unfused Adam), and the script checks that it computes the same loss.
 """
 
 import argparse
 import copy
+import functools
 import os
 import statistics
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import torch
@@ -111,31 +115,89 @@ def reference_loss(model, target, batch, args):
     return (total[:, 0] * weights).mean(), prio.detach(), stats, torch.stack(zs), {}  # as model_loss: no per-sample terms
 
 
-def median_time(fn, repeats: int, device) -> float:
-    times = []
-    for i in range(repeats + 2):  # two warm-up calls
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        t = time.perf_counter()
-        fn()
-        if device.type == "cuda":
-            torch.cuda.synchronize()
-        if i >= 2:
-            times.append(time.perf_counter() - t)
-    return statistics.median(times)
+def timed(fn, device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - t
 
 
-def time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, repeats, device, fused) -> tuple[float, float]:
-    optim = torch.optim.Adam(model.parameters(), lr=args.learning_rate, fused=fused)  # tdmpc_plsm.py: fused
-    pi_optim = torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate, fused=fused)
-    t_plan = median_time(lambda: T.plan(model, obs, None, args.horizon, 0.05, args, True, value_fn)[0].cpu(), repeats, device)
-    t_upd = median_time(lambda: T.update(model, target, optim, pi_optim, buf, args, 0, loss_fn), repeats, device)
-    return t_plan, t_upd
+def interleaved(calls: dict, repeats: int, device, warmup: int = 2) -> dict:
+    """{name: fn} -> {name: median seconds}, the calls taking turns (A, B, A, B, ...) so that drift hits all alike."""
+    times = {name: [] for name in calls}
+    for i in range(warmup + repeats):
+        for name, fn in calls.items():
+            t = timed(fn, device)
+            if i >= warmup:
+                times[name].append(t)
+    return {name: statistics.median(ts) for name, ts in times.items()}
 
 
-def matmul_peak(device, n: int = 2048) -> float:
+def matmul_peaks(device, repeats: int = 20, n: int = 2048) -> dict:
+    """fp32 and bf16 (autocast, as --bf16 runs) matmul FLOP/s, interleaved in this run"""
     a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-    return 2 * n**3 / median_time(lambda: a @ b, 10, device)
+
+    def bf16():
+        with torch.autocast(device.type, dtype=torch.bfloat16):
+            return a @ b
+
+    medians = interleaved({"fp32": lambda: a @ b, "bf16": bf16}, repeats, device)
+    return {k: 2 * n**3 / v for k, v in medians.items()}
+
+
+def end_to_end(cli, env, device) -> None:
+    """A short run as tdmpc_plsm.py's loop runs it, fp32 against --bf16 (acrobot's default model): two seed episodes of
+    random actions, 500 updates (the end of seeding), then 100 planned agent steps with one update each. The two take
+    turns in 20 + 20 segments (25 updates, then 5 planned steps each), after one warm-up segment each."""
+    runs = {}
+    for bf16 in (False, True):
+        args = T.resolve_defaults(T.Args(env=cli.env, bf16=bf16))
+        domain, task = T.parse_env(cli.env)
+        run_env = T.DMCEnv(domain, task, 1, args.action_repeat, 1000)
+        torch.manual_seed(0)
+        model = T.TOLD(run_env.obs_dim, run_env.action_dim, args).to(device)
+        target = copy.deepcopy(model).requires_grad_(False)
+        optim, pi_optim = T.make_optimizers(model, args)
+        ep_len = 1000 // args.action_repeat
+        buf = T.ReplayBuffer(4, ep_len, run_env.obs_dim, run_env.action_dim, args.horizon, 0.6, 0.4, device)
+        for _ in range(2):
+            obs, acts, rews = [torch.as_tensor(run_env.reset(), device=device)], [], []
+            for _ in range(ep_len):
+                action = torch.empty(run_env.action_dim, device=device).uniform_(-1, 1)
+                o, r, _ = run_env.step(action.cpu().numpy())
+                obs.append(torch.as_tensor(o, device=device)), acts.append(action), rews.append(r)
+            buf.add(torch.stack(obs), torch.stack(acts), torch.tensor(rews, device=device))
+        runs[bf16] = {"args": args, "env": run_env, "model": model, "target": target, "optims": (optim, pi_optim),
+                      "buf": buf, "obs": torch.as_tensor(run_env.reset(), device=device), "mean": None}  # fmt: skip
+
+    def updates(run, k):
+        for _ in range(k):
+            T.update(run["model"], run["target"], *run["optims"], run["buf"], run["args"], 1)
+
+    def planned_steps(run, k):
+        for _ in range(k):
+            a = run["args"]
+            action, run["mean"], _ = T.plan(run["model"], run["obs"], run["mean"], a.horizon, 0.5, a, True)
+            obs, _, done = run["env"].step(action.cpu().numpy())
+            run["obs"] = torch.as_tensor(run["env"].reset() if done else obs, device=device)
+            updates(run, 1)
+
+    segments = [("warm-up", updates, 2)] + [("seeding updates", updates, 25)] * 20 + [("planned steps", planned_steps, 5)] * 20
+    times = {False: [], True: []}
+    for name, fn, k in segments:
+        for bf16 in (False, True):
+            t = timed(functools.partial(fn, runs[bf16], k), device)
+            if name != "warm-up":
+                times[bf16].append(t)
+    fp32, bf16 = sum(times[False]), sum(times[True])
+    ratios = [a / b for a, b in zip(times[False], times[True])]
+    print(
+        f"end to end ({cli.env}, 500 updates + 100 planned steps with updates): fp32 {fp32:.1f} s, bf16 {bf16:.1f} s, "
+        f"{fp32 / bf16:.2f}x; median of the 40 interleaved segments' ratios {statistics.median(ratios):.2f}x"
+    )
 
 
 def checkpoint_figures(env_name: str) -> None:
@@ -168,7 +230,8 @@ def checkpoint_figures(env_name: str) -> None:
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="acrobot-swingup")
-    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--repeats", type=int, default=20, help="timed repetitions per variant (medians), after 2 warm-ups")
+    p.add_argument("--end-to-end", action="store_true", help="time a short run (500 seeding updates, 100 planned steps)")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd forward passes")
     p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
     p.add_argument("--checkpoint", action="store_true", help="only time a checkpoint.pt write with a full 1M-step buffer")
@@ -181,8 +244,11 @@ if __name__ == "__main__":
         sys.exit()
     domain, task = T.parse_env(cli.env)
     env = T.DMCEnv(domain, task, 1, T.resolve_defaults(T.Args(env=cli.env)).action_repeat, 1000)
+    if cli.end_to_end:
+        end_to_end(cli, env, device)
+        sys.exit()
     rows = []
-    peak_before = matmul_peak(device)
+    peaks = matmul_peaks(device, cli.repeats)
     for plsm in (False, True):
         args = T.resolve_defaults(T.Args(env=cli.env, plsm=plsm))
         torch.manual_seed(0)
@@ -193,29 +259,45 @@ if __name__ == "__main__":
         for _ in range(40):
             buf.add(torch.randn(ep_len + 1, env.obs_dim, device=device), torch.rand(ep_len, env.action_dim, device=device),
                     torch.rand(ep_len, device=device))  # fmt: skip
-        # same weights, same batch: the fused loss equals the reference's step-by-step loss
+        # same weights, same batch: the fused loss equals the reference's step-by-step loss; bf16 stays within rounding
         torch.manual_seed(1)
         batch = buf.sample(args.batch_size)
-        torch.manual_seed(2)
-        ours = T.model_loss(model, target, batch, args)[0]
-        torch.manual_seed(2)
-        theirs = reference_loss(model, target, batch, args)[0]
-        print(f"{'plsm' if plsm else 'tdmpc'}: fused loss {ours.item():.6f} vs step-by-step {theirs.item():.6f}")
+        losses = {}
+        for name, loss_fn, bf16 in (("fp32", T.model_loss, False), ("step-by-step", reference_loss, False),
+                                    ("bf16", T.model_loss, True)):  # fmt: skip
+            torch.manual_seed(2)
+            with T.autocast(replace(args, bf16=bf16), device):
+                losses[name] = loss_fn(model, target, batch, replace(args, bf16=bf16))[0].item()
+        print(f"{'plsm' if plsm else 'tdmpc'}: loss on one batch " + ", ".join(f"{k} {v:.6f}" for k, v in losses.items()))
         obs = torch.randn(env.obs_dim, device=device)
         f_plan, f_update = count_flops(args, env.obs_dim, env.action_dim)
-        variants = [("eager", T.estimate_value, T.model_loss), ("reference", reference_value, reference_loss)]
+        variants = {"fp32": (args, T.estimate_value, T.model_loss, True),
+                    "bf16": (replace(args, bf16=True), T.estimate_value, T.model_loss, True),
+                    "reference": (args, reference_value, reference_loss, False)}  # fmt: skip
         if cli.compile:
-            variants.append(("compiled", torch.compile(T.estimate_value), torch.compile(T.model_loss)))
-        for variant, value_fn, loss_fn in variants:
-            t_plan, t_upd = time_plan_and_update(model, target, buf, obs, args, value_fn, loss_fn, cli.repeats, device,
-                                                 fused=variant != "reference")  # fmt: skip
+            variants["compiled"] = (args, torch.compile(T.estimate_value), torch.compile(T.model_loss), True)
+        calls = {}
+        for variant, (a, value_fn, loss_fn, fused) in variants.items():
+            optim = torch.optim.Adam(model.parameters(), lr=a.learning_rate, fused=fused)  # tdmpc_plsm.py: fused
+            pi_optim = torch.optim.Adam(model._pi.parameters(), lr=a.learning_rate, fused=fused)
+            calls[f"{variant} plan"] = functools.partial(T.plan, model, obs, None, a.horizon, 0.05, a, True, value_fn)
+            calls[f"{variant} update"] = functools.partial(T.update, model, target, optim, pi_optim, buf, a, 0, loss_fn)
+        medians = interleaved(calls, cli.repeats, device)
+        for variant in variants:
+            t_plan, t_upd = medians[f"{variant} plan"], medians[f"{variant} update"]
             rows.append((("plsm" if plsm else "tdmpc"), variant, t_plan, t_upd, f_plan, f_update, args.action_repeat))
-    peak = max(peak_before, matmul_peak(device))
-    print(f"\nfp32 matmul peak (2048^2 @ 2048^2), best of before/after: {peak / 1e9:.0f} GFLOP/s")
-    print("| model | variant | plan ms | plan GFLOP | plan GFLOP/s (% peak) | update ms | update GFLOP | update GFLOP/s "
-          "(% peak) | env steps/s |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"\nmatmul peaks (2048^2 @ 2048^2, medians of {cli.repeats}, interleaved): fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
+          f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
+    print(f"medians of {cli.repeats} interleaved repetitions after 2 warm-up rounds; % of the variant's precision's peak")
+    print("| model | variant | plan ms | plan GFLOP/s (% peak) | update ms | update GFLOP/s (% peak) | env steps/s | "
+          "plan, update speed-up vs fp32 |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|")
+    base = {(m, "fp32"): (tp, tu) for m, v, tp, tu, *_ in rows if v == "fp32"}
     for model_name, variant, tp, tu, fp, fu, ar in rows:
-        plan_col = f"{1e3 * tp:.1f} | {fp / 1e9:.1f} | {fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%)"
-        update_col = f"{1e3 * tu:.1f} | {fu / 1e9:.1f} | {fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%)"
-        print(f"| {model_name} | {variant} | {plan_col} | {update_col} | {ar / (tp + tu):.1f} |")
+        peak = peaks["bf16" if variant == "bf16" else "fp32"]
+        plan_col = f"{1e3 * tp:.1f} | {fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%)"
+        update_col = f"{1e3 * tu:.1f} | {fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%)"
+        bp, bu = base[(model_name, "fp32")]
+        print(
+            f"| {model_name} | {variant} | {plan_col} | {update_col} | {ar / (tp + tu):.1f} | {bp / tp:.2f}x, {bu / tu:.2f}x |"
+        )

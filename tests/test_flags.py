@@ -101,8 +101,10 @@ def test_docs_list_every_range(script):
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-@pytest.mark.parametrize("flags", [("--seed", "-1"), ("--learning-rate", "nan")], ids=["seed-1", "lr-nan"])
-def test_the_command_line_prints_one_line(script, flags):
+@pytest.mark.parametrize("case", ["seed -1", "learning rate nan"])
+def test_the_command_line_prints_one_line(script, case):
+    learning_rate = next(n for n in ("learning_rate", "model_lr") if n in SCRIPTS[script].BOUNDS)  # RePo: --model-lr
+    flags = ["--seed", "-1"] if case == "seed -1" else ["--" + learning_rate.replace("_", "-"), "nan"]
     proc = subprocess.run([sys.executable, str(ROOT / script), *flags], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)  # fmt: skip
     assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr

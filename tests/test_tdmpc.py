@@ -388,3 +388,33 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     assert any(re.match(r"  eval episode 1/1, env step \d+/400, eval ETA \d+:\d\d:\d\d$", line) for line in out)
     final = [line for line in out if line.startswith("global_step=1200, episodic_return=")]
     assert len(final) == 1 and re.search(r", ETA 0:00:00$", final[0])
+
+
+def test_bf16_keeps_the_loss_and_fp32_state():
+    """--bf16 autocasts the matmuls only: the total loss on a fixed batch moves by < 1%, and the master weights, the
+    gradients and Adam's state stay fp32."""
+    args = tiny_args(mlp_dim=64, latent_dim=16)
+    torch.manual_seed(0)
+    model = T.TOLD(5, 1, args)
+    target = copy.deepcopy(model).requires_grad_(False)
+    buf = filled_buffer(ep_len=10, episodes=3, capacity=3, horizon=3)
+    torch.manual_seed(3)
+    batch = buf.sample(16)
+    losses = {}
+    for bf16 in (False, True):
+        torch.manual_seed(4)
+        with T.autocast(replace(args, bf16=bf16), torch.device("cpu")):
+            weighted, priority, stats, zs, terms = T.model_loss(model, target, batch, replace(args, bf16=bf16))
+        assert all(t.dtype == torch.float32 for t in (weighted, priority, zs, *terms.values()))
+        losses[bf16] = weighted
+    assert abs(losses[True] / losses[False] - 1) < 0.01, (losses[True].item(), losses[False].item())
+    assert losses[True] != losses[False]  # the matmuls did run in bfloat16
+    bf_args = replace(args, bf16=True)
+    optim, pi_optim = T.make_optimizers(model, bf_args)
+    stats = T.update(model, target, optim, pi_optim, buf, bf_args, 0)
+    assert torch.isfinite(stats["total_loss"]) and stats["total_loss"].dtype == torch.float32
+    assert all(p.dtype == torch.float32 and p.grad.dtype == torch.float32 for p in model.parameters() if p.grad is not None)
+    for opt in (optim, pi_optim):
+        assert all(v.dtype == torch.float32 for state in opt.state.values() for k, v in state.items() if k != "step")
+    action, mean, plan_stats = T.plan(model, torch.randn(5), None, 3, 0.5, bf_args, True)
+    assert action.dtype == mean.dtype == plan_stats["plan_elite_value"].dtype == torch.float32
