@@ -21,6 +21,7 @@ import torch
 import torch.nn as nn
 from conftest import ROOT
 
+import cwm_plsm as C
 import repo_plsm
 import spr_plsm as S
 import tdmpc_plsm as T
@@ -767,3 +768,147 @@ def test_repo_matches_reference(repo_update, group):
     """Each group of the reference's numbers, at the README's 1e-12 relative (float64)."""
     name, _, _, groups = repo_update
     compare(groups[group], REPO_TOL, f"{name} {group}")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# c-swm (tkipf/c-swm @ e944b24): one ContrastiveSWM.contrastive_loss step (shapes, 5 objects, small extractor), float64,
+# and eval.py's ranking at horizon 1 (float32). cwm_plsm.py --arch slots --no-plsm is C-SWM as c-swm's train.py runs it.
+# ---------------------------------------------------------------------------------------------------------------------
+CSWM_TOL = 1e-12  # tests/data/README.md: float64
+CSWM_CHANNELS = 4  # the fixture's extractor has hidden_dim // 16 = 4 channels; cwm_plsm.py's small extractor has 32
+
+
+def cswm_layout(K: int, D: int, hidden: int, slot_actions: int) -> dict:
+    """reference name -> (this repo's parameter or buffer name, the index of the reference's part of it).
+
+    The same index reads the reference's values out of ours and writes them in. cwm_plsm.py's small extractor has 32
+    channels to the fixture's 4: the reference fills channels 0..3, and the rest are zero convolutions (BatchNorm 1 / 0),
+    which give exactly 0 after the BatchNorm. c-swm's node MLP reads [z_i, a_i, m_i]; ours reads [z_i, m_i, a_i], so
+    its first weight's columns are permuted."""
+    c, every = slice(0, CSWM_CHANNELS), slice(None)
+    node_columns = torch.cat(
+        [torch.arange(D), torch.arange(D + hidden, D + hidden + slot_actions), torch.arange(D, D + hidden)]
+    )
+    layout = {
+        "obj_extractor.cnn1.weight": ("encoder.cnn.0.weight", (c,)),
+        "obj_extractor.cnn1.bias": ("encoder.cnn.0.bias", (c,)),
+        "obj_extractor.cnn2.weight": ("encoder.cnn.3.weight", (every, c)),
+        "obj_extractor.cnn2.bias": ("encoder.cnn.3.bias", (every,)),
+        "transition_model.node_mlp.0.weight": ("transition.dynamics.0.weight", (every, node_columns)),
+    }
+    for leaf in ("weight", "bias", "running_mean", "running_var"):
+        layout[f"obj_extractor.ln1.{leaf}"] = (f"encoder.cnn.1.{leaf}", (c,))
+    layout["obj_extractor.ln1.num_batches_tracked"] = ("encoder.cnn.1.num_batches_tracked", ())
+    modules = {"obj_encoder.fc1": "encoder.mlp.0", "obj_encoder.fc2": "encoder.mlp.2", "obj_encoder.ln": "encoder.mlp.3",
+               "obj_encoder.fc3": "encoder.mlp.5"}  # fmt: skip
+    for i in (0, 2, 3, 5):
+        modules[f"transition_model.edge_mlp.{i}"] = f"transition.edge.{i}"
+        modules[f"transition_model.node_mlp.{i}"] = f"transition.dynamics.{i}"
+    for ref, ours in modules.items():
+        for leaf in ("weight", "bias"):
+            layout.setdefault(f"{ref}.{leaf}", (f"{ours}.{leaf}", (every,)))
+    return layout
+
+
+class FloatFrames(nn.Module):
+    """cwm_plsm's SlotEncoder on c-swm's float frames (it divides uint8 frames by 255 itself; these are already in
+    [0, 1]), recording each pass's object maps, latents (with their gradients) and BatchNorm running stats."""
+
+    def __init__(self, encoder: nn.Module):
+        super().__init__()
+        self.encoder, self.passes = encoder, []
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        maps = self.encoder.cnn(frames)
+        z = self.encoder.mlp(maps.flatten(2))
+        z.retain_grad()
+        bn = self.encoder.cnn[1]
+        stats = {"running_mean": bn.running_mean.clone(), "running_var": bn.running_var.clone()}
+        self.passes.append({"maps": maps, "z": z, **stats, "num_batches_tracked": bn.num_batches_tracked.clone()})
+        return z
+
+
+def run_cswm_fixture(step_losses=None) -> tuple[dict, dict]:
+    """One training step of cwm_plsm.py's slot model at c-swm's parameters on the stored batch: (ours, reference)."""
+    step_losses = step_losses or C.step_losses
+    fx = load("cswm_step.pt")
+    cfg, out, b = fx["config"], fx["outputs"], fx["batch"]
+    K, D, A = cfg["num_objects"], cfg["embedding_dim"], cfg["num_actions"]
+    args = C.resolve_defaults(C.Args(env="shapes", arch="slots", plsm=False, hidden_dim=cfg["hidden_dim"], num_slots=K,
+                                     slot_dim=D, extractor=cfg["encoder"], copy_action=cfg["copy_action"]))  # fmt: skip
+    assert args.hinge == "state" and args.margin == cfg["hinge"], "C-SWM's defaults: c-swm's hinge against z_t, margin 1"
+    encoder, transition = C.build_model(args, (3, 50, 50), A, torch.device("cpu"))
+    encoder, transition = encoder.double(), transition.double()
+    ours = {**{f"encoder.{n}": t for n, t in encoder.state_dict(keep_vars=True).items()},
+            **{f"transition.{n}": t for n, t in transition.state_dict(keep_vars=True).items()}}  # fmt: skip
+    layout = cswm_layout(K, D, cfg["hidden_dim"], A // K)
+    reference = {**fx["reference_params"], **fx["reference_buffers"]}
+    assert sorted(layout) == sorted(reference), "the mapping must cover every reference parameter and buffer"
+    with torch.no_grad():
+        for name, tensor in ours.items():  # what the reference does not fill: zero convolutions, BatchNorm 1 / 0
+            if name.startswith("encoder.cnn.") and "num_batches" not in name:
+                tensor.fill_(1.0 if name.endswith(("1.weight", "running_var")) else 0.0)
+        for ref, (name, index) in layout.items():
+            ours[name][index] = reference[ref]
+    encoder.train(), transition.train()
+    frames = FloatFrames(encoder)
+    obs, next_obs = b["palette"][b["obs_index"].long()], b["palette"][b["next_obs_index"].long()]
+    terms, z, _ = step_losses(frames, transition, obs, next_obs, b["action"], b["neg_perm"], args, 2.0 / K)
+    loss = sum(terms.values())
+    loss.backward()
+    (first, second), c = frames.passes, slice(0, CSWM_CHANNELS)
+    z_pred = transition(first["z"].detach(), b["action"])[0]
+    pos = 2.0 / K * (z_pred - second["z"].detach()).pow(2).sum((1, 2))  # c-swm's energy: 0.5/sigma^2 * mean over slots
+    neg = 2.0 / K * (first["z"].detach()[b["neg_perm"]] - first["z"].detach()).pow(2).sum((1, 2))
+    pairs = {
+        "objs": (first["maps"], out["objs"]),
+        "next_objs": (second["maps"], out["next_objs"]),
+        "z": (first["z"], out["z"]),
+        "z_next": (second["z"], out["z_next"]),
+        "z_pred": (z_pred, out["z_pred"]),
+        "pred_trans": (z_pred - first["z"], out["pred_trans"]),
+        "pos_energy": (pos, out["pos_energy"]),
+        "neg_energy": (neg, out["neg_energy"]),
+        "hinge_per_sample": ((1.0 - neg).clamp(min=0), out["hinge_per_sample"]),
+        "pos_loss": (terms["contrastive_pos"], out["pos_loss"]),
+        "neg_loss": (terms["contrastive_neg"], out["neg_loss"]),
+        "loss": (loss, out["loss"]),
+        "z_grad": (first["z"].grad, out["z_grad"]),
+        "z_next_grad": (second["z"].grad, out["z_next_grad"]),
+    }
+    for label, recorded in (("bn_running_after_obs", first), ("bn_running_after_next_obs", second)):
+        for stat, ref in out[label].items():
+            pairs[f"{label}.{stat}"] = (recorded[stat][c] if recorded[stat].dim() else recorded[stat], ref)
+    grads = {n: t.grad for n, t in ours.items() if isinstance(t, nn.Parameter)}
+    for ref, g in fx["grads"].items():
+        if ref != "obj_extractor.cnn1.bias":  # analytically zero (train-mode BN removes it): rounding noise, see below
+            name, index = layout[ref]
+            pairs[f"grad {ref}"] = (grads[name][index], g)
+    name, index = layout["obj_extractor.cnn1.bias"]
+    pairs["|grad obj_extractor.cnn1.bias| (absolute)"] = (grads[name][index].abs().max(), torch.tensor(0.0))
+    padded = [grads["encoder.cnn.0.weight"][CSWM_CHANNELS:], grads["encoder.cnn.3.weight"][:, CSWM_CHANNELS:]]
+    pairs["grad of the zero-padded channels"] = (torch.cat([g.flatten() for g in padded]).abs().max(), torch.tensor(0.0))
+    return pairs, out
+
+
+def test_cswm_step_matches_reference():
+    """c-swm's train.py step: both extractor passes (BatchNorm in train mode, running stats updated twice), the slot
+    latents, the transition's delta, the energies, the hinge, the loss, dL/dz, dL/dz' and every parameter gradient."""
+    pairs, _ = run_cswm_fixture()
+    absolute = {k: pairs.pop(k) for k in list(pairs) if "absolute" in k or "zero-padded" in k}
+    compare(pairs, CSWM_TOL, "cswm_step.pt")
+    compare(absolute, 1e-14, "cswm_step.pt, gradients that are analytically zero (absolute)")
+
+
+def test_cswm_eval_ranking_matches_reference():
+    """c-swm's eval.py at horizon 1 on its own model's float32 latents: the squared distances, Hits@1 and MRR exact."""
+    ev = load("cswm_step.pt")["eval"]
+    target, pred = ev["next_states"].flatten(1), ev["pred_states"].flatten(1)
+    assert target.dtype == torch.float32
+    dist = C.squared_distances(target[:, None], pred[None])  # row i = target i, column j = prediction j
+    compare({"dist_matrix": (dist, ev["dist_matrix"])}, 1e-6, "cswm_step.pt eval, squared distances (float32)")
+    ranks = (dist < dist.diagonal()[:, None]).sum(1)  # the stored ranks: ties go in the sample's favour
+    assert torch.equal(ranks, ev["ranks"])
+    for chunk in (7, 100):  # the chunked eval ranks as c-swm's one batch does
+        metrics = C.ranking_metrics(target, pred, chunk=chunk)
+        assert metrics == {"hits_at_1": ev["hits_at_1"], "mrr": ev["mrr"]}, metrics
