@@ -760,11 +760,10 @@ class Progress:
         self.interval, self.last, self.train_s, self.grad_steps = interval, time.time(), 0.0, 0
 
     def due(self, force: bool = False) -> bool:
-        now = time.time()
-        if force or now - self.last >= self.interval:
-            self.last = now
-            return True
-        return False
+        if not force and time.time() - self.last < self.interval:
+            return False
+        self.last = time.time()
+        return True
 
     def run_eta(self, args: Args, global_step: int, step_base: int, since: float, next_train: float) -> str:
         """ETA of the run: the env steps left at their rate, plus the training phases left at the gradient steps'."""
@@ -906,7 +905,8 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/SPS", sps, global_step)
             if progress.due(force=global_step >= args.total_timesteps):  # the prefill and episodes take minutes
                 last = f" episodic_return={episode_return:.1f}" if episode_return is not None else ""
-                prefill = " (prefill)" if global_step < args.learning_starts else ""
+                prefill = (f" (prefill ETA {eta(global_step - step_base, args.learning_starts - step_base, start_time)})"
+                           if global_step < args.learning_starts else "")  # fmt: skip
                 print(f"global_step={global_step}{prefill} episode={episode}{last} SPS={sps} "
                       f"ETA {progress.run_eta(args, global_step, step_base, start_time, next_train)}", flush=True)  # fmt: skip
 
@@ -981,8 +981,10 @@ if __name__ == "__main__":
                          "next_eval": next_eval, "next_ckpt": next_ckpt, "eval_curve": eval_curve, "skipped": skipped,
                          "episode": episode, "period": period,
                          "train_time": wall_before + time.time() - start_time}  # fmt: skip
-                if args.checkpoint_buffer:
+                if args.checkpoint_buffer:  # 10-34 s to write at 500k transitions
                     state["buffer"] = buffer.state_dict()
+                    print(f"writing {run_dir / 'checkpoint.pt'} with the replay buffer's {len(buffer)} transitions "
+                          f"({len(buffer) * OBS_BYTES / 2**30:.2f} GiB of observations)", flush=True)  # fmt: skip
                 save_checkpoint(run_dir / "checkpoint.pt", state)
 
         check_period(period, global_step, checkpoint)  # the steps since the last evaluation, before the final one

@@ -435,12 +435,14 @@ def test_smoke_plsm(plsm_run):
 
 def test_progress_lines_in_every_long_phase(plsm_run):
     """--progress-interval 0 prints every progress line: each agent step of acting (prefill marked, the whole run's
-    ETA once a gradient step is timed), each gradient step of a training phase after the first, each eval step."""
+    ETA once a gradient step is timed), each gradient step of a training phase after the first, each eval step, and
+    one line before each checkpoint write with the buffer."""
     out = (plsm_run / "stdout.txt").read_text().splitlines()
     acting = [line for line in out if line.startswith("global_step=") and " SPS=" in line]
     assert [int(re.match(r"global_step=(\d+)", line)[1]) for line in acting] == list(range(2, 241, 2))  # 120 steps
-    assert all(re.fullmatch(r"global_step=\d+ \(prefill\) episode=0 SPS=\d+ ETA \?", line) for line in acting[:19])
-    assert all(" (prefill)" not in line and re.search(r" ETA \d+:\d\d:\d\d$", line) for line in acting[20:])
+    prefill = r"global_step=\d+ \(prefill ETA \d+:\d\d:\d\d\) episode=0 SPS=\d+ ETA \?"
+    assert all(re.fullmatch(prefill, line) for line in acting[:19])
+    assert all(" (prefill" not in line and re.search(r" ETA \d+:\d\d:\d\d$", line) for line in acting[20:])
     assert re.fullmatch(r"global_step=240 episode=6 episodic_return=\d+\.\d SPS=\d+ ETA \d+:\d\d:\d\d", acting[-1])
     training = [line for line in out if line.startswith("  gradient step ")]  # --train-steps 2: one line per phase
     assert [line.split(" s/step")[0].rsplit(", ", 1)[0] for line in training] == [
@@ -449,6 +451,9 @@ def test_progress_lines_in_every_long_phase(plsm_run):
     evals = [line for line in out if line.startswith("  eval episode ")]
     assert [line.split(",")[1] for line in evals] == [f" env step {t}/40" for t in range(2, 41, 2)] * 2  # at 120, 240
     assert all(re.fullmatch(r"  eval episode 1/1, env step \d+/40, eval ETA \d+:\d\d:\d\d", line) for line in evals)
+    writes = [line for line in out if line.startswith("writing ")]  # --checkpoint-freq 80: at 80 and 160 env steps
+    assert writes == [f"writing {plsm_run / 'checkpoint.pt'} with the replay buffer's {n} transitions "
+                      f"({n * 12288 / 2**30:.2f} GiB of observations)" for n in (40, 80)]  # fmt: skip
 
 
 def test_same_seed_same_numbers(plsm_run, run_script, tmp_path):
