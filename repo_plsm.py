@@ -828,7 +828,7 @@ if __name__ == "__main__":
         env = DistractingDMC(args.env, args.seed, train_videos, **kw)
         eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, **kw)
     except (FileNotFoundError, ValueError) as err:
-        fail(err)
+        fail(str(err))
     action_dim = env.action_dim
     wm = WorldModel(args, action_dim).to(device)
     actor = Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)
