@@ -228,27 +228,27 @@ def check_args(args: Args) -> None:
     problems = out_of_bounds(args)
     if problems:  # the checks below assume every value is in range
         fail("; ".join(problems))
-    if not args.eval_only:
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if not args.eval_only:  # --eval-only takes --env and the sizes from its checkpoint
         try:
             if parse_env(args.env)[0] == "lqr":
                 problems.append(f"--env {args.env}: lqr's actions are unbounded (+-1e10), the policy's [-1, 1] is scaled "
                                 "onto them and the rewards overflow; pick another task")  # fmt: skip
         except ValueError as err:
             problems.append(str(err))
-    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    if not args.eval_only and args.buffer_size * OBS_BYTES > memory:  # numpy would raise a MemoryError
-        problems.append(f"--buffer-size {args.buffer_size} needs {args.buffer_size * OBS_BYTES / 2**30:.1f} GiB for its "
-                        f"observations alone, more than this machine's {memory / 2**30:.1f} GiB of memory")  # fmt: skip
-    if not args.eval_only and args.learning_starts // args.action_repeat <= args.chunk_length:
-        problems.append(f"--learning-starts must exceed --chunk-length x --action-repeat = "
-                        f"{args.chunk_length * args.action_repeat} env steps, so a first batch can be sampled")  # fmt: skip
+        if args.buffer_size * OBS_BYTES > memory:  # numpy would raise a MemoryError
+            gib = args.buffer_size * OBS_BYTES / 2**30
+            problems.append(f"--buffer-size {args.buffer_size} needs {gib:.1f} GiB for its observations alone, more than "
+                            f"this machine's {memory / 2**30:.1f} GiB of memory")  # fmt: skip
+        if args.learning_starts // args.action_repeat <= args.chunk_length:
+            problems.append(f"--learning-starts must exceed --chunk-length x --action-repeat = "
+                            f"{args.chunk_length * args.action_repeat} env steps, so a batch can be sampled")  # fmt: skip
     if args.buffer_size <= args.chunk_length:
         problems.append(f"--buffer-size must exceed --chunk-length, got {args.buffer_size}")
-    if args.background in ("davis", "folder"):
-        expected = "a DAVIS 2017 JPEGImages/480p folder" if args.background == "davis" else "a folder of videos"
-        if args.background_dir is None or not Path(args.background_dir).is_dir():
-            problems.append(f"--background {args.background} needs --background-dir pointing to {expected}, "
-                            f"got {args.background_dir}")  # fmt: skip
+    expected = {"davis": "a DAVIS 2017 JPEGImages/480p folder", "folder": "a folder of videos"}.get(args.background)
+    if expected and (args.background_dir is None or not Path(args.background_dir).is_dir()):
+        problems.append(f"--background {args.background} needs --background-dir pointing to {expected}, "
+                        f"got {args.background_dir}")  # fmt: skip
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
@@ -263,9 +263,8 @@ SUPERSAMPLE = 4  # the segmentation render's resolution, per side, over the obse
 
 
 def background_geoms(model, domain: str, key: str) -> np.ndarray:
-    """One bool per geom, True for the geoms the video replaces. reference: the suite's blue backdrops that RePo's key
-    (B > G and B > R) replaces, i.e. the grid floor (not on GREY_FLOOR_DOMAINS), the starry backdrop of manipulator
-    and stacker, quadruped's terrain; all-planes: every plane geom. A last True entry is indexed by the skybox's -1."""
+    """One bool per geom, True for the geoms the video replaces (--background-key; docs/repo_plsm.md, Backgrounds),
+    and a last True entry, which the skybox's id -1 indexes."""
     import mujoco
 
     if key == "all-planes":
@@ -286,9 +285,8 @@ def grey_floor(physics) -> None:
 
 
 def background_mask(seg: np.ndarray, is_background: np.ndarray, factor: int = SUPERSAMPLE) -> np.ndarray:
-    """Background pixels from a segmentation render (ids, object types) ``factor`` times the frame's size: a pixel
-    is background only if all its factor^2 samples show the skybox (id -1) or a background geom, so geoms thinner
-    than a pixel (cartpole's rails, reacher's border), which the RGB render's multisampling still draws, are kept."""
+    """Background pixels from a segmentation render ``factor`` times the frame's size: only those whose factor^2
+    samples all show the skybox (id -1) or a background geom, so geoms thinner than a pixel are kept."""
     ids, types = seg[..., 0], seg[..., 1]
     bg = is_background[ids] & ((types == 5) | (ids == -1))  # 5 = mjOBJ_GEOM
     h, w = bg.shape[0] // factor, bg.shape[1] // factor
@@ -304,10 +302,9 @@ def background_sets(args: Args) -> tuple[list, list]:
 
 
 class DistractingDMC:
-    """A DMC task from 64x64 pixels (camera 2 for quadruped, else 0; actions in [-1, 1]), with action repeat, a step
-    limit, and a grayscale video background (``key`` as --background-key): a random video and start frame per
-    episode, one frame per env step. Rendering happens once per agent step, after the last repeat (one RGB and one
-    segmentation render). Observations are uint8 (3, 64, 64)."""
+    """A DMC task from uint8 (3, 64, 64) pixels (camera 2 for quadruped, else 0; actions in [-1, 1]), with action
+    repeat, a step limit and a grayscale video background: a random video and start frame per episode, one frame per
+    env step, rendered once per agent step, after the last repeat."""
 
     def __init__(self, name: str, seed: int, videos: list, action_repeat: int, episode_length: int, size: int = 64,
                  key: str = "reference"):  # fmt: skip
@@ -453,11 +450,8 @@ class Decoder(nn.Module):
 
 
 class RSSM(nn.Module):
-    """RePo's Gaussian TransitionModel (rssm.py): GRU belief, prior p(s|b), posterior q(s|b, embed), min std 0.1.
-
-    RePo:  b' = GRU(elu(W [s, a]), b)
-    PLSM:  h = f(s, a) (or f(b, s, a) with --query-sees-belief),  b' = GRU(elu(W [h, a]), b)
-    """
+    """RePo's Gaussian TransitionModel (rssm.py): GRU belief, prior p(s|b), posterior q(s|b, embed), min std 0.1; the
+    PLSM query is h = f(s, a), or f(b, s, a) with --query-sees-belief (the equations: this file's docstring)."""
 
     def __init__(self, action_dim: int, deter: int, stoch: int, hidden: int, embed: int, plsm: bool, query_dim: int,
                  query_sees_belief: bool):  # fmt: skip
@@ -470,8 +464,7 @@ class RSSM(nn.Module):
         else:
             self.fc_input = nn.Linear(stoch + action_dim, deter)
         self.gru = nn.GRUCell(deter, deter)
-        self.fc_prior = nn.Sequential(nn.Linear(deter, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
-        self.fc_posterior = nn.Sequential(nn.Linear(deter + embed, hidden), nn.ELU(), nn.Linear(hidden, 2 * stoch))
+        self.fc_prior, self.fc_posterior = mlp(deter, hidden, 1, 2 * stoch), mlp(deter + embed, hidden, 1, 2 * stoch)
 
     def belief_step(self, belief, state, action) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The deterministic update (RePo's compute_belief); returns the new belief and the query h (None in RePo)."""
@@ -592,6 +585,14 @@ def balanced_kl(post_mean, post_std, prior_mean, prior_std, alpha: float) -> tor
     return alpha * kl_prior + (1 - alpha) * kl_post
 
 
+def optimize(optimizer: torch.optim.Optimizer, loss: torch.Tensor, params: list, grad_clip: float, inputs=None) -> None:
+    """One step of an optimiser: its gradients from loss (into ``inputs`` alone, if given), their norm clipped."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward(inputs=inputs)
+    nn.utils.clip_grad_norm_(params, grad_clip)
+    optimizer.step()
+
+
 def dual_step(log_lagrange: torch.Tensor, optimizer: torch.optim.Optimizer, kl_violation: torch.Tensor) -> torch.Tensor:
     """RePo's dual update: descend -log(lambda) sg(KL - target), so lambda grows while KL > target, shrinks below."""
     loss = -log_lagrange * kl_violation.detach()
@@ -655,13 +656,13 @@ def act(wm: WorldModel, actor: Actor, latent: tuple, obs: np.ndarray, device, ex
 
 
 def initial_latent(args: Args, action_dim: int, device) -> tuple:
-    return (torch.zeros(1, args.deter_size, device=device), torch.zeros(1, args.stoch_size, device=device),
-            torch.zeros(1, action_dim, device=device))  # fmt: skip
+    return tuple(torch.zeros(1, n, device=device) for n in (args.deter_size, args.stoch_size, action_dim))
 
 
-def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_path: Path | None, progress: "Progress") -> list:
-    """--eval-episodes episodes with the policy's mode; optionally write the first one's frames as a video."""
+def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_dir: Path | None, global_step: int, progress) -> list:
+    """--eval-episodes episodes with the policy's mode; with a video_dir, the first one's frames as eval_{step}.mp4."""
     returns, start = [], time.time()
+    video_path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
     for episode in range(args.eval_episodes):
         obs, done, total, latent, frames = env.reset(), False, 0.0, initial_latent(args, env.action_dim, device), []
         while not done:
@@ -729,6 +730,11 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def load_states(objects: dict, states: dict) -> None:
+    for k, obj in objects.items():
+        obj.load_state_dict(states[k])
+
+
 def first_nonfinite(networks: dict) -> str | None:
     """The name of the first parameter holding a NaN or an infinity (e.g. world_model.reward.0.weight), one host sync."""
     named = [(f"{k}.{name}", p) for k, net in networks.items() for name, p in net.named_parameters()]
@@ -752,9 +758,8 @@ def check_period(period: list, global_step: int, checkpoint: Path | None) -> lis
 
 
 class Progress:
-    """Progress lines on the terminal at most every `interval` seconds. The whole run's ETA adds two measured rates,
-    since a gradient step costs as much as hundreds of env steps: wall time per env step (acting, rendering,
-    evaluating) and per gradient step (train_s over grad_steps, counted by the training phases)."""
+    """Progress lines at most every `interval` seconds; the run's ETA adds two measured rates, wall time per env step
+    and per gradient step (train_s over grad_steps), since a gradient step costs as much as hundreds of env steps."""
 
     def __init__(self, interval: float):
         self.interval, self.last, self.train_s, self.grad_steps = interval, time.time(), 0.0, 0
@@ -845,8 +850,7 @@ if __name__ == "__main__":
     if args.eval_only:
         if ckpt["action_dim"] != action_dim:
             fail(f"checkpoint has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
-        for k, net in networks.items():
-            net.load_state_dict(ckpt[k])
+        load_states(networks, ckpt)
         if bad := first_nonfinite(networks):
             fail(f"{args.checkpoint} holds non-finite parameters ({bad})")
         global_step = ckpt["global_step"]
@@ -863,12 +867,10 @@ if __name__ == "__main__":
         next_ckpt = args.checkpoint_freq or math.inf
         episode, episode_return, period = 0, None, [0, 0]  # gradient steps tried / taken since the last evaluation
         if resumed:
-            for k, net in networks.items():
-                net.load_state_dict(resumed[k])
+            load_states(networks, resumed)
+            load_states(optimizers, resumed["optimizers"])
             with torch.no_grad():
                 log_lagrange.copy_(resumed["log_lagrange"])
-            for k, opt in optimizers.items():
-                opt.load_state_dict(resumed["optimizers"][k])
             if "buffer" in resumed:
                 buffer.load_state_dict(resumed["buffer"])
             else:
@@ -928,24 +930,16 @@ if __name__ == "__main__":
                             skipped += 1
                             writer.add_scalar("charts/skipped_batches", skipped, global_step)  # rare: logged when it happens
                             continue
-                        model_opt.zero_grad(set_to_none=True)
-                        model_loss.backward()
-                        nn.utils.clip_grad_norm_(wm.parameters(), args.grad_clip)
-                        model_opt.step()
+                        optimize(model_opt, model_loss, wm.parameters(), args.grad_clip)
                         lagrange_loss = dual_step(log_lagrange, lagrange_opt, stats["kl_div"] - args.target_kl)
                         behaviour = behaviour_losses(wm, actor, value, belief, state, args)  # with the updated model
                         if args.skip_nonfinite and not all(torch.isfinite(v) for v in behaviour.values()):
                             skipped += 1
                             writer.add_scalar("charts/skipped_batches", skipped, global_step)
                             continue
-                        actor_opt.zero_grad(set_to_none=True)
-                        behaviour["actor_loss"].backward(inputs=list(actor.parameters()))  # the model and value stay frozen
-                        nn.utils.clip_grad_norm_(actor.parameters(), args.grad_clip)
-                        actor_opt.step()
-                        value_opt.zero_grad(set_to_none=True)
-                        behaviour["value_loss"].backward()
-                        nn.utils.clip_grad_norm_(value.parameters(), args.grad_clip)
-                        value_opt.step()
+                        actor_params = list(actor.parameters())  # the model and value stay frozen in the actor's step
+                        optimize(actor_opt, behaviour["actor_loss"], actor_params, args.grad_clip, inputs=actor_params)
+                        optimize(value_opt, behaviour["value_loss"], value.parameters(), args.grad_clip)
                         logged = {**terms, "model_loss": model_loss, **behaviour, **stats, "lagrange_loss": lagrange_loss,
                                   "lagrange_multiplier": log_lagrange.detach().exp()}  # fmt: skip
                         sums = {k: v.detach() + sums.get(k, 0) for k, v in logged.items()}
@@ -965,8 +959,7 @@ if __name__ == "__main__":
             if global_step >= next_eval:
                 next_eval += args.eval_freq
                 period = check_period(period, global_step, checkpoint)
-                path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
-                returns = evaluate(eval_env, wm, actor, args, device, path, progress)
+                returns = evaluate(eval_env, wm, actor, args, device, video_dir, global_step, progress)
                 last_eval = (global_step, returns)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
@@ -992,16 +985,13 @@ if __name__ == "__main__":
             torch.save({"args": asdict(args), **{k: net.state_dict() for k, net in networks.items()},
                         "action_dim": action_dim, "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
             print(f"model saved to {run_dir / 'model.pt'}")
-            loaded = read_checkpoint(run_dir / "model.pt", MODEL_KEYS)  # evaluate what was saved
-            for k, net in networks.items():
-                net.load_state_dict(loaded[k])
+            load_states(networks, read_checkpoint(run_dir / "model.pt", MODEL_KEYS))  # evaluate what was saved
     train_time = time.time() - start_time
 
     if last_eval[0] == global_step:
         eval_returns = last_eval[1]  # the periodic evaluation at the last step is the final one
     else:
-        path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
-        eval_returns = evaluate(eval_env, wm, actor, args, device, path, progress)
+        eval_returns = evaluate(eval_env, wm, actor, args, device, video_dir, global_step, progress)
         eval_curve.append([global_step, float(np.mean(eval_returns))])
         writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
     summary = {
