@@ -243,6 +243,8 @@ def check_args(args: Args) -> None:
         if args.learning_starts // args.action_repeat <= args.chunk_length:
             problems.append(f"--learning-starts must exceed --chunk-length x --action-repeat = "
                             f"{args.chunk_length * args.action_repeat} env steps, so a batch can be sampled")  # fmt: skip
+    if args.eval_backgrounds == "held-out" and args.background == "procedural" and args.num_videos < 2:
+        problems.append("--eval-backgrounds held-out needs at least 2 videos, one held out: got --num-videos 1")
     if args.buffer_size <= args.chunk_length:
         problems.append(f"--buffer-size must exceed --chunk-length, got {args.buffer_size}")
     expected = {"davis": "a DAVIS 2017 JPEGImages/480p folder", "folder": "a folder of videos"}.get(args.background)
@@ -298,6 +300,8 @@ def background_sets(args: Args) -> tuple[list, list]:
     choice) or, with --eval-backgrounds held-out, the videos datasets.py holds out."""
     train, held_out = datasets.background_videos(args.background, args.background_dir, 64, args.num_videos,
                                                  args.video_frames, seed=0, data_dir=args.data_dir)  # fmt: skip
+    if args.eval_backgrounds == "held-out" and held_out is train:  # datasets.py's split of a single video
+        raise ValueError(f"--eval-backgrounds held-out needs at least 2 videos, one held out: {args.background_dir} has 1")
     return train, (train if args.eval_backgrounds == "train" else held_out)
 
 

@@ -142,6 +142,19 @@ def test_eval_backgrounds_choose_the_frames(tmp_path):
     assert R.background_sets(tiny_args(background="none")) == ([], [])
 
 
+def test_held_out_refuses_a_single_video_folder(tmp_path):
+    """datasets.split_videos serves a lone video to both sides: held-out would evaluate on the training video."""
+    import cv2
+
+    (tmp_path / "seq").mkdir()
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / "seq" / f"{i}.png"), np.full((20, 20), 100, np.uint8))
+    kw = dict(background="folder", background_dir=str(tmp_path), video_frames=2)
+    assert len(R.background_sets(tiny_args(**kw))[0]) == 1  # the training default still runs on it
+    with pytest.raises(ValueError, match=f"held-out needs at least 2 videos, one held out: {tmp_path} has 1$"):
+        R.background_sets(tiny_args(eval_backgrounds="held-out", **kw))
+
+
 def test_video_sampled_per_episode_and_advances_each_step():
     # video i shows the value 50 i + frame, so a background pixel tells which video and frame is showing
     videos = [np.broadcast_to((50 * i + np.arange(40))[:, None, None], (40, 64, 64)).astype(np.uint8) for i in range(4)]
@@ -310,6 +323,10 @@ BAD_ARGS = [
     (dict(checkpoint_freq=-5), "--checkpoint-freq must be an integer in [0, inf), got -5"),
     (dict(learning_starts=16), "--learning-starts must exceed --chunk-length x --action-repeat = 16 env steps"),
     (dict(buffer_size=8), "--buffer-size must exceed --chunk-length, got 8"),
+    (
+        dict(background="procedural", eval_backgrounds="held-out", num_videos=1),  # evaluated on the training video
+        "--eval-backgrounds held-out needs at least 2 videos, one held out: got --num-videos 1",
+    ),
     (dict(background="davis", background_dir="/nonexistent/davis"), "needs --background-dir pointing to a DAVIS 2017"),
     (dict(background="folder"), "--background folder needs --background-dir pointing to a folder of videos"),
     (dict(eval_only=True, checkpoint="/nonexistent/model.pt"), "--eval-only needs --checkpoint"),
