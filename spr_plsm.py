@@ -139,6 +139,10 @@ class Args:
     """agent steps at which an evaluation episode is cut (the reference's 27k = 108k frames)"""
     eval_epsilon: float = 0.001
     """epsilon of evaluation actions (noisy nets off)"""
+    bf16: bool = False
+    """autocast the convolutions and matmuls to bfloat16 (a CPU's AMX units, a GPU's tensor cores) in the update, acting
+    and evaluation; master weights, Adam's state, the C51 log-softmax and projection, the TD targets, the priorities and
+    the SPR cosine loss stay fp32. The paper's precision, the default, is fp32"""
 
 
 # The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
@@ -349,12 +353,25 @@ def renormalize(x: torch.Tensor) -> torch.Tensor:
 
 def augment(x: torch.Tensor) -> torch.Tensor:
     """Random shift (replicate-pad 4, random 84x84 crop) then intensity x * (1 + 0.05 clip(N(0,1), -2, 2)), one draw per
-    image (models.py shift + Intensity), in one call for the whole update's images."""
-    n, _, h, w = x.shape
-    padded = F.pad(x.float() / 255.0, (4, 4, 4, 4), mode="replicate")  # ReplicationPad2d(4)
-    offsets = torch.randint(0, 9, (n, 2)).tolist()  # kornia RandomCrop((84, 84)): offsets 0..8
-    x = torch.stack([padded[i, :, dy : dy + h, dx : dx + w] for i, (dy, dx) in enumerate(offsets)])
-    return x * (1.0 + 0.05 * torch.randn(n, 1, 1, 1, device=x.device).clamp(-2.0, 2.0))
+    image (models.py shift + Intensity), in one call for the whole update's images. The crop is one gather from the
+    uint8 frames (replicate padding is a clamped index) and the intensity and the 1/255 one multiply: a quarter of an
+    fp32 update went to the padded float copies and the per-image crops (profile in docs/spr_plsm.md). Under --bf16
+    the images come out in bfloat16, the dtype the encoder's convolutions take them in, which saves a cast."""
+    n, c, h, w = x.shape
+    kind = x.device.type
+    dtype = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32
+    shift = torch.randint(0, 9, (n, 2)).to(x.device) - 4  # kornia RandomCrop((84, 84)) of the padded image: offsets 0..8
+    rows = (shift[:, :1] + torch.arange(h, device=x.device)).clamp(0, h - 1)
+    cols = (shift[:, 1:] + torch.arange(w, device=x.device)).clamp(0, w - 1)
+    index = (rows[:, :, None] * w + cols[:, None, :]).view(n, 1, h * w).expand(n, c, h * w)
+    crop = x.flatten(2).gather(2, index).view(n, c, h, w)
+    scale = (1.0 + 0.05 * torch.randn(n, 1, 1, 1, device=x.device).clamp(-2.0, 2.0)) / 255.0
+    return crop.to(dtype).mul_(scale.to(dtype))
+
+
+def q_values(logits: torch.Tensor, support: torch.Tensor) -> torch.Tensor:
+    """E[Z] per action, elementwise: under --bf16 autocast would run a `@ support` matmul in bfloat16"""
+    return (F.softmax(logits, -1) * support).sum(-1)
 
 
 def scale_grad(x: torch.Tensor, scale: float) -> torch.Tensor:
@@ -390,8 +407,8 @@ class NoisyLinear(nn.Module):
     def forward(self, x: torch.Tensor, noise: bool = True) -> torch.Tensor:
         if not noise:
             return F.linear(x, self.weight_mu, self.bias_mu)
-        weight = self.weight_mu + self.weight_sigma * self.weight_epsilon
-        return F.linear(x, weight, self.bias_mu + self.bias_sigma * self.bias_epsilon)
+        weight = torch.addcmul(self.weight_mu, self.weight_sigma, self.weight_epsilon)  # mu + sigma * eps in one pass
+        return F.linear(x, weight, torch.addcmul(self.bias_mu, self.bias_sigma, self.bias_epsilon))
 
 
 class DuelingC51Head(nn.Module):
@@ -411,13 +428,13 @@ class DuelingC51Head(nn.Module):
 
     def forward(self, z: torch.Tensor, noise: bool = True) -> torch.Tensor:
         x = scale_grad(z.flatten(1), 2**-0.5)
-        value = self.value_out(F.relu(self.value_hidden(x, noise)), noise).view(-1, 1, self.n_atoms)
-        adv = self.adv_out(F.relu(self.adv_hidden(x, noise)), noise).view(-1, self.num_actions, self.n_atoms)
-        return value + adv - adv.mean(1, keepdim=True)  # logits [B, A, atoms]
+        value = self.value_out(F.relu(self.value_hidden(x, noise)), noise).view(-1, 1, self.n_atoms).to(z.dtype)
+        adv = self.adv_out(F.relu(self.adv_hidden(x, noise)), noise).view(-1, self.num_actions, self.n_atoms).to(z.dtype)
+        return value + adv - adv.mean(1, keepdim=True)  # logits [B, A, atoms], in z's dtype: the dueling mean in fp32
 
     def project(self, z: torch.Tensor) -> torch.Tensor:
         x = z.flatten(1)  # QL1Head: noise off, no ReLU, no gradient scaling
-        return torch.cat([self.value_hidden(x, noise=False), self.adv_hidden(x, noise=False)], -1)
+        return torch.cat([self.value_hidden(x, noise=False), self.adv_hidden(x, noise=False)], -1).to(z.dtype)
 
 
 class QNetwork(nn.Module):
@@ -430,7 +447,8 @@ class QNetwork(nn.Module):
         self.head = DuelingC51Head(64 * 7 * 7, num_actions, args.n_atoms, args.hidden_size, args.noisy_std)
 
     def latent(self, x: torch.Tensor) -> torch.Tensor:
-        return renormalize(self.encoder(x))
+        # every network output in the master weights' dtype (a no-op without --bf16; --bf16's images are bfloat16)
+        return renormalize(self.encoder(x).to(self.encoder[0].weight.dtype))
 
     def forward(self, x: torch.Tensor, noise: bool = True) -> torch.Tensor:
         return self.head(self.latent(x), noise)
@@ -455,9 +473,9 @@ class TransitionModel(nn.Module):
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         onehot = F.one_hot(a, self.num_actions).to(z.dtype)[:, :, None, None].expand(-1, -1, *z.shape[-2:])
         if not self.plsm:  # PLSM: the branch; below it, SPR's own transition
-            return renormalize(F.relu(self.network(torch.cat([z, onehot], 1)))), None
-        h = self.query(torch.cat([z, onehot], 1))  # PLSM: the query
-        delta = self.network(torch.cat([h, onehot], 1))  # PLSM: the change depends on z only through h
+            return renormalize(F.relu(self.network(torch.cat([z, onehot], 1)).to(z.dtype))), None
+        h = self.query(torch.cat([z, onehot], 1)).to(z.dtype)  # PLSM: the query
+        delta = self.network(torch.cat([h, onehot], 1)).to(z.dtype)  # PLSM: the change depends on z only through h
         return renormalize(F.relu(z + delta)), h  # PLSM: residual z' = z + d(h, a), then SPR's ReLU + renormalize
 
 
@@ -504,7 +522,7 @@ def compute_losses(model: SPRModel, target_q: QNetwork, spr_target: QNetwork, ba
     z0 = model.qnet.latent(x0)
     log_p = F.log_softmax(model.qnet.head(z0), -1)[b, batch["actions"][:, 0]]
     with torch.no_grad():
-        next_a = (F.softmax(model.qnet(x_next_online), -1) @ support).argmax(-1)
+        next_a = q_values(model.qnet(x_next_online), support).argmax(-1)
         next_p = F.softmax(target_q(x_next_target), -1)[b, next_a]
         target_p = project_distribution(next_p, batch["returns"], batch["done_n"], args.gamma**args.n_step, support)
         target_latents = spr_target.latent(x_future)  # one target-encoder pass over all K frames
@@ -514,7 +532,7 @@ def compute_losses(model: SPRModel, target_q: QNetwork, spr_target: QNetwork, ba
     kl = (tp * (tp.log() - log_p.detach())).sum(-1).clamp(EPS, 1 / EPS)
 
     latents, h = rollout(model.transition, z0, batch["actions"][:, :K])
-    preds = model.predictor(model.qnet.head.project(latents.flatten(0, 1))).view(B, K, -1)
+    preds = model.predictor(model.qnet.head.project(latents.flatten(0, 1))).to(latents.dtype).view(B, K, -1)
     nonterminal = 1 - torch.sign(torch.cumsum(batch["dones"], 1))[:, 1 : K + 1]  # cut at the first done (life loss)
     spr_k = spr_loss(preds, targets) * nonterminal  # [B, K]
     w = batch["weights"]
@@ -546,6 +564,12 @@ def target_pairs(model: SPRModel, target_q: QNetwork, spr_target: QNetwork) -> t
     return q_pairs, ([spr_target.state_dict()[k] for k in names], [online[k] for k in names])
 
 
+def autocast(args: Args, device: torch.device) -> torch.autocast:
+    """--bf16: the convolutions and matmuls in bfloat16 under autocast; the networks' outputs come back in fp32 (their
+    forward passes cast them), so every loss, target and priority is computed in fp32."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
+
+
 def update(model: SPRModel, learner: dict, optimizer, np_batch: dict, args: Args, support, device):
     """One gradient update (algos.py optimize_agent): new head noise, losses, one host transfer of the priorities and
     the logged values, the SPR target copy (before the step, as do_spr_loss), clipped Adam step, Q target copy.
@@ -554,7 +578,8 @@ def update(model: SPRModel, learner: dict, optimizer, np_batch: dict, args: Args
     for k in ("returns", "done_n", "dones", "weights"):
         batch[k] = batch[k].float()
     model.qnet.head.reset_noise()
-    terms, stats, per_step, kl = compute_losses(model, learner["target_q"], learner["spr_target"], batch, args, support)
+    with autocast(args, device):
+        terms, stats, per_step, kl = compute_losses(model, learner["target_q"], learner["spr_target"], batch, args, support)
     loss = sum(terms.values())
     logged = {"total": loss, **terms, **stats, **per_step}
     host = torch.cat([kl, torch.stack(list(logged.values())).detach()]).cpu().numpy()  # one transfer per update
@@ -615,7 +640,8 @@ def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, devi
                       flush=True)  # fmt: skip
             active = np.flatnonzero(alive)
             obs = torch.from_numpy(np.stack([stacks[i] for i in active])).to(device).float() / 255.0
-            greedy = (F.softmax(qnet(obs, noise=False), -1) @ support).argmax(-1).cpu().numpy()
+            with autocast(args, device):
+                greedy = q_values(qnet(obs, noise=False), support).argmax(-1).cpu().numpy()
             for i, a in zip(active, greedy):
                 if rngs[i].random() < args.eval_epsilon:
                     a = rngs[i].integers(envs[i].action_space.n)
@@ -819,9 +845,9 @@ if __name__ == "__main__":
             if global_step < args.learning_starts:
                 action = env.action_space.sample()
             else:
-                with torch.no_grad():
+                with torch.no_grad(), autocast(args, device):
                     obs = torch.from_numpy(stack).to(device)[None].float() / 255.0
-                    action = int((F.softmax(model.qnet(obs), -1) @ support).argmax())
+                    action = int(q_values(model.qnet(obs), support).argmax())
             frame, reward, terminated, truncated, info = env.step(action)
             life_lost = info["lives"] < lives and not terminated
             lives, ep_return, ep_length = info["lives"], ep_return + reward, ep_length + 1

@@ -1,20 +1,28 @@
-"""Speed of spr_plsm.py on this machine: prints figures, asserts nothing.
+"""Speed of spr_plsm.py on this machine, fp32 against --bf16 in the same run: prints figures, asserts nothing.
 
     python benchmarks/spr_speed.py                      # CPU (and the GPU when one is present), torch's thread default
     python benchmarks/spr_speed.py --threads 1 2        # per torch thread count
+    python benchmarks/spr_speed.py --channels-last      # + both precisions with channels_last weights and images
+    python benchmarks/spr_speed.py --profile            # only: torch.profiler's top ops of one fp32 and one bf16 update
     python benchmarks/spr_speed.py --checkpoint         # + checkpoint size and write time with a full 100k buffer
     python benchmarks/spr_speed.py --n-step-done --threads 1   # only: how --n-step-done reference / any differ on a
                                                         # 3000-step random Breakout stream, and the loss scales at init
 
-One update = what spr_plsm.py runs per gradient step (spr_plsm.update: sample a PER batch of 32 with K=5 and n=10,
-one augmentation call over all 224 images, online / double-DQN / target / SPR-target passes, the K-step rollout,
-backward, two clipped norms, Adam, priorities, target copies). The reference mila-iqia/spr + rlpyt took 278.6 ms per
-update, 6.4 ms per acting step and about 15.4 h per 100k steps on a 2-core CPU (fact sheet "Measured speed"); a
-1024x1024 float32 matmul calibration is printed beside the figures, since a shared host's speed drifts.
+One update = what spr_plsm.py runs per gradient step (a PER batch of 32 with K=5 and n=10, then spr_plsm.update: one
+augmentation call over all 256 images, online / double-DQN / target / SPR-target passes, the K-step rollout, backward,
+two clipped norms, Adam, the SPR and Q target copies; then the priorities). Every variant (SPR+PLSM and SPR, fp32 and
+--bf16) runs on its own copy of the same weights, and the variants take turns (A, B, C, D, A, B, ...) so that a shared
+host's drift hits all alike; medians after 2 warm-up rounds. Ratios are taken within this run only: the median time
+ratio, and the median of the per-round ratios. The fp32 and bf16 (autocast) matmul and convolution peaks are measured
+in the same run, interleaved, and each update's FLOP/s (matmul and convolution FLOPs, forward and backward, counted by
+torch.utils.flop_counter on one update) is given as a % of its own precision's peaks.
+History, not a ratio: the reference mila-iqia/spr + rlpyt took 278.6 ms per update, 6.4 ms per acting step and about
+15.4 h per 100k steps on another 2-core CPU on another day (fact sheet "Measured speed").
 """
 
 import argparse
 import copy
+import statistics
 import sys
 import tempfile
 import time
@@ -22,28 +30,52 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import spr_plsm as S  # noqa: E402
 
-REFERENCE_UPDATE_MS, REFERENCE_ACT_MS = 278.6, 6.4
+
+def timed(fn, device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - t
 
 
-def median_ms(fn, iters: int, warmup: int = 2) -> tuple[float, float, float]:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(iters):
-        t = time.perf_counter()
-        fn()
-        times.append(1000 * (time.perf_counter() - t))
-    return float(np.median(times)), float(np.percentile(times, 10)), float(np.percentile(times, 90))
+def interleaved(calls: dict, repeats: int, device, warmup: int = 2) -> dict:
+    """{name: fn} -> {name: [seconds per timed round]}, the calls taking turns (A, B, A, B, ...)"""
+    times = {name: [] for name in calls}
+    for i in range(warmup + repeats):
+        for name, fn in calls.items():
+            t = timed(fn, device)
+            if i >= warmup:
+                times[name].append(t)
+    return times
 
 
-def matmul_gflops() -> float:
-    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
-    ms = median_ms(lambda: a @ b, 20)[0]
-    return 2 * 1024**3 / (ms / 1000) / 1e9
+def peaks(device, repeats: int) -> dict:
+    """FLOP/s of a 2048^2 matmul and of a 3x3 convolution (64 -> 64 channels, 128 x 16 x 16), fp32 and under bf16
+    autocast as --bf16 runs them, all four interleaved in this run."""
+    n = 2048
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    conv = torch.nn.Conv2d(64, 64, 3, padding=1).to(device).requires_grad_(False)
+    x = torch.randn(128, 64, 16, 16, device=device)
+    flops = {"matmul": 2 * n**3, "conv": 2 * 128 * 16 * 16 * 64 * 64 * 9}
+
+    def bf16(fn):
+        def run():
+            with torch.autocast(device.type, dtype=torch.bfloat16):
+                return fn()
+
+        return run
+
+    calls = {("matmul", "fp32"): lambda: a @ b, ("matmul", "bf16"): bf16(lambda: a @ b),
+             ("conv", "fp32"): lambda: conv(x), ("conv", "bf16"): bf16(lambda: conv(x))}  # fmt: skip
+    return {k: flops[k[0]] / statistics.median(v) for k, v in interleaved(calls, repeats, device).items()}
 
 
 def filled_buffer(size: int = 5000) -> S.ReplayBuffer:
@@ -55,39 +87,111 @@ def filled_buffer(size: int = 5000) -> S.ReplayBuffer:
     return buf
 
 
-def bench_update(plsm: bool, device: torch.device, iters: int) -> dict:
+def learner_for(plsm: bool, bf16: bool, channels_last: bool, device: torch.device):
+    """(model, learner, optimizer, args) as spr_plsm.py's main builds them, on the weights of seed 0."""
     torch.manual_seed(0)
-    np.random.seed(0)
-    args = S.Args(plsm=plsm)
+    args = S.Args(plsm=plsm, bf16=bf16)
     model = S.SPRModel(6, args).to(device)
+    if channels_last:
+        model = model.to(memory_format=torch.channels_last)
     target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
     q_pairs, spr_pairs = S.target_pairs(model, target_q, spr_target)
     learner = {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
     optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)  # as spr_plsm.py
+    return model, learner, optimizer, args
+
+
+def update_call(buf, plsm: bool, bf16: bool, channels_last: bool, device):
+    model, learner, optimizer, args = learner_for(plsm, bf16, channels_last, device)
     support = torch.linspace(args.v_min, args.v_max, args.n_atoms, device=device)
-    buf = filled_buffer()
-    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    real_augment = S.augment
 
     def one_update():
         batch = buf.sample(args.batch_size, 0.5, args.n_step, args.jumps, args.gamma)
-        kl, _ = S.update(model, learner, optimizer, batch, args, support, device)
+        if channels_last:  # the images in the layout the weights are in
+            S.augment = lambda x: real_augment(x).contiguous(memory_format=torch.channels_last)
+        try:
+            kl, _ = S.update(model, learner, optimizer, batch, args, support, device)
+        finally:
+            S.augment = real_augment
         buf.update_priorities(batch["idx"], kl)
-        sync()
-
-    update = median_ms(one_update, iters)
-    sample = median_ms(lambda: buf.sample(args.batch_size, 0.5, args.n_step, args.jumps, args.gamma), iters)
-    imgs = torch.randint(0, 256, (args.batch_size * (args.jumps + 3), 4, 84, 84), dtype=torch.uint8, device=device)
-    aug = median_ms(lambda: (S.augment(imgs), sync()), iters)
-    obs = torch.rand(1, 4, 84, 84, device=device)
 
     def act():
-        with torch.no_grad():
-            int((torch.softmax(model.qnet(obs), -1) @ support).argmax())
+        obs = torch.rand(1, 4, 84, 84, device=device)
+        with torch.no_grad(), S.autocast(args, device):
+            int(S.q_values(model.qnet(obs), support).argmax())
 
-    return {"update": update, "sample": sample, "augment": aug, "act_forward": median_ms(act, 50)}
+    return one_update, act
+
+
+def update_flops(buf, plsm: bool, device) -> int:
+    """matmul and convolution FLOPs of one update, forward and backward (the same count in both precisions)"""
+    one_update, _ = update_call(buf, plsm, False, False, device)
+    with FlopCounterMode(display=False) as counter:
+        one_update()
+    return counter.get_total_flops()
+
+
+def profile(buf, device, updates: int = 5, rows: int = 15) -> None:
+    """torch.profiler's top ops by self time over `updates` SPR+PLSM updates, fp32 then --bf16"""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    for bf16 in (False, True):
+        one_update, _ = update_call(buf, True, bf16, False, device)
+        for _ in range(3):
+            one_update()
+        activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if device.type == "cuda" else [])
+        with torch_profile(activities=activities, record_shapes=True) as prof:
+            for _ in range(updates):
+                one_update()
+        sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
+        print(f"\n== {device.type} SPR+PLSM {'bf16' if bf16 else 'fp32'}: {updates} updates, top ops by self time")
+        print(prof.key_averages(group_by_input_shape=True).table(sort_by=sort, row_limit=rows, max_name_column_width=28,
+                                                                 max_shapes_column_width=60))  # fmt: skip
+
+
+def bench(device, repeats: int, env_ms: float, channels_last: bool) -> None:
+    buf = filled_buffer()
+    variants = [(plsm, bf16, cl) for plsm in (True, False) for cl in ((False, True) if channels_last else (False,))
+                for bf16 in (False, True)]  # fmt: skip
+    updates, acts = {}, {}
+    for v in variants:
+        updates[v], acts[v] = update_call(buf, *v, device)
+    pk = peaks(device, repeats)
+    flops = {plsm: update_flops(buf, plsm, device) for plsm in (True, False)}
+    times = interleaved(updates, repeats, device)
+    act_times = interleaved(acts, 5 * repeats, device)
+    print(f"\n{device.type}: peaks (medians of {repeats}, interleaved): matmul 2048^2 fp32 {pk['matmul', 'fp32'] / 1e9:.0f} / "
+          f"bf16 {pk['matmul', 'bf16'] / 1e9:.0f} GFLOP/s; conv 3x3 64->64 at 128x16x16 fp32 {pk['conv', 'fp32'] / 1e9:.0f} "
+          f"/ bf16 {pk['conv', 'bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
+    print(
+        f"updates: medians of {repeats} interleaved rounds after 2 warm-up ones; acting: of {5 * repeats}; "
+        f"ALE 4-frame step {env_ms:.2f} ms"
+    )
+    print(
+        "| model | precision | layout | update ms (p10-p90) | GFLOP per update | GFLOP/s (% of matmul / conv peak) | "
+        "acting step ms | agent steps/s | h per 100k | update speed-up vs fp32: medians, per-round median |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for v in variants:
+        plsm, bf16, cl = v
+        ts = times[v]
+        med, p10, p90 = statistics.median(ts), np.percentile(ts, 10), np.percentile(ts, 90)
+        prec = "bf16" if bf16 else "fp32"
+        rate = flops[plsm] / med
+        act = 1000 * statistics.median(act_times[v]) + env_ms
+        step_ms = act + 2000 * med  # 2 updates per agent step
+        base = times[(plsm, False, cl)]
+        ratio = f"{statistics.median(base) / med:.2f}x, {statistics.median([a / b for a, b in zip(base, ts)]):.2f}x"
+        print(f"| {'SPR+PLSM' if plsm else 'SPR'} | {prec} | {'channels_last' if cl else 'contiguous'} | "
+              f"{1000 * med:.1f} ({1000 * p10:.1f}-{1000 * p90:.1f}) | {flops[plsm] / 1e9:.1f} | {rate / 1e9:.0f} "
+              f"({100 * rate / pk['matmul', prec]:.0f}% / {100 * rate / pk['conv', prec]:.0f}%) | {act:.1f} | "
+              f"{1000 / step_ms:.2f} | {100_000 * step_ms / 1000 / 3600:.1f} | {ratio} |")  # fmt: skip
 
 
 def bench_env(iters: int = 300) -> float:
+    """median ms of one ALE agent step (4 frames) on Pong"""
     env = S.make_env("Pong")
     env.reset(seed=0)
     env.action_space.seed(0)
@@ -97,7 +201,7 @@ def bench_env(iters: int = 300) -> float:
         if term or trunc:
             env.reset()
 
-    return median_ms(step, iters)[0]
+    return 1000 * statistics.median(interleaved({"step": step}, iters, torch.device("cpu"))["step"])
 
 
 def bench_checkpoint() -> None:
@@ -200,9 +304,11 @@ def compare_n_step_done(game: str = "Breakout", steps: int = 3000, seed: int = 1
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser()
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, nargs="*", default=[])
-    parser.add_argument("--iters", type=int, default=20)
+    parser.add_argument("--iters", type=int, default=20, help="timed rounds per variant (medians), after 2 warm-ups")
+    parser.add_argument("--channels-last", action="store_true", help="also time channels_last weights and images")
+    parser.add_argument("--profile", action="store_true", help="only profile fp32 and bf16 SPR+PLSM updates")
     parser.add_argument("--checkpoint", action="store_true")
     parser.add_argument("--n-step-done", action="store_true", help="only compare the two --n-step-done rules")
     parser.add_argument("--seed", type=int, default=1, help="seed of the --n-step-done stream, init and batch")
@@ -214,21 +320,11 @@ if __name__ == "__main__":
     devices = [torch.device("cpu")] + ([torch.device("cuda")] if torch.cuda.is_available() else [])
     for threads in opts.threads or [torch.get_num_threads()]:
         torch.set_num_threads(threads)
-        env_ms = bench_env()
-        print(
-            f"\n== torch threads {threads}: matmul calibration {matmul_gflops():.1f} GFLOP/s; ALE 4-frame step {env_ms:.2f} ms"
-        )
+        print(f"\n== torch threads {threads}")
         for device in devices:
-            for plsm in (True, False):
-                r = bench_update(plsm, device, opts.iters)
-                med, p10, p90 = r["update"]
-                act = r["act_forward"][0] + env_ms
-                hours = 100_000 * (act + 2 * med) / 1000 / 3600
-                name = "SPR+PLSM" if plsm else "SPR     "
-                print(f"{device.type} {name} update {med:6.1f} ms (p10-p90 {p10:.1f}-{p90:.1f}; "
-                      f"reference {REFERENCE_UPDATE_MS} ms: {REFERENCE_UPDATE_MS / med:.2f}x) = {1000 / med:.1f} updates/s"
-                      f" | of which PER sample {r['sample'][0]:.1f} ms, augment {r['augment'][0]:.1f} ms"
-                      f" | acting step {act:.1f} ms (reference {REFERENCE_ACT_MS}) | {1000 / (act + 2 * med):.2f} agent "
-                      f"steps/s -> {hours:.1f} h per 100k steps (reference 15.4 h)")  # fmt: skip
+            if opts.profile:
+                profile(filled_buffer(), device)
+            else:
+                bench(device, opts.iters, bench_env(), opts.channels_last)
     if opts.checkpoint:
         bench_checkpoint()

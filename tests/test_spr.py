@@ -1,3 +1,4 @@
+import copy
 import dataclasses
 import json
 import math
@@ -166,6 +167,40 @@ def test_transition_residual_form():
     z1, _ = onehot_only(z, torch.tensor([0, 0]))
     z2, _ = onehot_only(z, torch.tensor([1, 1]))
     assert not torch.allclose(z1, z2)  # the action plane reaches the output
+
+
+def test_bf16_keeps_the_loss_and_fp32_state():
+    """--bf16 autocasts the convolutions and matmuls only: the total loss on a fixed batch moves by < 1% (and does move:
+    the matmuls ran in bfloat16), every loss term, priority and latent stays fp32, and after an update the master
+    weights, their gradients and Adam's state are fp32."""
+    torch.manual_seed(0)
+    args = S.Args(plsm=True, hidden_size=32, batch_size=4)
+    model = S.SPRModel(4, args)
+    target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
+    support, cpu = torch.linspace(-10, 10, 51), torch.device("cpu")
+    batch = make_batch(B=4)
+    totals = {}
+    for bf16 in (False, True):
+        torch.manual_seed(1)  # the same augmentation draws
+        with S.autocast(dataclasses.replace(args, bf16=bf16), cpu):
+            assert S.augment(batch["next_obs"]).dtype == (torch.bfloat16 if bf16 else torch.float32)
+            torch.manual_seed(1)
+            terms, stats, per_step, kl = S.compute_losses(model, target_q, spr_target, batch, args, support)
+            q = S.q_values(model.qnet(torch.rand(2, 4, 84, 84)), support)
+        assert all(t.dtype == torch.float32 for t in (*terms.values(), *stats.values(), *per_step.values(), kl, q))
+        totals[bf16] = sum(terms.values())
+    assert abs(totals[True] / totals[False] - 1) < 0.01, (totals[True].item(), totals[False].item())
+    assert totals[True] != totals[False]
+    bf_args = dataclasses.replace(args, bf16=True)
+    q_pairs, spr_pairs = S.target_pairs(model, target_q, spr_target)
+    learner = {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-4, eps=1.5e-4, fused=True)
+    np_batch = {"idx": np.arange(4), **{k: v.numpy() for k, v in batch.items()}}
+    priorities, values = S.update(model, learner, optimizer, np_batch, bf_args, support, cpu)
+    assert priorities.dtype == np.float32 and np.isfinite(priorities).all() and math.isfinite(values["total"])
+    assert all(p.dtype == torch.float32 and p.grad.dtype == torch.float32 for p in model.parameters())
+    assert all(v.dtype == torch.float32 for st in optimizer.state.values() for k, v in st.items() if k != "step")
+    assert len(optimizer.state) == len(list(model.parameters()))  # Adam stepped every parameter
 
 
 def test_human_normalized_score_and_game_names():
