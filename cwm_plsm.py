@@ -10,7 +10,6 @@ latent predictions ranked against every other eval sample's prediction.
 import json
 import math
 import os
-import pickle
 import random
 import time
 from dataclasses import asdict, dataclass
@@ -57,7 +56,9 @@ class Args:
     """continue the run in --run-dir from its checkpoint.pt (the same seed then gives the same numbers)"""
     skip_nonfinite: bool = False
     """skip a batch whose loss is not finite (counted in charts/skipped_batches) instead of stopping the run; this
-    checks every step, which costs a host sync per step on a GPU"""
+    checks every step, which costs a host sync per step on a GPU; a whole epoch skipped stops the run"""
+    progress_interval: float = 10.0
+    """seconds between progress lines on the terminal (training, evaluation); 0 prints them all"""
 
     # Data arguments
     env: Literal["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing", "movi", "heart", "wall"] = "shapes"
@@ -127,8 +128,9 @@ class Args:
     slot_dim: int | None = None
     """--arch slots: latent size per slot; default 2, and 4 for Atari (c-swm)"""
     copy_action: bool | None = None
-    """--arch slots: give every slot the whole action (c-swm's --copy-action); default on except where the action
-    names its slot (grid worlds: a // 4, dsprites: a // 8)"""
+    """--arch slots: give every slot the whole action (c-swm's --copy-action), passed as --copy-action True / False;
+    default True except where the action names its object (grid worlds: a // 4, dsprites: a // 8), which needs one
+    slot per object"""
 
     # PLSM specific arguments
     plsm: bool = True
@@ -144,7 +146,8 @@ class Args:
     eval_objects: tuple[int, ...] = ()
     """also score scenes with only k objects present (shapes / cubes; the paper: 1 to 7)"""
     eval_noise: tuple[float, ...] = ()
-    """also score eval images with Gaussian pixel noise of these sigmas (the paper: 0.1 0.2 on dsprites)"""
+    """also score eval images with Gaussian pixel noise of these sigmas, pixels in [0, 1] (the paper: 0.1 0.2 on
+    dsprites)"""
     eval_chunk: int = 512
     """eval episodes encoded and rolled forward at once, and rows of the distance matrix ranked at once (memory:
     about chunk x (eval episodes + slots^2 x hidden) floats)"""
@@ -152,39 +155,32 @@ class Args:
     """training steps between logged losses"""
 
 
+# The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
+# check_args enforces it, and docs/cwm_plsm.md lists it (tests/test_flags.py checks both against this table).
+BOUNDS = {
+    "seed": "[0, 4294967295]", "data_seed": "[0, 4294967294]",  # numpy seeds are < 2^32; the eval set's adds 1
+    "beta": "[0, inf)",  # PLSM:
+    "margin": "(0, inf)",  # at 0 the hinge max(0, margin - d) is always 0: no negative term
+    "num_objects": "[1, 24]", "eval_objects": "[1, 24]",  # objects on the 5x5 grid
+    "eval_episodes": "[2, inf)",  # a ranking needs another sample to rank against
+    "eval_noise": "[0, 1]",  # pixel values are in [0, 1]; beyond sigma 1 the clipped image is noise alone
+    "horizons": "[1, 10]",  # eval episodes have 10 steps
+    "hybrid_split": "(0, 1)", "checkpoint_freq": "[0, inf)", "progress_interval": "[0, inf)",
+    "train_episodes": "[1, inf)", "epochs": "[1, inf)", "batch_size": "[1, inf)", "learning_rate": "(0, inf)",
+    "small_maps": "[1, inf)", "hidden_dim": "[1, inf)", "latent_dim": "[1, inf)", "topk": "[1, inf)",
+    "dynamics_weight_decay": "[0, inf)", "z_l1": "[0, inf)", "z_l2": "[0, inf)", "num_slots": "[1, inf)",
+    "slot_dim": "[1, inf)", "query_dim": "[1, inf)", "eval_chunk": "[1, inf)", "log_freq": "[1, inf)",
+}  # fmt: skip
+
 # (train episodes, train transitions per episode, eval episodes, default epochs); eval episodes have 10 transitions
-DATA_DEFAULTS = {
-    "shapes": (1000, 100, 10000, 100),
-    "cubes": (1000, 100, 10000, 100),
-    "pong": (1000, 10, 100, 200),
-    "spaceinvaders": (1000, 10, 100, 200),
-    "dsprites": (1000, 100, 10000, 100),
-    "bouncing": (1000, 20, 1000, 100),
-    "movi": (None, 20, None, 100),
-    "heart": (1000, 20, 1000, 100),
-    "wall": (1000, 20, 1000, 100),
-}
+DATA_DEFAULTS = {"shapes": (1000, 100, 10000, 100), "cubes": (1000, 100, 10000, 100), "pong": (1000, 10, 100, 200),
+                 "spaceinvaders": (1000, 10, 100, 200), "dsprites": (1000, 100, 10000, 100), "bouncing": (1000, 20, 1000, 100),
+                 "movi": (None, 20, None, 100), "heart": (1000, 20, 1000, 100), "wall": (1000, 20, 1000, 100)}  # fmt: skip
 EVAL_LENGTH = 10
 RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "margin", "hinge", "keep", "beta",
                "dynamics_weight_decay", "z_l1", "z_l2", "dsprites_path", "movi_dir")  # fmt: skip
-SHAPING_ARGS = (
-    "env",
-    "num_objects",
-    "encoder",
-    "small_maps",
-    "hidden_dim",
-    "latent_dim",
-    "plsm",
-    "query_dim",
-    "arch",
-    "bottleneck",
-    "topk",
-    "hybrid_split",
-    "extractor",
-    "num_slots",
-    "slot_dim",
-    "copy_action",
-)
+SHAPING_ARGS = ("env", "num_objects", "encoder", "small_maps", "hidden_dim", "latent_dim", "plsm", "query_dim", "arch",
+                "bottleneck", "topk", "hybrid_split", "extractor", "num_slots", "slot_dim", "copy_action")  # fmt: skip
 
 
 # The training settings each --arch defaults to: the paper's Table 2 for the flat models; c-swm's train.py for
@@ -226,27 +222,43 @@ def model_name(args: Args) -> str:
     return name + ("-wd" if args.dynamics_weight_decay else "") + ("-l1" if args.z_l1 else "") + ("-l2" if args.z_l2 else "")
 
 
-def check_args(args: Args) -> None:
-    """Stop with one clear line on bad input, before any work is done."""
+def fail(message: str):
+    raise SystemExit(f"cwm_plsm.py: error: {message}")
+
+
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
     problems = []
-    if args.beta < 0:
-        problems.append(f"--beta must be >= 0, got {args.beta}")
-    for name in ("batch_size", "learning_rate", "hidden_dim", "latent_dim", "query_dim", "eval_chunk", "log_freq"):
-        if getattr(args, name) is not None and getattr(args, name) <= 0:
-            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    for name in ("epochs", "train_episodes", "eval_episodes"):
-        if getattr(args, name) is not None and getattr(args, name) <= 0:
-            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if not args.horizons or any(not 1 <= h <= EVAL_LENGTH for h in args.horizons):
-        problems.append(f"--horizons must be in [1, {EVAL_LENGTH}] (eval episodes have 10 steps), got {args.horizons}")
-    if args.env in ("shapes", "cubes") and not 1 <= args.num_objects <= 24:
-        problems.append(f"--num-objects must be in [1, 24] on a 5x5 grid, got {args.num_objects}")
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        values = getattr(args, name)
+        for value in values if isinstance(values, tuple) else (values,):
+            if value is None:  # not resolved yet: resolve_defaults fills it
+                continue
+            above = low < value if interval[0] == "(" else low <= value
+            below = value < high if interval[-1] == ")" else value <= high
+            if not (above and below and math.isfinite(value)):
+                kind = "a finite number" if isinstance(value, float) else "an integer"
+                problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
+def acted_objects(args: Args) -> int | None:
+    """The objects that the actions name (object a // 4 in the grid worlds, sprite a // 8 of dsprites' 4), or None."""
+    return args.num_objects if args.env in ("shapes", "cubes") else 4 if args.env == "dsprites" else None
+
+
+def check_args(args: Args) -> None:
+    """Stop with one clear line on bad input, before any work is done. Run before and after resolve_defaults."""
+    problems = out_of_bounds(args)
+    if problems:  # the checks below assume every value is in range
+        fail("; ".join(problems))
+    if not args.horizons:
+        problems.append("--horizons needs at least one horizon in [1, 10]")
     if args.eval_objects and args.env not in ("shapes", "cubes"):
         problems.append(f"--eval-objects needs --env shapes or cubes, got {args.env}")
     if any(not 1 <= k <= args.num_objects for k in args.eval_objects):
         problems.append(f"--eval-objects must be in [1, --num-objects={args.num_objects}], got {args.eval_objects}")
-    if any(s < 0 for s in args.eval_noise):
-        problems.append(f"--eval-noise sigmas must be >= 0, got {args.eval_noise}")
     if args.dsprites_path is not None and not Path(args.dsprites_path).is_file():
         problems.append(f"--dsprites-path {args.dsprites_path} does not exist; give dsprites_ndarray_*.npz or omit it")
     if args.env == "movi" and (args.movi_dir is None or not Path(args.movi_dir, "train").is_dir()):
@@ -254,10 +266,7 @@ def check_args(args: Args) -> None:
             f"--env movi needs --movi-dir with train/ and validation/ folders of exported MOVi-E frames "
             f"(got {args.movi_dir}); without MOVi-E, use --env bouncing, its action-free stand-in"
         )
-    for name in ("dynamics_weight_decay", "z_l1", "z_l2"):
-        if getattr(args, name) < 0:
-            problems.append(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
-    if not 1 <= args.topk <= args.query_dim:
+    if args.topk > args.query_dim:
         problems.append(f"--topk must be in [1, --query-dim={args.query_dim}], got {args.topk}")
     if args.arch == "hybrid" and not args.plsm:
         problems.append("--arch hybrid is PLSM on half of z; its baseline is --arch flat --no-plsm")
@@ -265,17 +274,18 @@ def check_args(args: Args) -> None:
         problems.append(f"--hybrid-split must leave both halves of z non-empty, got {args.hybrid_split}")
     if args.arch == "slots" and args.bottleneck != "l2":
         problems.append("--bottleneck topk / z-l2 are flat-model ablations; use --arch flat")
-    for name in ("num_slots", "slot_dim"):
-        if getattr(args, name) is not None and getattr(args, name) <= 0:
-            problems.append(f"--{name.replace('_', '-')} must be > 0, got {getattr(args, name)}")
-    if args.checkpoint_freq < 0:
-        problems.append(f"--checkpoint-freq must be >= 0, got {args.checkpoint_freq}")
+    objects = acted_objects(args)
+    if args.arch == "slots" and args.copy_action is False and objects is None:
+        problems.append(f"--copy-action False: the actions of {args.env} name no object; pass --copy-action True")
+    elif args.arch == "slots" and args.copy_action is False and args.num_slots not in (None, objects):
+        problems.append(f"--copy-action False gives slot k the actions of object k, so it needs one slot per object "
+                        f"({objects} in {args.env}), got --num-slots {args.num_slots}; pass --copy-action True")  # fmt: skip
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
         problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
     if problems:
-        raise SystemExit("cwm_plsm.py: error: " + "; ".join(problems))
+        fail("; ".join(problems))
 
 
 def load_split(args: Args, split: str, present_objects: int | None = None) -> datasets.Episodes:
@@ -511,8 +521,7 @@ def build_model(args: Args, obs_shape: tuple, num_actions: int, device: torch.de
     """The encoder and transition model that ``args`` describe."""
     if args.arch == "slots":
         if not args.copy_action and (num_actions == 0 or num_actions % args.num_slots):
-            raise SystemExit(f"cwm_plsm.py: error: {num_actions} actions do not split over {args.num_slots} slots; "
-                             "pass --copy-action or set --num-slots")  # fmt: skip
+            fail(f"{num_actions} actions do not split over {args.num_slots} slots; pass --copy-action True or set --num-slots")
         encoder = SlotEncoder(obs_shape, args.extractor, args.num_slots, args.slot_dim, args.hidden_dim)
         encoder.apply(xavier_conv_init)  # as c-swm's train.py
         transition = SlotTransition(args.slot_dim, num_actions, args.num_slots, args.hidden_dim, args.plsm, args.copy_action)
@@ -542,8 +551,7 @@ def load_model(path: str | Path, device: torch.device):
     """Rebuild the model saved by --save-model: (encoder, transition, checkpoint dict)."""
     ckpt = read_checkpoint(path, ("args", "encoder", "transition", "obs_shape", "num_actions"))
     encoder, transition = build_model(args_from_dict(ckpt["args"]), tuple(ckpt["obs_shape"]), ckpt["num_actions"], device)
-    encoder.load_state_dict(ckpt["encoder"])
-    transition.load_state_dict(ckpt["transition"])
+    load_weights(path, {"encoder": encoder, "transition": transition}, ckpt)
     return encoder, transition, ckpt
 
 
@@ -552,7 +560,7 @@ def squared_distances(target: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
     return (target - pred).pow(2).sum(-1)
 
 
-def ranks(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> torch.Tensor:
+def ranks(target: torch.Tensor, pred: torch.Tensor, chunk: int, progress=None, label: str = "") -> torch.Tensor:
     """c-swm's rank of each target's own prediction among every sample's: #{j : d_ij < d_ii} with its squared
     distances d, so ties go to the correct match; a NaN target or prediction gets the worst rank (a miss).
 
@@ -562,8 +570,10 @@ def ranks(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> torch.Tensor:
     """
     own = squared_distances(target, pred)
     tol = 4 * target.shape[1] * torch.finfo(target.dtype).eps  # > twice cdist's and the squared sum's relative error
-    out = []
+    out, start = [], time.time()
     for i in range(0, len(target), chunk):
+        if i and progress is not None and progress.due():
+            print(f"{label}: ranked {i}/{len(target)} rows, ETA {eta(i, len(target), start)} for them", flush=True)
         dist = torch.cdist(target[i : i + chunk], pred, compute_mode="donot_use_mm_for_euclid_dist")
         rows = torch.arange(len(dist), device=dist.device)
         own_dist = dist[rows, rows + i][:, None]
@@ -580,9 +590,9 @@ def ranks(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> torch.Tensor:
     return out
 
 
-def ranking_metrics(target: torch.Tensor, pred: torch.Tensor, chunk: int) -> dict:
+def ranking_metrics(target: torch.Tensor, pred: torch.Tensor, chunk: int, progress=None, label: str = "") -> dict:
     """Hits@1 and MRR of c-swm's protocol, from ``ranks``."""
-    r = ranks(target, pred, chunk).double()
+    r = ranks(target, pred, chunk, progress, label).double()
     return {"hits_at_1": (r == 0).double().mean().item(), "mrr": (1.0 / (r + 1)).mean().item()}
 
 
@@ -592,7 +602,7 @@ def encode(encoder: nn.Module, obs: np.ndarray, device: torch.device, batch: int
 
 
 @torch.no_grad()
-def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chunk: int) -> dict:
+def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chunk: int, progress=None, name="eval"):
     """c-swm's evaluation: one sample per eval episode from step 0, rolled forward with the episode's actions.
 
     ``chunk`` episodes are encoded and rolled forward at a time, so that memory does not grow with the eval set: the
@@ -601,8 +611,11 @@ def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chu
     """
     encoder.eval(), transition.eval()
     horizons = sorted(set(horizons))
-    preds, targets = {h: [] for h in horizons}, {h: [] for h in horizons}
+    preds, targets, start = {h: [] for h in horizons}, {h: [] for h in horizons}, time.time()
     for i in range(0, data.num_episodes, chunk):
+        if i and progress is not None and progress.due():  # the cnn encoder: minutes for 10,000 episodes on a loaded CPU
+            print(f"{name}: rolled out {i}/{data.num_episodes} episodes, ETA {eta(i, data.num_episodes, start)} for them",
+                  flush=True)  # fmt: skip
         part = datasets.Episodes(data.frames[i : i + chunk], data.actions[i : i + chunk], data.num_actions, data.stack)
         pred = encoder(torch.from_numpy(part.observations(0)).to(device))
         actions = torch.from_numpy(part.actions).to(device)
@@ -612,20 +625,34 @@ def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chu
                 preds[t + 1].append(pred.flatten(1))
                 targets[t + 1].append(encoder(torch.from_numpy(part.observations(t + 1)).to(device)).flatten(1))
     encoder.train(), transition.train()
-    return {str(h): ranking_metrics(torch.cat(targets[h]), torch.cat(preds[h]), chunk) for h in horizons}
+    return {str(h): ranking_metrics(torch.cat(targets[h]), torch.cat(preds[h]), chunk, progress, f"{name} horizon {h}")
+            for h in horizons}  # fmt: skip
 
 
 def read_checkpoint(path, keys: tuple) -> dict:
     """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
-        raise SystemExit(
-            f"cwm_plsm.py: error: cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})"
-        ) from None
+    except Exception as err:  # arbitrary bytes fail in many ways (the legacy format: KeyError on a bad magic number)
+        fail(f"cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})")
     if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
-        raise SystemExit(f"cwm_plsm.py: error: {path} is not a cwm_plsm.py checkpoint (it lacks {', '.join(keys)})")
+        fail(f"{path} is not a cwm_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    missing = [k for k in SHAPING_ARGS if k not in ckpt["args"]] if isinstance(ckpt["args"], dict) else SHAPING_ARGS
+    if missing:
+        fail(f"{path} does not record the model's arguments (its args lack {', '.join(missing)})")
     return ckpt
+
+
+def load_weights(path, modules: dict, ckpt: dict) -> None:
+    """load_state_dict for each named module, with one line if the weights do not fit the model or are not finite."""
+    for name, module in modules.items():
+        try:
+            module.load_state_dict(ckpt[name])
+        except (RuntimeError, ValueError, KeyError, TypeError) as err:
+            fail(f"{path}: its {name} does not fit the model its args describe ({str(err).splitlines()[0]})")
+    bad = [n for n in modules if n != "optimizer" for p in modules[n].parameters() if not torch.isfinite(p).all()]
+    if bad:
+        fail(f"{path}: non-finite weights in its {bad[0]}")
 
 
 def stop_if_nonfinite(means: dict, global_step: int, epoch: int, checkpoint: Path | None) -> None:
@@ -634,8 +661,15 @@ def stop_if_nonfinite(means: dict, global_step: int, epoch: int, checkpoint: Pat
     if bad:
         term = next((k for k in bad if k != "total" and not k.endswith("_norm")), bad[0])
         kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
-        raise SystemExit(f"cwm_plsm.py: error: non-finite loss term {term} by global_step {global_step} (epoch {epoch}, "
-                         f"checked every --log-freq steps); {kept}")  # fmt: skip
+        fail(f"non-finite loss term {term} by global_step {global_step} (epoch {epoch}, checked every --log-freq "
+             f"steps); {kept}")  # fmt: skip
+
+
+def nonfinite_parameter(encoder: nn.Module, transition: nn.Module) -> str | None:
+    """The name of the first parameter with a NaN or infinite entry, or None (one host sync per parameter)."""
+    named = [*(("encoder." + k, p) for k, p in encoder.named_parameters()),
+             *(("transition." + k, p) for k, p in transition.named_parameters())]  # fmt: skip
+    return next((k for k, p in named if not torch.isfinite(p).all()), None)
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
@@ -680,6 +714,28 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+class Progress:
+    """Progress lines on the terminal at most every `interval` seconds, each phase with an ETA from its measured rate."""
+
+    def __init__(self, interval: float):
+        self.interval, self.last = interval, time.time()
+
+    def due(self, force: bool = False) -> bool:
+        now = time.time()
+        if force or now - self.last >= self.interval:
+            self.last = now
+            return True
+        return False
+
+
+def eta(done: float, total: float, since: float) -> str:
+    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
+    if done <= 0:
+        return "?"
+    left = int(max(total - done, 0) * (time.time() - since) / done)
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
 def write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(json.dumps(obj, indent=2))
@@ -712,6 +768,7 @@ if __name__ == "__main__":
         for k in SHAPING_ARGS:
             setattr(args, k, ckpt["args"][k])
     args = resolve_defaults(args)
+    check_args(args)  # again, with the per-arch defaults (and a checkpoint's shape) filled in
     epochs = args.epochs or DATA_DEFAULTS[args.env][3]
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
@@ -719,7 +776,7 @@ if __name__ == "__main__":
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        raise SystemExit(f"cwm_plsm.py: error: cannot write to --run-dir {run_dir}: {err.strerror}") from None
+        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
     resumed = None
     if args.resume:  # the training state, RNGs included, of the epoch the checkpoint closed
         resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "encoder", "optimizer", "rng", "epoch"))
@@ -727,9 +784,7 @@ if __name__ == "__main__":
         changed = [f"--{k.replace('_', '-')} {was.get(k)} -> {getattr(args, k)}" for k in (*SHAPING_ARGS, *RESUME_ARGS)
                    if (list(v) if isinstance(v := getattr(args, k), tuple) else v) != was.get(k)]  # fmt: skip
         if changed:
-            raise SystemExit(
-                "cwm_plsm.py: error: --resume with arguments that differ from the checkpoint's: " + "; ".join(changed)
-            )
+            fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
     if args.track:
         import wandb
 
@@ -750,7 +805,7 @@ if __name__ == "__main__":
         eval_data = load_split(args, "eval")
         train = None if args.eval_only else load_split(args, "train")
     except (FileNotFoundError, ValueError) as err:
-        raise SystemExit(f"cwm_plsm.py: error: {err}") from None
+        fail(str(err))
     obs_shape, num_actions = eval_data.obs_shape, eval_data.num_actions
     encoder, transition = build_model(args, obs_shape, num_actions, device)
     model = model_name(args)
@@ -760,18 +815,16 @@ if __name__ == "__main__":
     wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
     if args.eval_only:
         if tuple(ckpt["obs_shape"]) != obs_shape or ckpt["num_actions"] != num_actions:
-            raise SystemExit(f"cwm_plsm.py: error: checkpoint was trained on obs {ckpt['obs_shape']} with "
-                             f"{ckpt['num_actions']} actions; this data has obs {obs_shape} and {num_actions}")  # fmt: skip
-        encoder.load_state_dict(ckpt["encoder"])
-        transition.load_state_dict(ckpt["transition"])
-        global_step = ckpt["global_step"]
+            fail(f"checkpoint was trained on obs {ckpt['obs_shape']} with {ckpt['num_actions']} actions; this data has obs "
+                 f"{obs_shape} and {num_actions}")  # fmt: skip
+        load_weights(args.checkpoint, {"encoder": encoder, "transition": transition}, ckpt)
+        global_step = ckpt.get("global_step", 0)
     else:
         optimizer = make_optimizer(encoder, transition, args)
         start_epoch, step, skipped = 1, 0, 0
         if resumed:
-            encoder.load_state_dict(resumed["encoder"])
-            transition.load_state_dict(resumed["transition"])
-            optimizer.load_state_dict(resumed["optimizer"])
+            load_weights(run_dir / "checkpoint.pt", {"encoder": encoder, "transition": transition, "optimizer": optimizer},
+                         resumed)  # fmt: skip
             set_rng_state(resumed["rng"])
             start_epoch, global_step, step = resumed["epoch"] + 1, resumed["global_step"], resumed["step"]
             skipped, best = resumed["skipped"], resumed.get("best")
@@ -783,7 +836,7 @@ if __name__ == "__main__":
         E, T = train.actions.shape
         n, stack = E * T, train.stack
         print(f"training on {n} transitions ({E} episodes x {T}) for {epochs} epochs, batch {args.batch_size}")
-        last_print = time.time()
+        progress, means, batches, done = Progress(args.progress_interval), {}, math.ceil(n / args.batch_size), 0
         for epoch in range(start_epoch, epochs + 1):
             order = torch.randperm(n, device=device)
             sums, count = None, 0
@@ -795,6 +848,7 @@ if __name__ == "__main__":
                 neg_idx = torch.randperm(len(idx), device=device)
                 terms, z, h = step_losses(encoder, transition, obs, next_obs, actions[e, t], neg_idx, args, energy_scale)
                 loss = sum(terms.values())
+                done, last = done + 1, i + args.batch_size >= n
                 if args.skip_nonfinite and not torch.isfinite(loss):
                     skipped += 1
                     writer.add_scalar("charts/skipped_batches", skipped, global_step)  # rare: logged when it happens
@@ -811,26 +865,29 @@ if __name__ == "__main__":
                     terms["h_norm"] = h.detach().flatten(1).norm(dim=-1).mean()  # PLSM: how much the query still carries
                 sums = {k: v.detach() + (sums[k] if sums else 0) for k, v in terms.items()}
                 count += 1
-                if step % args.log_freq == 0 or i + args.batch_size >= n:
+                if step % args.log_freq == 0 or last:
                     means = {k: (v / count).item() for k, v in sums.items()}  # one host sync per log interval
                     sums, count = None, 0
                     stop_if_nonfinite(means, global_step, epoch, run_dir / "checkpoint.pt" if args.checkpoint_freq else None)
                     for k, v in means.items():
                         writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
+                    writer.add_scalar("charts/SPS", int((global_step - step_base) / (time.time() - start_time)), global_step)
+                if progress.due(force=last):  # every epoch's end, and between log steps too (a cnn batch takes seconds)
                     sps = int((global_step - step_base) / (time.time() - start_time))
-                    writer.add_scalar("charts/SPS", sps, global_step)
-                    if time.time() - last_print > 10 or i + args.batch_size >= n:
-                        last_print = time.time()
-                        terms_str = " ".join(f"{k}={v:.4f}" for k, v in means.items())
-                        print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={sps} {terms_str}", flush=True)
+                    terms_str = " ".join(f"{k}={v:.4f}" for k, v in means.items())  # the last logged interval's means
+                    left = eta(done, batches * (epochs - start_epoch + 1), start_time)
+                    print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={sps} {terms_str} ETA {left} for training",
+                          flush=True)  # fmt: skip
+            if args.skip_nonfinite and not epoch_batches:
+                fail(f"--skip-nonfinite skipped every batch of epoch {epoch} (the loss was never finite; {skipped} skipped "
+                     "in all): the run cannot train, so it stops")  # fmt: skip
+            if bad := nonfinite_parameter(encoder, transition):
+                fail(f"non-finite parameter {bad} after epoch {epoch} (global_step {global_step}); no model was saved")
             epoch_loss = (epoch_sum / epoch_batches).item() if epoch_batches else math.nan  # one host sync per epoch
             writer.add_scalar("charts/epoch_loss", epoch_loss, global_step)
             if args.keep == "best":
                 best = keep_best(best, epoch, epoch_loss, encoder, transition)
             if args.checkpoint_freq and epoch % args.checkpoint_freq == 0 and epoch < epochs:
-                params = [*encoder.parameters(), *transition.parameters()]
-                if not all(torch.isfinite(p).all() for p in params):
-                    raise SystemExit(f"cwm_plsm.py: error: non-finite parameters after epoch {epoch}; checkpoint not written")
                 save_checkpoint(run_dir / "checkpoint.pt", {
                     "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
                     "optimizer": optimizer.state_dict(), "rng": rng_state(), "epoch": epoch, "global_step": global_step,
@@ -849,14 +906,19 @@ if __name__ == "__main__":
     train_time = time.time() - start_time
 
     print(f"evaluating on {eval_data.num_episodes} eval episodes, horizons {list(args.horizons)}")
-    evals = {"eval": evaluate(encoder, transition, eval_data, args.horizons, device, args.eval_chunk)}
+    progress = Progress(args.progress_interval)
+    evals = {"eval": evaluate(encoder, transition, eval_data, args.horizons, device, args.eval_chunk, progress)}
     for k in args.eval_objects:
         data = load_split(args, "eval", present_objects=k)
-        evals[f"eval_objects_{k}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk)
+        print(f"evaluating with {k} of {args.num_objects} objects present", flush=True)
+        evals[f"eval_objects_{k}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk, progress,
+                                              f"eval_objects_{k}")  # fmt: skip
     for sigma in args.eval_noise:
         noisy = datasets.add_pixel_noise(eval_data.frames, sigma, seed=args.data_seed + 1)
         data = datasets.Episodes(noisy, eval_data.actions, eval_data.num_actions, eval_data.stack)
-        evals[f"eval_noise_{sigma}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk)
+        print(f"evaluating with pixel noise sigma {sigma}", flush=True)
+        evals[f"eval_noise_{sigma}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk, progress,
+                                                f"eval_noise_{sigma}")  # fmt: skip
     for h, res in evals["eval"].items():
         writer.add_scalar(f"eval/hits_at_1_h{h}", res["hits_at_1"], global_step)
         writer.add_scalar(f"eval/mrr_h{h}", res["mrr"], global_step)

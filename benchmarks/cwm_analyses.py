@@ -120,12 +120,16 @@ def norms(plsm_ckpt: str, cwm_ckpt: str, episodes: int) -> dict:
 
 
 def train(out: Path, name: str, flags: list[str]) -> Path:
-    """Run cwm_plsm.py with --save-model into out/name unless it already finished; return the run dir."""
+    """Run cwm_plsm.py with --save-model into out/name unless it already finished; return the run dir.
+
+    Its output passes through: its progress lines (with the run's training ETA) are the figure's progress, since each
+    run takes minutes to hours."""
     run = out / name
     if not (run / "summary.json").exists():
         cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), *flags, "--save-model", "--run-dir", str(run)]
         print(" ".join(cmd[1:]), flush=True)
-        subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)
+        if subprocess.run(cmd, cwd=ROOT).returncode:
+            raise SystemExit(f"cwm_analyses.py: error: the run in {run} failed (its last line above says why)")
     return run
 
 

@@ -1,5 +1,7 @@
+import dataclasses
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -161,27 +163,38 @@ def test_slot_gnn():
 @pytest.mark.parametrize(
     "overrides,message",
     [
-        (dict(beta=-1.0), "--beta must be >= 0"),
-        (dict(batch_size=0), "--batch-size must be > 0"),
-        (dict(epochs=-3), "--epochs must be > 0"),
-        (dict(horizons=(1, 11)), "--horizons must be in [1, 10]"),
+        (dict(beta=-1.0), "--beta must be a finite number in [0, inf), got -1.0"),
+        (dict(batch_size=0), "--batch-size must be an integer in [1, inf), got 0"),
+        (dict(epochs=-3), "--epochs must be an integer in [1, inf), got -3"),
+        (dict(horizons=(1, 11)), "--horizons must be an integer in [1, 10], got 11"),
+        (dict(horizons=()), "--horizons needs at least one horizon"),
         (dict(env="dsprites", eval_objects=(2,)), "--eval-objects needs --env shapes or cubes"),
-        (dict(eval_objects=(0,)), "--eval-objects must be in [1, --num-objects=9]"),
+        (dict(eval_objects=(3, 10)), "--eval-objects must be in [1, --num-objects=9]"),
         (dict(dsprites_path="/no/such/file.npz"), "--dsprites-path /no/such/file.npz does not exist"),
         (dict(env="movi"), "--env movi needs --movi-dir"),
         (dict(eval_only=True), "--eval-only needs --checkpoint"),
         (dict(arch="hybrid", plsm=False), "--arch hybrid is PLSM on half of z"),
-        (dict(arch="hybrid", hybrid_split=1.0), "--hybrid-split must leave both halves"),
+        (dict(arch="hybrid", hybrid_split=0.01), "--hybrid-split must leave both halves"),  # 0.5 of 50 entries
         (dict(topk=51), "--topk must be in [1, --query-dim=50]"),
-        (dict(z_l1=-0.1), "--z-l1 must be >= 0"),
-        (dict(num_slots=0), "--num-slots must be > 0"),
+        (dict(z_l1=-0.1), "--z-l1 must be a finite number in [0, inf)"),
+        (dict(num_slots=0), "--num-slots must be an integer in [1, inf)"),
+        # issue 16: each of these ran silently
+        (dict(margin=-1.0), "--margin must be a finite number in (0, inf), got -1.0"),
+        (dict(learning_rate=math.inf), "--learning-rate must be a finite number in (0, inf), got inf"),
+        (dict(eval_episodes=1), "--eval-episodes must be an integer in [2, inf), got 1"),
+        (dict(eval_noise=(0.1, 5.0)), "--eval-noise must be a finite number in [0, 1], got 5.0"),
+        (dict(small_maps=0), "--small-maps must be an integer in [1, inf), got 0"),  # was a traceback in the conv
+        (dict(seed=2**32), "--seed must be an integer in [0, 4294967295]"),
+        # slot k gets object k's actions only with one slot per object (it split the 12 actions 6 / 6 over 2 slots)
+        (dict(arch="slots", num_objects=3, num_slots=2), "so it needs one slot per object (3 in shapes), got --num-slots 2"),
+        (dict(arch="slots", env="pong", copy_action=False), "the actions of pong name no object; pass --copy-action True"),
         (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
-        (dict(checkpoint_freq=-1), "--checkpoint-freq must be >= 0"),
+        (dict(checkpoint_freq=-1), "--checkpoint-freq must be an integer in [0, inf)"),
     ],
 )
 def test_bad_input_gives_one_clear_line(overrides, message):
     with pytest.raises(SystemExit) as err:
-        C.check_args(C.Args(**overrides))
+        C.check_args(C.resolve_defaults(C.Args(**overrides)))  # as the script: after the per-arch defaults
     text = str(err.value)
     assert text.startswith("cwm_plsm.py: error: ") and message in text and "\n" not in text
 
@@ -189,6 +202,29 @@ def test_bad_input_gives_one_clear_line(overrides, message):
 def test_bad_env_is_rejected_with_the_choices(run_script):
     proc = run_script("cwm_plsm.py", "--env", "atlantis", check=False, timeout=60)
     assert proc.returncode != 0 and "shapes" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_slots_with_one_slot_per_object_or_copied_actions_pass():
+    cases = [(dict(num_objects=3), 12, 4), (dict(num_objects=3, num_slots=2, copy_action=True), 12, 12),
+             (dict(env="pong"), 6, 6), (dict(env="dsprites"), 32, 8), (dict(env="bouncing"), 0, 0)]  # fmt: skip
+    for overrides, num_actions, slot_actions in cases:  # (flags, the data's actions, the actions each slot sees)
+        args = C.resolve_defaults(C.Args(arch="slots", **overrides))
+        C.check_args(args)  # no SystemExit
+        encoder, transition = C.build_model(args, (3, 50, 50), num_actions, torch.device("cpu"))
+        assert transition.slot_actions == slot_actions, overrides
+
+
+def test_copy_action_from_the_command_line(run_script):
+    """The form the docs and the error message give, --copy-action True / False, parses; the bare flag did not."""
+    assert tyro.cli(C.Args, args=["--copy-action", "True"]).copy_action is True
+    assert tyro.cli(C.Args, args=["--copy-action", "False"]).copy_action is False
+    assert tyro.cli(C.Args, args=[]).copy_action is None
+    # parsed, then refused by check_args: the slot-count line, not a usage error
+    proc = run_script("cwm_plsm.py", "--arch", "slots", "--num-objects", "3", "--num-slots", "2", "--copy-action", "False",
+                      check=False, timeout=60)  # fmt: skip
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
+    assert last.startswith("cwm_plsm.py: error: --copy-action False") and "pass --copy-action True" in last
 
 
 def read_scalars(run_dir):
@@ -358,22 +394,69 @@ def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
     assert lines[-1].startswith("cwm_plsm.py: error: non-finite loss term ") and "global_step" in lines[-1]
     assert not (tmp_path / "stop" / "summary.json").exists()
-    run_script("cwm_plsm.py", *flags, "--skip-nonfinite", "--run-dir", str(tmp_path / "skip"))
-    assert max(read_scalars(tmp_path / "skip")["charts/skipped_batches"]) > 0
+    # the weights blow up in the first step and every later batch is skipped: a whole epoch skipped stops the run
+    proc = run_script("cwm_plsm.py", *flags, "--skip-nonfinite", "--run-dir", str(tmp_path / "skip"), check=False)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and not (tmp_path / "skip" / "summary.json").exists()
+    assert last.startswith("cwm_plsm.py: error: --skip-nonfinite skipped every batch of epoch 2"), last
+    assert max(read_scalars(tmp_path / "skip")["charts/skipped_batches"]) == 13  # 6 of epoch 1's 7 batches, then 7
 
 
-@pytest.mark.parametrize("kind", ["garbage", "not-a-model"])
+def test_nonfinite_parameters_stop_the_run(monkeypatch):
+    """A parameter that turned NaN while the loss was still finite (or skipped) is named, once per epoch."""
+    args = C.resolve_defaults(C.Args(hidden_dim=16))
+    encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
+    assert C.nonfinite_parameter(encoder, transition) is None
+    with torch.no_grad():
+        transition.dynamics[0].bias[3] = math.inf
+    assert C.nonfinite_parameter(encoder, transition) == "transition.dynamics.0.bias"
+
+
+@pytest.mark.parametrize("kind", ["garbage", "legacy-magic", "not-a-model", "empty-args"])
 def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
     bad = tmp_path / "model.pt"
-    if kind == "garbage":
-        bad.write_bytes(b"not a checkpoint")
-    else:
+    if kind in ("garbage", "legacy-magic"):  # b"junk ..." reaches torch's legacy reader, which raised a KeyError
+        bad.write_bytes(b"not a checkpoint" if kind == "garbage" else b"junk junk junk")
+    elif kind == "not-a-model":
         torch.save({"weights": torch.zeros(3)}, bad)
+    else:  # every key, but no recorded arguments: was a KeyError on ckpt["args"]["env"]
+        torch.save({"args": {}, "encoder": {}, "transition": {}, "obs_shape": [3, 50, 50], "num_actions": 36}, bad)
     proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(bad), check=False, timeout=60)
     assert proc.returncode != 0 and "Traceback" not in proc.stderr and str(bad) in proc.stderr.strip().splitlines()[-1]
     (tmp_path / "file").write_text("")
     proc = run_script("cwm_plsm.py", "--run-dir", str(tmp_path / "file" / "run"), check=False, timeout=60)
     assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_weights_that_do_not_fit_or_are_not_finite(tmp_path):
+    args = C.resolve_defaults(C.Args(hidden_dim=16))
+    encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
+    saved = {"args": dataclasses.asdict(args), "obs_shape": [3, 50, 50], "num_actions": 36,
+             "encoder": encoder.state_dict(), "transition": transition.state_dict()}  # fmt: skip
+    cases = {"foreign": ({"args": {**saved["args"], "hidden_dim": 32}}, "its encoder does not fit the model"),
+             "nonfinite": ({"transition": {k: v * math.nan for k, v in saved["transition"].items()}},
+                           "non-finite weights in its transition")}  # fmt: skip
+    for name, (change, message) in cases.items():
+        torch.save({**saved, **change}, tmp_path / f"{name}.pt")
+        with pytest.raises(SystemExit) as stop:
+            C.load_model(tmp_path / f"{name}.pt", torch.device("cpu"))
+        assert str(stop.value).startswith(f"cwm_plsm.py: error: {tmp_path / name}.pt: {message}"), str(stop.value)
+    torch.save(saved, tmp_path / "good.pt")
+    loaded, _, _ = C.load_model(tmp_path / "good.pt", torch.device("cpu"))
+    assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in loaded.state_dict().items())
+
+
+def test_progress_lines_in_training_and_evaluation(run_script, tmp_path):
+    proc = run_script("cwm_plsm.py", "--env", "shapes", *TINY, "--progress-interval", "0", "--eval-chunk", "16",
+                      "--run-dir", str(tmp_path))  # fmt: skip
+    lines = proc.stdout.splitlines()
+    training = [line for line in lines if line.startswith("epoch ")]
+    assert len(training) == 2 * 7  # every batch of 400 transitions in 64s, 2 epochs: each with the training's ETA
+    assert all(re.search(r" ETA \d+:\d\d:\d\d for training$", line) for line in training), training
+    assert training[-1].startswith("epoch 2/2 global_step=800 ") and "contrastive_pos=" in training[-1]
+    for part in ("eval: rolled out 16/40 episodes, ETA ", "eval: rolled out 32/40 episodes, ETA ",
+                 "eval horizon 10: ranked 32/40 rows, ETA "):  # fmt: skip
+        assert any(line.startswith(part) for line in lines), part
 
 
 def test_training_defaults_follow_the_arch_and_a_passed_value_wins():
