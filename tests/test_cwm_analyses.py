@@ -67,7 +67,11 @@ def test_latent_pictures_command(run_script, tmp_path):
 
 
 def test_generalization_command(run_script, tmp_path):
-    run_script("benchmarks/cwm_analyses.py", "generalization", "--env", "shapes", "--out", str(tmp_path), "--flags", TINY)
+    proc = run_script(
+        "benchmarks/cwm_analyses.py", "generalization", "--env", "shapes", "--out", str(tmp_path), "--flags", TINY
+    )
+    # each training run's progress lines reach the terminal (they were discarded: hours without output at full size)
+    assert sum(" for training" in line for line in proc.stdout.splitlines()) >= 2  # PLSM and CWM: one epoch each
     res = json.loads((tmp_path / "generalization_shapes.json").read_text())
     assert set(res) == {f"{c}_{m}" for c in ["eval", *(f"eval_objects_{k}" for k in range(1, 8))] for m in ("plsm", "cwm")}
     assert all(0 <= v <= 1 for r in res.values() for v in r.values())
