@@ -72,6 +72,9 @@ class Args:
     skip_nonfinite: bool = False
     """skip a gradient step whose loss is not finite (counted in charts/skipped_batches) instead of stopping; this
     checks every step, one host sync each"""
+    bf16: bool = False
+    """autocast the matmuls and convolutions to bfloat16 (a CPU's AMX units, a GPU's tensor cores); master weights,
+    Adam's state, the losses, KL, lambda-returns and the dual stay fp32. The paper's precision, the default, is fp32"""
     progress_interval: float = 10.0
     """seconds between progress lines on the terminal (acting, training phases, evaluation); 0 prints them all"""
 
@@ -411,13 +414,21 @@ class SequenceBuffer:
 
 
 # ALGO LOGIC: initialize agent here:
-def mlp(inp: int, hidden: int, layers: int, out: int) -> nn.Sequential:
+class Sequential(nn.Sequential):
+    """nn.Sequential whose output comes back in its input's dtype (a no-op without --bf16), so under autocast only the
+    layers inside run in bfloat16 and every loss, KL and return downstream is fp32."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(x).to(x.dtype)
+
+
+def mlp(inp: int, hidden: int, layers: int, out: int) -> Sequential:
     """``layers`` hidden Linear-ELU layers of ``hidden`` units, then a linear output (RePo's dense heads)."""
     mods, d = [], inp
     for _ in range(layers):
         mods += [nn.Linear(d, hidden), nn.ELU()]
         d = hidden
-    return nn.Sequential(*mods, nn.Linear(d, out))
+    return Sequential(*mods, nn.Linear(d, out))
 
 
 class Encoder(nn.Module):
@@ -425,7 +436,7 @@ class Encoder(nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.convs = nn.Sequential(
+        self.convs = Sequential(
             nn.Conv2d(3, 32, 4, stride=2), nn.ReLU(),
             nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
             nn.Conv2d(64, 128, 4, stride=2), nn.ReLU(),
@@ -433,7 +444,8 @@ class Encoder(nn.Module):
         )  # fmt: skip
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.convs(obs).flatten(1)
+        # channels_last: faster on this CPU in fp32 and bf16 alike (docs/repo_plsm.md, Speed); the values are the same
+        return self.convs(obs.contiguous(memory_format=torch.channels_last)).flatten(1)
 
 
 class Decoder(nn.Module):
@@ -450,7 +462,7 @@ class Decoder(nn.Module):
         )  # fmt: skip
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
-        return self.deconvs(self.fc(feat)[:, :, None, None])
+        return self.deconvs(self.fc(feat)[:, :, None, None]).to(feat.dtype)
 
 
 class RSSM(nn.Module):
@@ -473,10 +485,11 @@ class RSSM(nn.Module):
     def belief_step(self, belief, state, action) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The deterministic update (RePo's compute_belief); returns the new belief and the query h (None in RePo)."""
         if self.query is None:  # PLSM: RePo's input, W [s, a]
-            return self.gru(F.elu(self.fc_input(torch.cat([state, action], -1))), belief), None
+            return self.gru(F.elu(self.fc_input(torch.cat([state, action], -1))), belief).to(belief.dtype), None
         query_in = [belief, state, action] if self.query_sees_belief else [state, action]  # PLSM: what f sees
         h = self.query(torch.cat(query_in, -1))  # PLSM: h = f(s, a)
-        return self.gru(F.elu(self.fc_input(torch.cat([h, action], -1))), belief), h  # PLSM: GRU(elu(W [h, a]), b)
+        b = self.gru(F.elu(self.fc_input(torch.cat([h, action], -1))), belief).to(belief.dtype)  # PLSM: GRU(elu(W [h, a]), b)
+        return b, h
 
     @staticmethod
     def gaussian(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -646,16 +659,22 @@ def behaviour_losses(wm: WorldModel, actor: Actor, value: nn.Module, belief, sta
     return {"actor_loss": actor_loss, "value_loss": value_loss, "action_entropy": entropy.detach()}
 
 
+def autocast(args: Args, device: torch.device) -> torch.autocast:
+    """--bf16: the matmuls and convolutions in bfloat16 under autocast; the networks cast their outputs back to fp32."""
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
+
+
 @torch.no_grad()
-def act(wm: WorldModel, actor: Actor, latent: tuple, obs: np.ndarray, device, explore: bool) -> tuple:
+def act(wm: WorldModel, actor: Actor, latent: tuple, obs: np.ndarray, args: Args, device, explore: bool) -> tuple:
     """Filter one observation into (belief, state) and pick an action: a policy sample, or its mode for evaluation."""
     belief, state, action = latent
-    embed = wm.encoder(preprocess(torch.from_numpy(obs).to(device)[None]))
-    belief, _ = wm.rssm.belief_step(belief, state, action)
-    mean, std = wm.rssm.gaussian(wm.rssm.fc_posterior(torch.cat([belief, embed], -1)))
-    state = mean + std * torch.randn_like(mean)
-    feat = torch.cat([belief, state], -1)
-    action = actor.sample(feat) if explore else actor.mode(feat)
+    with autocast(args, device):
+        embed = wm.encoder(preprocess(torch.from_numpy(obs).to(device)[None]))
+        belief, _ = wm.rssm.belief_step(belief, state, action)
+        mean, std = wm.rssm.gaussian(wm.rssm.fc_posterior(torch.cat([belief, embed], -1)))
+        state = mean + std * torch.randn_like(mean)
+        feat = torch.cat([belief, state], -1)
+        action = actor.sample(feat) if explore else actor.mode(feat)
     return belief, state, action
 
 
@@ -672,7 +691,7 @@ def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_dir: Path
         while not done:
             if video_path is not None and episode == 0:
                 frames.append(obs.transpose(1, 2, 0))
-            latent = act(wm, actor, latent, obs, device, explore=False)
+            latent = act(wm, actor, latent, obs, args, device, explore=False)
             obs, reward, done, _ = env.step(latent[2][0].cpu().numpy())
             total += reward
             if progress.due():  # 15 episodes of 500 agent steps take minutes on a CPU
@@ -897,7 +916,7 @@ if __name__ == "__main__":
             if global_step < args.learning_starts:
                 action = np.random.uniform(-1, 1, action_dim).astype(np.float32)
             else:
-                latent = act(wm, actor, latent, obs, device, explore=True)
+                latent = act(wm, actor, latent, obs, args, device, explore=True)
                 action = latent[2][0].cpu().numpy()
             next_obs, reward, done, taken = env.step(action)
             buffer.add(obs, action, reward, float(done))
@@ -928,7 +947,8 @@ if __name__ == "__main__":
                                   f"{eta(i, args.train_steps, phase_start)}", flush=True)  # fmt: skip
                         batch = buffer.sample(args.batch_size, args.chunk_length)
                         o, a, r, d = (torch.from_numpy(x).to(device) for x in batch)
-                        terms, stats, (belief, state) = model_losses(wm, log_lagrange, o, a, r, d, args)
+                        with autocast(args, device):
+                            terms, stats, (belief, state) = model_losses(wm, log_lagrange, o, a, r, d, args)
                         model_loss = sum(terms.values())
                         if args.skip_nonfinite and not torch.isfinite(model_loss):
                             skipped += 1
@@ -936,7 +956,8 @@ if __name__ == "__main__":
                             continue
                         optimize(model_opt, model_loss, wm.parameters(), args.grad_clip)
                         lagrange_loss = dual_step(log_lagrange, lagrange_opt, stats["kl_div"] - args.target_kl)
-                        behaviour = behaviour_losses(wm, actor, value, belief, state, args)  # with the updated model
+                        with autocast(args, device):
+                            behaviour = behaviour_losses(wm, actor, value, belief, state, args)  # with the updated model
                         if args.skip_nonfinite and not all(torch.isfinite(v) for v in behaviour.values()):
                             skipped += 1
                             writer.add_scalar("charts/skipped_batches", skipped, global_step)

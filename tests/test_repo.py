@@ -531,3 +531,34 @@ def test_tanh_normal_entropy_matches_the_sample_estimate():
     x = mean + std * torch.randn(100, 50, 3)
     direct = -R.tanh_normal_log_prob(x, mean, std).mean()  # RePo's -mean log pi over the same samples
     torch.testing.assert_close(fast, direct, rtol=1e-5, atol=1e-5)
+
+
+def test_bf16_keeps_the_loss_and_fp32_state():
+    """--bf16 autocasts the matmuls and convolutions only: the total loss on a fixed batch moves by < 1%, every term
+    is fp32, and after an update the master weights, their gradients and Adam's state stay fp32."""
+    args = tiny_args(deter_size=32, stoch_size=8, hidden_size=32, query_dim=8, horizon=5, probe_decoder=True)
+    torch.manual_seed(0)
+    wm, actor, value = R.WorldModel(args, 1), R.Actor(40, 32, 1), R.mlp(40, 32, 3, 1)
+    obs = torch.randint(0, 255, (8, 6, 3, 64, 64), dtype=torch.uint8)
+    batch = (obs, torch.rand(8, 6, 1) * 2 - 1, torch.rand(8, 6), torch.zeros(8, 6))
+    log_lagrange = torch.tensor(math.log(1e-5), requires_grad=True)
+    cpu, totals = torch.device("cpu"), {}
+    for bf16 in (False, True):
+        run_args = R.Args(**{**vars(args), "bf16": bf16})
+        torch.manual_seed(1)  # the same noise draws: the states, imagination and entropy samples are fp32 either way
+        with R.autocast(run_args, cpu):
+            terms, stats, (belief, state) = R.model_losses(wm, log_lagrange, *batch, run_args)
+            behaviour = R.behaviour_losses(wm, actor, value, belief, state, run_args)
+        out = [*terms.values(), *behaviour.values(), *stats.values(), belief, state]
+        assert all(t.dtype == torch.float32 for t in out), [t.dtype for t in out]
+        totals[bf16] = sum(terms.values()) + behaviour["actor_loss"] + behaviour["value_loss"]
+    assert abs(totals[True] / totals[False] - 1) < 0.01, (totals[True].item(), totals[False].item())
+    assert totals[True] != totals[False]  # the matmuls did run in bfloat16
+    model_opt, actor_opt = torch.optim.Adam(wm.parameters()), torch.optim.Adam(actor.parameters())
+    R.optimize(model_opt, sum(terms.values()), wm.parameters(), 100.0)  # the bf16 pass's graph
+    R.optimize(actor_opt, behaviour["actor_loss"], list(actor.parameters()), 100.0, inputs=list(actor.parameters()))
+    for net, opt in ((wm, model_opt), (actor, actor_opt)):
+        assert all(p.dtype == torch.float32 and p.grad.dtype == torch.float32 for p in net.parameters())
+        assert opt.state and all(v.dtype == torch.float32 for st in opt.state.values() for k, v in st.items() if k != "step")
+    latent = R.act(wm, actor, R.initial_latent(run_args, 1, cpu), obs[0, 0].numpy(), run_args, cpu, explore=False)
+    assert all(t.dtype == torch.float32 for t in latent)
