@@ -3,6 +3,7 @@ CPU-scale config, plus a uniform-random policy on the same eval env; prints loss
 figure. Asserts nothing.
 
     OMP_NUM_THREADS=1 python benchmarks/repo_check.py --out runs/repo_check            # train both (about 15 min each)
+    OMP_NUM_THREADS=1 python benchmarks/repo_check.py --out runs/repo_check_bf16 --bf16   # the same with --bf16
     python benchmarks/repo_check.py --out runs/repo_check --skip-train                   # only summarise existing runs
     python benchmarks/repo_check.py --out runs/repo_check --figure docs/img/repo_cpu_check.png
     python benchmarks/repo_check.py --backgrounds-figure docs/img/repo_backgrounds.png   # only the compositing figure
@@ -98,6 +99,7 @@ if __name__ == "__main__":
     p.add_argument("--random-episodes", type=int, default=3)
     p.add_argument("--figure", default=None)
     p.add_argument("--eval-backgrounds", default="train", help="repo_plsm.py's --eval-backgrounds for the runs")
+    p.add_argument("--bf16", action="store_true", help="train with repo_plsm.py's --bf16 (give it its own --out)")
     p.add_argument("--backgrounds-figure", default=None, help="only draw the compositing figure to this path")
     p.add_argument("--background-key", default="reference", help="repo_plsm.py's --background-key for that figure")
     cli = p.parse_args()
@@ -110,7 +112,7 @@ if __name__ == "__main__":
         for name, flag in (("PLSM", "--plsm"), ("RePo", "--no-plsm")):
             if not (runs[name] / "summary.json").exists():
                 cmd = [sys.executable, str(ROOT / "repo_plsm.py"), *CONFIG, flag, "--eval-backgrounds", cli.eval_backgrounds,
-                       "--run-dir", str(runs[name])]  # fmt: skip
+                       *(["--bf16"] if cli.bf16 else []), "--run-dir", str(runs[name])]  # fmt: skip
                 subprocess.run(cmd, check=True, env={**os.environ})
     random_returns = random_policy_returns(cli.random_episodes, cli.eval_backgrounds) if cli.random_episodes else []
     if random_returns:

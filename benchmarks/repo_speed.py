@@ -57,7 +57,8 @@ def timed(fn, device, reps: int) -> float:
 
 
 def peaks(device, reps: int = 20) -> dict:
-    """GFLOP/s of a 1024^2 matmul and of the encoder's second convolution (forward, batch 490) in fp32 and bf16."""
+    """GFLOP/s of a 1024^2 matmul and of the encoder's second convolution (forward, batch 490, channels_last on a
+    CPU, as the script runs it) in fp32 and bf16."""
     out = {}
     a, b = torch.randn(1024, 1024, device=device), torch.randn(1024, 1024, device=device)
     conv = torch.nn.Conv2d(32, 64, 4, stride=2).to(device)
@@ -231,6 +232,8 @@ if __name__ == "__main__":
     p.add_argument("--layout-reps", type=int, default=20, help="interleaved encoder forward + backward reps per layout")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--env-steps", type=int, default=200)
+    p.add_argument("--batch-size", type=int, default=50, help="sequences per batch (the script's default: 50)")
+    p.add_argument("--chunk-length", type=int, default=50, help="steps per sequence (the script's default: 50)")
     p.add_argument("--no-plsm", action="store_true", help="time RePo's iteration instead of PLSM's")
     p.add_argument("--probe-decoder", action="store_true", help="with the probe decoder (the reference's work)")
     p.add_argument("--skip-checkpoint", action="store_true")
@@ -239,7 +242,8 @@ if __name__ == "__main__":
     torch.set_num_threads(cli.threads)
     device = torch.device(cli.device)
     print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    args = R.Args(plsm=not cli.no_plsm, probe_decoder=cli.probe_decoder)
+    args = R.Args(plsm=not cli.no_plsm, probe_decoder=cli.probe_decoder, batch_size=cli.batch_size,
+                  chunk_length=cli.chunk_length)  # fmt: skip
     if not cli.env_only:
         pk = peaks(device)
         print("peaks in this run: matmul 1024^2 fp32 {matmul_fp32:.0f}, bf16 {matmul_bf16:.0f} GFLOP/s; encoder conv 2 "
@@ -251,7 +255,8 @@ if __name__ == "__main__":
             for prec in ("fp32", "bf16"):
                 print(f"  {prec}: channels_last {lay[prec, 'NCHW'] / lay[prec, 'channels_last']:.2f}x NCHW's speed")
         name = ("RePo (--no-plsm)" if cli.no_plsm else "PLSM") + (" + probe decoder" if cli.probe_decoder else "")
-        print(f"training iteration, {name}, batch 50 x 50, H 15: {cli.reps} interleaved fp32 / bf16 pairs", flush=True)
+        print(f"training iteration, {name}, batch {args.batch_size} x {args.chunk_length}, H {args.horizon}: {cli.reps} "
+              "interleaved fp32 / bf16 pairs", flush=True)  # fmt: skip
         it = interleaved_iterations(args, device, cli.reps)
         mm, conv = it["flops"]
         med = {p: statistics.median(it["wall"][p]) for p in ("fp32", "bf16")}
