@@ -140,9 +140,10 @@ class Args:
     eval_epsilon: float = 0.001
     """epsilon of evaluation actions (noisy nets off)"""
     bf16: bool = False
-    """autocast the convolutions and matmuls to bfloat16 (a CPU's AMX units, a GPU's tensor cores) in the update, acting
-    and evaluation; master weights, Adam's state, the C51 log-softmax and projection, the TD targets, the priorities and
-    the SPR cosine loss stay fp32. The paper's precision, the default, is fp32"""
+    """autocast the update's convolutions and matmuls to bfloat16 (a CPU's AMX units, a GPU's tensor cores); master
+    weights, Adam's state, the C51 log-softmax and projection, the TD targets, the priorities and the SPR cosine loss
+    stay fp32, and so do acting and evaluation (at batch 1 to 25 the weight casts cost more than bfloat16 saves). The
+    paper's precision, the default, is fp32"""
 
 
 # The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
@@ -640,8 +641,7 @@ def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, devi
                       flush=True)  # fmt: skip
             active = np.flatnonzero(alive)
             obs = torch.from_numpy(np.stack([stacks[i] for i in active])).to(device).float() / 255.0
-            with autocast(args, device):
-                greedy = q_values(qnet(obs, noise=False), support).argmax(-1).cpu().numpy()
+            greedy = q_values(qnet(obs, noise=False), support).argmax(-1).cpu().numpy()
             for i, a in zip(active, greedy):
                 if rngs[i].random() < args.eval_epsilon:
                     a = rngs[i].integers(envs[i].action_space.n)
@@ -845,7 +845,7 @@ if __name__ == "__main__":
             if global_step < args.learning_starts:
                 action = env.action_space.sample()
             else:
-                with torch.no_grad(), autocast(args, device):
+                with torch.no_grad():
                     obs = torch.from_numpy(stack).to(device)[None].float() / 255.0
                     action = int(q_values(model.qnet(obs), support).argmax())
             frame, reward, terminated, truncated, info = env.step(action)

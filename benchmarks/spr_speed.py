@@ -22,10 +22,12 @@ History, not a ratio: the reference mila-iqia/spr + rlpyt took 278.6 ms per upda
 
 import argparse
 import copy
+import functools
 import statistics
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -116,9 +118,9 @@ def update_call(buf, plsm: bool, bf16: bool, channels_last: bool, device):
             S.augment = real_augment
         buf.update_priorities(batch["idx"], kl)
 
-    def act():
+    def act(bf16: bool = False):
         obs = torch.rand(1, 4, 84, 84, device=device)
-        with torch.no_grad(), S.autocast(args, device):
+        with torch.no_grad(), S.autocast(replace(args, bf16=bf16), device):  # spr_plsm.py acts in fp32 under --bf16 too
             int(S.q_values(model.qnet(obs), support).argmax())
 
     return one_update, act
@@ -157,17 +159,21 @@ def bench(device, repeats: int, env_ms: float, channels_last: bool) -> None:
                 for bf16 in (False, True)]  # fmt: skip
     updates, acts = {}, {}
     for v in variants:
-        updates[v], acts[v] = update_call(buf, *v, device)
+        updates[v], act = update_call(buf, *v, device)
+        if v[1:] == (False, False):  # the acting step, fp32 as spr_plsm.py runs it, and under bf16 autocast
+            acts[v[0], "fp32"], acts[v[0], "bf16"] = act, functools.partial(act, True)
     pk = peaks(device, repeats)
     flops = {plsm: update_flops(buf, plsm, device) for plsm in (True, False)}
     times = interleaved(updates, repeats, device)
-    act_times = interleaved(acts, 5 * repeats, device)
+    act_ms = {k: 1000 * statistics.median(v) + env_ms for k, v in interleaved(acts, 5 * repeats, device).items()}
     print(f"\n{device.type}: peaks (medians of {repeats}, interleaved): matmul 2048^2 fp32 {pk['matmul', 'fp32'] / 1e9:.0f} / "
           f"bf16 {pk['matmul', 'bf16'] / 1e9:.0f} GFLOP/s; conv 3x3 64->64 at 128x16x16 fp32 {pk['conv', 'fp32'] / 1e9:.0f} "
           f"/ bf16 {pk['conv', 'bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
     print(
         f"updates: medians of {repeats} interleaved rounds after 2 warm-up ones; acting: of {5 * repeats}; "
-        f"ALE 4-frame step {env_ms:.2f} ms"
+        f"ALE 4-frame step {env_ms:.2f} ms; acting step (forward at batch 1 + ALE step), fp32 as spr_plsm.py acts under "
+        f"--bf16 too: SPR+PLSM {act_ms[True, 'fp32']:.1f} ms, SPR {act_ms[False, 'fp32']:.1f} ms; under bf16 autocast "
+        f"(not used) {act_ms[True, 'bf16']:.1f} / {act_ms[False, 'bf16']:.1f} ms"
     )
     print(
         "| model | precision | layout | update ms (p10-p90) | GFLOP per update | GFLOP/s (% of matmul / conv peak) | "
@@ -180,7 +186,7 @@ def bench(device, repeats: int, env_ms: float, channels_last: bool) -> None:
         med, p10, p90 = statistics.median(ts), np.percentile(ts, 10), np.percentile(ts, 90)
         prec = "bf16" if bf16 else "fp32"
         rate = flops[plsm] / med
-        act = 1000 * statistics.median(act_times[v]) + env_ms
+        act = act_ms[plsm, "fp32"]
         step_ms = act + 2000 * med  # 2 updates per agent step
         base = times[(plsm, False, cl)]
         ratio = f"{statistics.median(base) / med:.2f}x, {statistics.median([a / b for a, b in zip(base, ts)]):.2f}x"
