@@ -20,8 +20,7 @@ import pytest
 from conftest import ROOT
 
 ALL_SCRIPTS = ("cwm_plsm.py", "tdmpc_plsm.py", "spr_plsm.py", "repo_plsm.py")
-# TRANSITIONAL, while the scripts gain their tables one by one: only those that already declare BOUNDS
-SCRIPTS = {name: module for name in ALL_SCRIPTS if hasattr(module := importlib.import_module(name[:-3]), "BOUNDS")}
+SCRIPTS = {name: importlib.import_module(name[:-3]) for name in ALL_SCRIPTS}
 
 
 def numeric_fields(args_class) -> dict:
@@ -69,6 +68,7 @@ def validate(module, args):
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_every_numeric_flag_has_a_declared_range(script):
     module = SCRIPTS[script]
+    assert hasattr(module, "BOUNDS"), f"{script} declares no BOUNDS table next to its Args"
     fields = numeric_fields(module.Args)
     missing = sorted(set(fields) - set(module.BOUNDS))
     assert not missing, f"{script}: numeric flags without a declared range in BOUNDS: {missing}"
