@@ -804,10 +804,14 @@ if __name__ == "__main__":
     try:
         eval_data = load_split(args, "eval")
         train = None if args.eval_only else load_split(args, "train")
-    except (FileNotFoundError, ValueError) as err:
-        fail(str(err))
+    except (FileNotFoundError, ValueError, MemoryError) as err:  # MemoryError: numpy's "Unable to allocate ..."
+        fail(f"{err} (--train-episodes / --eval-episodes too large for this machine?)" if isinstance(err, MemoryError)
+             else str(err))  # fmt: skip
     obs_shape, num_actions = eval_data.obs_shape, eval_data.num_actions
-    encoder, transition = build_model(args, obs_shape, num_actions, device)
+    try:
+        encoder, transition = build_model(args, obs_shape, num_actions, device)
+    except (RuntimeError, MemoryError) as err:  # torch's allocator: a --hidden-dim or --latent-dim too large to fit
+        fail(f"cannot build the model: {str(err).splitlines()[0]}")
     model = model_name(args)
     print(f"{model} on {args.env}: obs {obs_shape}, {num_actions} actions, device {device}, run dir {run_dir}")
 

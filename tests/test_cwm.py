@@ -428,6 +428,15 @@ def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
     assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
 
 
+@pytest.mark.parametrize("flag, value, message", [("--train-episodes", "1000000000", "Unable to allocate"),
+                                                   ("--hidden-dim", "1000000000", "cannot build the model: ")])  # fmt: skip
+def test_too_large_for_memory_ends_in_one_line(flag, value, message, run_script, tmp_path):
+    flags = ["--env", "shapes", *TINY, flag, value, "--run-dir", str(tmp_path)]  # the last flag wins
+    proc = run_script("cwm_plsm.py", *flags, check=False, timeout=120)
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and last.startswith(f"cwm_plsm.py: error: {message}")
+
+
 def test_weights_that_do_not_fit_or_are_not_finite(tmp_path):
     args = C.resolve_defaults(C.Args(hidden_dim=16))
     encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
