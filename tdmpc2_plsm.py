@@ -13,6 +13,7 @@ import random
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -45,16 +46,13 @@ class Args:
     save_model: bool = False
     """save the world model to {run_dir}/model.pt at the end"""
     eval_only: bool = False
-    """only evaluate the model in --checkpoint (no training); it plans with the checkpoint's settings, and of the other
-    flags only run control (seed, --eval-episodes, --episode-length, --run-dir, --capture-video, --cuda) is read"""
+    """only evaluate --checkpoint's model, planning with its settings (run control flags come from the command line)"""
     checkpoint: str | None = None
     """a model.pt to evaluate with --eval-only"""
     checkpoint_freq: int = 0
-    """write the whole training state (replay buffer included) to {run_dir}/checkpoint.pt every N env steps, at the
-    end of an episode, atomically (0: never)"""
+    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at an episode's end (0: never)"""
     checkpoint_buffer: bool = True
-    """keep the replay buffer in checkpoint.pt; --no-checkpoint-buffer makes it small, but a resumed run then no longer
-    matches an uninterrupted run"""
+    """keep the replay buffer in checkpoint.pt (without it a resumed run no longer matches an uninterrupted one)"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt (on CPU the same seed then gives the same numbers)"""
     skip_nonfinite: bool = False
@@ -74,8 +72,7 @@ class Args:
     total_timesteps: int = 1_000_000
     """env steps of training"""
     learning_starts: int | None = None
-    """env steps of uniform random actions before the first update (then one update per seed decision); default tdmpc2's
-    seed steps max(1000, 5 x episode decisions) x action repeat (5000 for DMC)"""
+    """env steps of random actions before the first updates; default tdmpc2's max(1000, 5 x L decisions) x repeat"""
     eval_freq: int = 100_000
     """evaluate every N env steps, at the end of an episode, and at the end (tdmpc2: every 50k decisions)"""
     eval_episodes: int = 10
@@ -154,6 +151,8 @@ class Args:
     """PLSM dynamics z' = SimNorm(z + d(f(z, a), a)) with beta * ||h||^2; --no-plsm is TD-MPC2's z' = d(z, a)"""
     beta: float = 0.1  # PLSM:
     """weight of the PLSM regulariser beta * ||h||^2 (the paper's TD-MPC value; see docs for the reduction)"""
+    plsm_residual: Literal["z", "log-z"] = "z"  # PLSM:
+    """where d(h, a) adds: "z" is SimNorm(z + d(h, a)); "log-z" is SimNorm(log z + d(h, a)), an exact identity at d = 0"""
 
 
 # The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
@@ -483,7 +482,8 @@ class WorldModel(nn.Module):
             return self._dynamics(x).to(z.dtype), None
         h = self._query(x).to(z.dtype)  # PLSM: the query h = f(z, a)
         delta = self._dynamics(torch.cat([h, a], -1)).to(z.dtype)  # PLSM: d(h, a)
-        return simnorm(z + delta, self.args.simnorm_dim), h  # PLSM: z' = SimNorm(z + d(h, a)), back on the simplices
+        base = z if self.args.plsm_residual == "z" else torch.log(z.clamp(min=1e-8))  # PLSM: softmax(log z) = z
+        return simnorm(base + delta, self.args.simnorm_dim), h  # PLSM: z' = SimNorm(z + d(h, a)), back on the simplices
 
     def reward(self, z: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """reward logits (..., num_bins)"""
@@ -606,8 +606,8 @@ def model_loss(model: WorldModel, batch, args: Args):
     total = args.consistency_coef * terms["consistency_loss"] + args.reward_coef * terms["reward_loss"]
     total = total + args.value_coef * terms["value_loss"]
     if args.plsm:  # PLSM:
-        h_sq = torch.stack([h.pow(2).sum(-1).mean() for h in hs])  # PLSM: ||h_t||^2 summed over latent, batch mean
-        terms["plsm_reg"] = (rho * h_sq).sum() / H  # PLSM: rho-weighted over the horizon and / H, as the consistency
+        # PLSM: ||h_t||^2 summed over the latent, batch mean, rho-weighted over the horizon and / H (as the consistency)
+        terms["plsm_reg"] = (rho * torch.stack([h.pow(2).sum(-1).mean() for h in hs])).sum() / H  # PLSM:
         total = total + args.beta * terms["plsm_reg"]  # PLSM:
     stats = {k: v.detach() * (args.beta if k == "plsm_reg" else 1) for k, v in terms.items()}  # as added
     stats["z_norm"] = zs[0].detach().norm(dim=-1).mean()

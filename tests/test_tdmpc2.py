@@ -63,6 +63,12 @@ def test_model_sizes_and_shapes():
             z2, h = model.next(z, a)
             assert h.shape == z.shape
             torch.testing.assert_close(z2, T.simnorm(z + model._dynamics(torch.cat([h, a], -1)), 8))
+            with torch.no_grad():
+                model._dynamics[-1].weight.zero_()
+                model._dynamics[-1].bias.zero_()  # d(h, a) = 0: "log-z" keeps z, "z" does not (softmax(z) != z)
+            assert not torch.allclose(model.next(z, a)[0], z, atol=1e-3)
+            model.args = replace(args, plsm_residual="log-z")
+            torch.testing.assert_close(model.next(z, a)[0], z)
         assert model.reward(z, torch.zeros(7, 2)).shape == (7, 101)
         assert (model.reward(z, torch.zeros(7, 2)) == model._reward[-1].bias).all()  # last layer zeroed (tdmpc2)
         action, mean, entropy = model.pi(z)

@@ -1,0 +1,106 @@
+"""Speed of tdmpc2_plsm.py's plan() and update(); prints figures, asserts nothing.
+
+    python benchmarks/tdmpc2_speed.py                         # walker-walk, model sizes 5 and 1, fp32 and --bf16
+    python benchmarks/tdmpc2_speed.py --model-sizes 5 --repeats 5 --env acrobot-swingup
+
+For --plsm and --no-plsm at each model size it prints the median wall time of one plan() (horizon 3, 512 samples
+of which 24 policy trajectories, 6 iterations) and one update() (batch 256, horizon 3), fp32 and --bf16, the
+variants taking turns (A, B, A, B, ...) on the same weights so that the host's drift hits all alike. From the medians
+it projects one run of --total-timesteps env steps as tdmpc2_plsm.py runs it: seed decisions of random actions, one
+update per seed decision at the end of seeding, then one plan and one update per decision; evaluation is given
+apart (one plan per eval decision, 10 episodes of 500 decisions each).
+"""
+
+import argparse
+import functools
+import os
+import statistics
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import torch
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import tdmpc2_plsm as T  # noqa: E402
+
+
+def timed(fn, device) -> float:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    t = time.perf_counter()
+    fn()
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return time.perf_counter() - t
+
+
+def interleaved(calls: dict, repeats: int, device, warmup: int = 2) -> dict:
+    """{name: fn} -> {name: median seconds}, the calls taking turns after `warmup` rounds"""
+    times = {name: [] for name in calls}
+    for i in range(warmup + repeats):
+        for name, fn in calls.items():
+            t = timed(fn, device)
+            if i >= warmup:
+                times[name].append(t)
+    return {name: statistics.median(ts) for name, ts in times.items()}
+
+
+def hms(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h"
+
+
+if __name__ == "__main__":
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default="walker-walk")
+    p.add_argument("--model-sizes", type=int, nargs="+", default=[5, 1])
+    p.add_argument("--repeats", type=int, default=10, help="timed repetitions per variant (medians), after 2 warm-ups")
+    p.add_argument("--total-timesteps", type=int, default=100_000, help="env steps of the projected run")
+    p.add_argument("--no-plsm-too", action=argparse.BooleanOptionalAction, default=True, help="also time --no-plsm")
+    p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
+    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default); on a shared, "
+                   "loaded CPU 1 thread avoids OpenMP contention")  # fmt: skip
+    cli = p.parse_args()
+    if cli.threads:
+        torch.set_num_threads(cli.threads)
+    device = torch.device("cuda" if torch.cuda.is_available() and not cli.cpu else "cpu")
+    name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
+    load = f", load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
+    print(f"device: {name}; torch {torch.__version__}{load}")
+    domain, task = T.parse_env(cli.env)
+    env = T.DMCEnv(domain, task, 1, 2, 1000)
+    rows = []
+    for size in cli.model_sizes:
+        for plsm in (True, False) if cli.no_plsm_too else (True,):
+            args = T.resolve_defaults(T.Args(env=cli.env, model_size=size, plsm=plsm, total_timesteps=cli.total_timesteps))
+            args.iterations = 6 + 2 * int(env.action_dim >= 20)
+            torch.manual_seed(0)
+            model = T.WorldModel(env.obs_dim, env.action_dim, args).to(device)
+            buf = T.ReplayBuffer(10, 500, env.obs_dim, env.action_dim, args.horizon, device)
+            for _ in range(10):
+                buf.add(torch.randn(501, env.obs_dim, device=device), torch.rand(500, env.action_dim, device=device) * 2 - 1,
+                        torch.rand(500, device=device))  # fmt: skip
+            obs = torch.randn(env.obs_dim, device=device)
+            calls = {}
+            for precision, a in (("fp32", args), ("bf16", replace(args, bf16=True))):
+                optim, pi_optim = T.make_optimizers(model, a)
+                scale = T.RunningScale(a.tau).to(device)
+                calls[f"{precision} plan"] = functools.partial(T.plan, model, obs, None, a, False)
+                calls[f"{precision} update"] = functools.partial(T.update, model, optim, pi_optim, scale, buf, a)
+            medians = interleaved(calls, cli.repeats, device)
+            n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("_target"))
+            for precision in ("fp32", "bf16"):
+                rows.append((size, n_params, plsm, precision, medians[f"{precision} plan"], medians[f"{precision} update"],
+                             args))  # fmt: skip
+    print(f"\nmedians of {cli.repeats} interleaved repetitions after 2 warm-up rounds ({cli.env}, action repeat 2)")
+    print(f"| model size | parameters | variant | precision | plan ms | update ms | (plan + update) per env step ms | "
+          f"{cli.total_timesteps // 1000}k env steps, training | one evaluation (10 episodes) |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
+    for size, n_params, plsm, precision, tp, tu, args in rows:
+        decisions, seed = args.total_timesteps // 2, args.learning_starts // 2
+        train = seed * tu + (decisions - seed) * (tp + tu)  # random seed steps, then one update per seed decision
+        evaluation = 10 * 500 * tp
+        print(f"| {size} | {n_params / 1e6:.2f}M | {'plsm' if plsm else 'tdmpc2'} | {precision} | {1e3 * tp:.1f} | "
+              f"{1e3 * tu:.1f} | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | {hms(evaluation)} |")  # fmt: skip
