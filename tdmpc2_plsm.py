@@ -149,8 +149,8 @@ class Args:
     # PLSM specific arguments
     plsm: bool = True  # PLSM:
     """PLSM dynamics z' = SimNorm(z + d(f(z, a), a)) with beta * ||h||^2; --no-plsm is TD-MPC2's z' = d(z, a)"""
-    beta: float = 0.1  # PLSM:
-    """weight of the PLSM regulariser beta * ||h||^2 (the paper's TD-MPC value; see docs for the reduction)"""
+    beta: float | None = None  # PLSM:
+    """weight of the PLSM regulariser beta * ||h||^2; default 0.1, and 0.001 for humanoid (the paper's TD-MPC values)"""
     plsm_residual: Literal["z", "log-z"] = "z"  # PLSM:
     """where d(h, a) adds: "z" is SimNorm(z + d(h, a)); "log-z" is SimNorm(log z + d(h, a)), an exact identity at d = 0"""
 
@@ -224,6 +224,8 @@ def resolve_defaults(args: Args) -> Args:
         args.learning_starts = max(1000, 5 * decisions) * args.action_repeat
     if args.buffer_size is None:
         args.buffer_size = 1_000_000 * args.action_repeat
+    if args.beta is None:  # PLSM: the paper's TD-MPC choice, 0.001 for humanoid-walk and 0.1 elsewhere
+        args.beta = 1e-3 if args.env.partition("-")[0] == "humanoid" else 0.1  # PLSM:
     if args.discount is None and args.episode_length > 0 and args.action_repeat > 0:
         args.discount = heuristic_discount(decisions)
     return args

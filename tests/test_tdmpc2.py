@@ -106,6 +106,7 @@ def test_discount_heuristic():
     assert T.resolve_defaults(T.Args(episode_length=400)).discount == pytest.approx(0.975)  # 200 decisions
     assert T.resolve_defaults(T.Args(discount=0.9)).discount == 0.9
     assert T.resolve_defaults(T.Args()).learning_starts == 5000  # max(1000, 5 x 500) decisions x action repeat 2
+    assert T.resolve_defaults(T.Args()).beta == 0.1 and T.resolve_defaults(T.Args(env="humanoid-walk")).beta == 1e-3
 
 
 def constant_q_model(args) -> T.WorldModel:
