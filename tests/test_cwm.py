@@ -399,7 +399,11 @@ def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
     last = proc.stderr.strip().splitlines()[-1]
     assert proc.returncode != 0 and "Traceback" not in proc.stderr and not (tmp_path / "skip" / "summary.json").exists()
     assert last.startswith("cwm_plsm.py: error: --skip-nonfinite skipped every batch of epoch 2"), last
-    assert max(read_scalars(tmp_path / "skip")["charts/skipped_batches"]) == 13  # 6 of epoch 1's 7 batches, then 7
+    # epoch 1 trains its first batch or two before the loss overflows (which one depends on the CPU's kernels), then
+    # every batch is skipped: all of epoch 1's 7 but those, and all 7 of epoch 2, counted one by one
+    counts = read_scalars(tmp_path / "skip")["charts/skipped_batches"]
+    assert counts == list(range(1, len(counts) + 1)) and len(counts) in (12, 13), counts
+    assert f"{len(counts)} skipped in all" in last
 
 
 def test_nonfinite_parameters_stop_the_run(monkeypatch):
