@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import datasets as D
@@ -434,6 +434,7 @@ def test_smoke_plsm(plsm_run):
     s = summary(plsm_run)
     assert s["script"] == "repo_plsm.py" and s["plsm"] is True and s["beta"] == 1e-7 and s["global_step"] == 240
     assert {"env", "seed", "wall_time_s", "sps", "args"} <= set(s) and s["sps"] > 0
+    check_machine(s)
     assert len(s["eval_returns"]) == 1 and s["eval_return_mean"] == s["eval_returns"][0] and s["eval_return_std"] == 0
     assert [step for step, _ in s["eval_curve"]] == [120, 240] and 0 <= s["eval_return_mean"] <= 40
     assert s["background_key"] == "reference" and s["eval_backgrounds"] == "train"

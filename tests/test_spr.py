@@ -12,7 +12,7 @@ import time
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import spr_plsm as S
@@ -47,6 +47,7 @@ def check_summary(run_dir, plsm, env="Breakout"):
         s["eval_return_mean"],
     ]
     assert math.isclose(s["human_normalized_score"], S.human_normalized_score(env, s["eval_return_mean"]))
+    check_machine(s)
     return s
 
 
