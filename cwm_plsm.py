@@ -86,6 +86,9 @@ class Args:
     """the batch size; default 512 (the paper's Table 2), 1024 for --arch slots (c-swm's train.py)"""
     learning_rate: float | None = None
     """Adam's learning rate; default 1e-3 (the paper's Table 2), 5e-4 for --arch slots (c-swm's train.py)"""
+    bf16: bool = False
+    """autocast the training step's convolutions and matmuls to bfloat16 (a CPU's AMX units, a GPU's tensor cores);
+    weights, Adam's state, the loss terms and the whole evaluation stay float32"""
     encoder: Literal["cnn", "small"] = "cnn"
     """cnn: the paper's App. J.2 CNN + MLP; small: c-swm's 10x10 stride-10 object extractor + MLP (CPU scale)"""
     small_maps: int = 9
@@ -177,8 +180,8 @@ DATA_DEFAULTS = {"shapes": (1000, 100, 10000, 100), "cubes": (1000, 100, 10000, 
                  "spaceinvaders": (1000, 10, 100, 200), "dsprites": (1000, 100, 10000, 100), "bouncing": (1000, 20, 1000, 100),
                  "movi": (None, 20, None, 100), "heart": (1000, 20, 1000, 100), "wall": (1000, 20, 1000, 100)}  # fmt: skip
 EVAL_LENGTH = 10
-RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "margin", "hinge", "keep", "beta",
-               "dynamics_weight_decay", "z_l1", "z_l2", "dsprites_path", "movi_dir")  # fmt: skip
+RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "bf16", "margin", "hinge", "keep",
+               "beta", "dynamics_weight_decay", "z_l1", "z_l2", "dsprites_path", "movi_dir")  # fmt: skip
 SHAPING_ARGS = ("env", "num_objects", "encoder", "small_maps", "hidden_dim", "latent_dim", "plsm", "query_dim", "arch",
                 "bottleneck", "topk", "hybrid_split", "extractor", "num_slots", "slot_dim", "copy_action")  # fmt: skip
 
@@ -503,8 +506,11 @@ def step_losses(encoder, transition, obs, next_obs, actions, neg_idx, args: Args
     The encoder runs on obs and then on next_obs, in two passes as c-swm's ``contrastive_loss`` does: in train mode
     each BatchNorm normalises each with its own batch statistics and updates its running statistics twice.
     """
-    z, z_next = encoder(obs), encoder(next_obs)
-    z_pred, h = transition(z, actions)
+    dtype = next(encoder.parameters()).dtype
+    with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=args.bf16):  # the loss terms below stay fp32
+        z, z_next = encoder(obs).to(dtype), encoder(next_obs).to(dtype)
+        z_pred, h = transition(z, actions)
+    z_pred, h = z_pred.to(dtype), None if h is None else h.to(dtype)
     terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
     terms.update(regularizers(z, h, args))
     return terms, z, h
@@ -728,6 +734,17 @@ class Progress:
         return False
 
 
+def machine(device: torch.device) -> dict:
+    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all match."""
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
+    return {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
+            "torch": torch.__version__, "gpu": gpu}  # fmt: skip
+
+
 def eta(done: float, total: float, since: float) -> str:
     """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
     if done <= 0:
@@ -781,6 +798,7 @@ if __name__ == "__main__":
     if args.resume:  # the training state, RNGs included, of the epoch the checkpoint closed
         resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "encoder", "optimizer", "rng", "epoch"))
         was = resumed["args"]
+        was = {**asdict(Args()), **was}  # a flag newer than the checkpoint: it ran with the flag's default
         changed = [f"--{k.replace('_', '-')} {was.get(k)} -> {getattr(args, k)}" for k in (*SHAPING_ARGS, *RESUME_ARGS)
                    if (list(v) if isinstance(v := getattr(args, k), tuple) else v) != was.get(k)]  # fmt: skip
         if changed:
@@ -800,6 +818,11 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    machine_info = machine(device)
+    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
+    if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
+        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
+              "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
 
     try:
         eval_data = load_split(args, "eval")
@@ -936,7 +959,7 @@ if __name__ == "__main__":
         "model": model, "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
         "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
         "kept_epoch": best["epoch"] if best else ckpt.get("kept_epoch") if args.eval_only else None,
-        "args": asdict(args), **evals,
+        "args": asdict(args), "machine": machine_info, **evals,
     }  # fmt: skip
     write_json(run_dir / "summary.json", summary)
     plot_hits(run_dir / "hits_at_1.png", evals)

@@ -5,8 +5,13 @@
     python benchmarks/cwm_benchmarks.py eval       # evaluation time and peak memory at 10,000 eval episodes, flat
                                                    # models and the 9-slot C-SWM (PLSM) model
     python benchmarks/cwm_benchmarks.py checkpoint # checkpoint.pt size and write time at the default config
+    python benchmarks/cwm_benchmarks.py bf16       # one training step (forward, backward, Adam) fp32 against --bf16,
+                                                   # interleaved in one process, medians of --repeats, paper CNN,
+                                                   # small extractor and the 9-slot C-SWM, batch 512 / 1024
 
-Each measurement runs in a fresh subprocess (peak RSS is that process's own) with a fresh data cache.
+Each measurement but bf16 runs in a fresh subprocess (peak RSS is that process's own) with a fresh data cache. bf16
+pays off only where the CPU has bfloat16 matrix units (AMX, `amx_bf16` in /proc/cpuinfo); on AVX2 or plain AVX-512
+it is emulated and slower than fp32, and the machine line the benchmark prints says which this was.
 """
 
 import argparse
@@ -55,6 +60,50 @@ print(total, time.time() - t, rss0, resource.getrusage(resource.RUSAGE_SELF).ru_
 """
 
 
+def bf16_rows(repeats: int) -> None:
+    """Median seconds of one training step per precision, the two taking turns (A, B, A, B) so drift hits both."""
+    import statistics
+    import time
+
+    import torch
+
+    sys.path.insert(0, str(ROOT))
+    import cwm_plsm as C
+
+    print(f"machine: {C.machine(torch.device('cpu'))}")
+    print("| model | batch | fp32 step (ms) | bf16 step (ms) | transitions/s fp32 | bf16 | speedup |")
+    print("|---|---|---|---|---|---|---|")
+    for name, kw in (("flat, paper CNN", dict(encoder="cnn")), ("flat, small extractor", dict(encoder="small")),
+                     ("cswm-plsm, 9 slots", dict(arch="slots"))):  # fmt: skip
+        steps = {}
+        for bf16 in (False, True):
+            torch.manual_seed(0)
+            args = C.resolve_defaults(C.Args(env="shapes", bf16=bf16, **kw))
+            enc, tr = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
+            opt = C.make_optimizer(enc, tr, args)
+            B = args.batch_size
+            obs, nxt = (torch.randint(0, 256, (B, 3, 50, 50), dtype=torch.uint8) for _ in range(2))
+            act, neg = torch.randint(0, 36, (B,)), torch.randperm(B)
+
+            def step(enc=enc, tr=tr, opt=opt, args=args, obs=obs, nxt=nxt, act=act, neg=neg):
+                terms, _, _ = C.step_losses(enc, tr, obs, nxt, act, neg, args, 1.0)
+                opt.zero_grad(set_to_none=True)
+                sum(terms.values()).backward()
+                opt.step()
+
+            steps[bf16] = step
+        times = {False: [], True: []}
+        for i in range(repeats + 2):  # 2 warm-up rounds
+            for bf16 in (False, True):
+                t = time.perf_counter()
+                steps[bf16]()
+                if i >= 2:
+                    times[bf16].append(time.perf_counter() - t)
+        fp32, bf = statistics.median(times[False]), statistics.median(times[True])
+        print(f"| {name} | {B} | {1e3 * fp32:.1f} | {1e3 * bf:.1f} | {B / fp32:.0f} | {B / bf:.0f} | {fp32 / bf:.2f}x |",
+              flush=True)  # fmt: skip
+
+
 def python(code: str) -> list[float]:
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
     return [float(x) for x in out.split()]
@@ -62,12 +111,15 @@ def python(code: str) -> list[float]:
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint"])
+    p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint", "bf16"])
+    p.add_argument("--repeats", type=int, default=20, help="bf16: timed steps per precision (medians), after 2 warm-ups")
     a = p.parse_args()
     import torch
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
-    if a.what == "datagen":
+    if a.what == "bf16":
+        bf16_rows(a.repeats)
+    elif a.what == "datagen":
         print("| dataset | train + eval episodes | time (s) | peak RSS (GiB) | cache on disk (MiB) |\n|---|---|---|---|---|")
         for name, counts in [("shapes", "1000 x 100 + 10000 x 10"), ("cubes", "1000 x 100 + 10000 x 10"),
                              ("pong", "1000 x 10 + 100 x 10"), ("spaceinvaders", "1000 x 10 + 100 x 10"),

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 import tyro
+from conftest import check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import cwm_plsm as C
@@ -244,6 +245,7 @@ def check_summary(run_dir, env, plsm, horizons=("1", "5", "10")):
     for res in summary["eval"].values():
         assert 0 <= res["hits_at_1"] <= res["mrr"] <= 1
     assert (run_dir / "hits_at_1.png").stat().st_size > 0
+    check_machine(summary)
     return summary
 
 
@@ -604,3 +606,40 @@ def test_slots_keep_the_lowest_loss_model_through_resume_and_save(run_script, tm
                "--run-dir", str(tmp_path / "e"))  # fmt: skip
     e = check_summary(tmp_path / "e", "shapes", plsm=True)
     assert e["eval"] == resumed["eval"] and e["kept_epoch"] == 1  # the kept model was evaluated
+
+
+@pytest.mark.parametrize("arch", ["flat", "slots"])
+def test_bf16_keeps_the_loss_and_fp32_state(arch):
+    """--bf16 autocasts the encoder's and transition's matmuls only: on a fixed batch the total loss moves by < 2%,
+    every loss term and latent comes back fp32, and the weights, gradients, BatchNorm statistics and Adam's state
+    stay fp32 after a step."""
+    obs, next_obs = (torch.randint(0, 256, (32, 3, 50, 50), dtype=torch.uint8) for _ in range(2))
+    actions, neg_idx = torch.randint(0, 20, (32,)), torch.randperm(32, generator=torch.Generator().manual_seed(1))
+    losses = {}
+    for bf16 in (False, True):
+        torch.manual_seed(0)
+        args = C.resolve_defaults(C.Args(arch=arch, bf16=bf16, hidden_dim=64, num_slots=5, encoder="small"))
+        encoder, transition = C.build_model(args, (3, 50, 50), 20, torch.device("cpu"))
+        optimizer = C.make_optimizer(encoder, transition, args)
+        terms, z, h = C.step_losses(encoder, transition, obs, next_obs, actions, neg_idx, args, 2.0 / 5)
+        assert all(t.dtype == torch.float32 for t in (z, h, *terms.values()))
+        losses[bf16] = loss = sum(terms.values())
+        loss.backward()
+        optimizer.step()
+    assert abs(losses[True] / losses[False] - 1) < 0.02, (losses[True].item(), losses[False].item())
+    assert losses[True] != losses[False]  # the matmuls did run in bfloat16
+    tensors = [*encoder.parameters(), *transition.parameters(), *encoder.buffers()]
+    assert all(t.dtype == torch.float32 for t in tensors if t.dtype != torch.long)
+    assert all(p.grad.dtype == torch.float32 for p in [*encoder.parameters(), *transition.parameters()])
+    assert all(v.dtype == torch.float32 for st in optimizer.state.values() for k, v in st.items() if k != "step")
+
+
+def test_bf16_run_warns_where_the_cpu_has_no_bf16_units(run_script, tmp_path):
+    # one training step: emulated bfloat16 (AVX2) takes seconds a step even at this size
+    flags = ["--epochs", "1", "--batch-size", "100", "--hidden-dim", "64", "--eval-episodes", "40", "--train-episodes", "1"]
+    proc = run_script("cwm_plsm.py", "--env", "shapes", *flags, "--encoder", "small", "--bf16", "--run-dir", str(tmp_path))
+    summary = check_summary(tmp_path, "shapes", True)
+    assert summary["args"]["bf16"] is True and summary["global_step"] == 100
+    emulated = not {"avx512_bf16", "amx_bf16"} & set(summary["machine"]["isa"])
+    assert ("warning: this CPU has no bfloat16 matrix units" in proc.stdout) is emulated, proc.stdout[:500]
+    assert proc.stdout.splitlines()[0].startswith(f"machine: cpu {summary['machine']['cpu']}, isa ")
