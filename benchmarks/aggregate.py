@@ -7,7 +7,7 @@ figures: Markdown and CSV tables and matplotlib PNGs, with the paper's published
 What it writes (only the sections whose runs it finds), all described in docs/sweeps.md:
 - results.md: every table below, with the statistic named in each header
 - cwm.csv, cwm_hits_vs_horizon.png: per dataset and horizon, Hits@1 and MRR, mean +- SEM over seeds, PLSM vs baseline
-- {script}.csv, {script}_curves.png for tdmpc_plsm / repo_plsm: final eval return, mean +- 95% CI (Student t) per
+- {script}.csv, {script}_curves.png for tdmpc_plsm / repo_plsm / tdmpc2_plsm: final eval return, mean +- 95% CI (Student t) per
   task, and eval return against env steps with a shaded 95% CI
 - atari_per_game.csv, atari_aggregate.csv, atari_hns_difference.png, atari_rliable.png: raw and human-normalized
   scores per game; mean, median, IQM and optimality gap of HNS with stratified-bootstrap 95% CIs and the probability
@@ -35,7 +35,11 @@ from scipy import stats  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_FILE = ROOT / "benchmarks" / "paper_results.json"
-DMC_SCRIPTS = {"tdmpc_plsm.py": ("TD-MPC", "TD-MPC+PLSM"), "repo_plsm.py": ("RePo", "RePo+PLSM")}
+DMC_SCRIPTS = {
+    "tdmpc_plsm.py": ("TD-MPC", "TD-MPC+PLSM"),
+    "repo_plsm.py": ("RePo", "RePo+PLSM"),
+    "tdmpc2_plsm.py": ("TD-MPC2", "TD-MPC2+PLSM"),
+}
 CWM_FAMILY = {"cwm": "flat", "plsm": "flat", "cswm": "slots", "cswm-plsm": "slots", "hybrid": "hybrid"}
 CWM_LABEL = {"flat": "CWM / PLSM", "slots": "C-SWM / C-SWM+PLSM", "hybrid": "hybrid"}
 

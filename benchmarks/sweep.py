@@ -28,7 +28,7 @@ from typing import Literal
 import tyro
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPTS = ("cwm_plsm.py", "tdmpc_plsm.py", "spr_plsm.py", "repo_plsm.py")
+SCRIPTS = ("cwm_plsm.py", "tdmpc_plsm.py", "spr_plsm.py", "repo_plsm.py", "tdmpc2_plsm.py")
 VARIANT_FLAG = {"plsm": "--plsm", "baseline": "--no-plsm"}
 
 
@@ -87,6 +87,30 @@ PRESETS = {
         "--batch-size 32 --num-samples 32 --num-elites 8 --iterations 2 --mlp-dim 64 --enc-dim 32 --latent-dim 16 --no-cuda",
         about="a CPU try-out of the DMC path: TD-MPC vs TD-MPC+PLSM on cartpole-swingup for 3200 env steps, 2 seeds",
     ),
+    # not in the paper: PLSM on TD-MPC2 (tdmpc2_plsm.py), on the paper's TD-MPC tasks and on issue 17's check
+    "dmc-tdmpc2": Preset(
+        "tdmpc2_plsm.py",
+        ("acrobot-swingup", "finger-turn_hard", "quadruped-walk", "quadruped-run", "humanoid-walk"),
+        3,
+        about="not in the paper: TD-MPC2 vs TD-MPC2+PLSM on the paper's 5 TD-MPC tasks x 3 seeds x 1M env steps",
+    ),
+    "walker-tdmpc2": Preset(
+        "tdmpc2_plsm.py",
+        ("walker-walk",),
+        1,
+        "--total-timesteps 100000 --eval-freq 10000 --checkpoint-freq 10000",
+        about="TD-MPC2 vs TD-MPC2+PLSM on walker-walk to 100k env steps (the reference reaches about 962); on a CPU add "
+        '--extra-flags="--model-size 1"',
+    ),
+    "tiny-tdmpc2": Preset(
+        "tdmpc2_plsm.py",
+        ("cartpole-swingup",),
+        2,
+        "--total-timesteps 400 --learning-starts 100 --episode-length 100 --eval-freq 200 --eval-episodes 1 "
+        "--batch-size 16 --num-samples 32 --num-elites 8 --num-pi-trajs 4 --iterations 2 --mlp-dim 32 --enc-dim 16 "
+        "--latent-dim 16 --no-cuda",
+        about="a CPU try-out of TD-MPC2 vs TD-MPC2+PLSM on cartpole-swingup for 400 env steps, 2 seeds",
+    ),
 }
 
 SBATCH_TEMPLATE = """#!/bin/bash
@@ -122,10 +146,11 @@ eval "$$CMD"
 
 @dataclass
 class Args:
-    preset: Literal["atari100k", "dmc-tdmpc", "distracting", "cwm", "cwm-slots", "tiny", "tiny-tdmpc"] | None = None
+    preset: (Literal["atari100k", "dmc-tdmpc", "distracting", "cwm", "cwm-slots", "tiny", "tiny-tdmpc", "dmc-tdmpc2",
+                     "walker-tdmpc2", "tiny-tdmpc2"] | None) = None  # fmt: skip
     """a named grid (see PRESETS); --script, --env-ids, --num-seeds and --extra-flags override its parts"""
     script: str | None = None
-    """the script to run: cwm_plsm.py, tdmpc_plsm.py, spr_plsm.py or repo_plsm.py (default: the preset's)"""
+    """the script to run: cwm_plsm.py, tdmpc_plsm.py, spr_plsm.py, repo_plsm.py or tdmpc2_plsm.py (default: the preset's)"""
     env_ids: list[str] | None = None
     """the values of --env to sweep (default: the preset's)"""
     num_seeds: int | None = None

@@ -19,7 +19,7 @@ import typing
 import pytest
 from conftest import ROOT
 
-ALL_SCRIPTS = ("cwm_plsm.py", "tdmpc_plsm.py", "spr_plsm.py", "repo_plsm.py")
+ALL_SCRIPTS = ("cwm_plsm.py", "tdmpc_plsm.py", "spr_plsm.py", "repo_plsm.py", "tdmpc2_plsm.py")
 SCRIPTS = {name: importlib.import_module(name[:-3]) for name in ALL_SCRIPTS}
 
 

@@ -19,7 +19,7 @@ def penalty_rows() -> dict:
 
 def test_penalty_table_covers_every_script_with_its_own_code():
     rows = penalty_rows()
-    assert sorted(rows) == ["cwm_plsm.py", "repo_plsm.py", "spr_plsm.py", "tdmpc_plsm.py"]
+    assert sorted(rows) == ["cwm_plsm.py", "repo_plsm.py", "spr_plsm.py", "tdmpc2_plsm.py", "tdmpc_plsm.py"]
     for script, codes in rows.items():
         source = (ROOT / script).read_text()
         for code in filter(None, codes):

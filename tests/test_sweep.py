@@ -44,7 +44,7 @@ def calls(log: Path) -> list[str]:
 
 def test_presets_expand_to_the_papers_grids():
     sizes = {"atari100k": 26 * 5 * 2, "dmc-tdmpc": 5 * 5 * 2, "distracting": 5 * 5 * 2, "cwm": 6 * 5 * 2, "cwm-slots": 10,
-             "tiny": 4, "tiny-tdmpc": 4}  # fmt: skip
+             "tiny": 4, "tiny-tdmpc": 4, "dmc-tdmpc2": 5 * 3 * 2, "walker-tdmpc2": 2, "tiny-tdmpc2": 4}  # fmt: skip
     assert set(sizes) == set(S.PRESETS)
     for name, size in sizes.items():
         runs = S.expand(S.Args(preset=name))
@@ -63,17 +63,19 @@ def test_every_preset_command_parses_with_its_script_and_gets_the_papers_beta():
     import cwm_plsm
     import repo_plsm
     import spr_plsm
+    import tdmpc2_plsm
     import tdmpc_plsm
 
-    modules = {"cwm_plsm.py": cwm_plsm, "tdmpc_plsm.py": tdmpc_plsm, "spr_plsm.py": spr_plsm, "repo_plsm.py": repo_plsm}
-    paper_beta = {"cwm_plsm.py": 0.1, "spr_plsm.py": 5.0, "repo_plsm.py": 1e-7, "tdmpc_plsm.py": 0.1}
+    modules = {"cwm_plsm.py": cwm_plsm, "tdmpc_plsm.py": tdmpc_plsm, "spr_plsm.py": spr_plsm, "repo_plsm.py": repo_plsm,
+               "tdmpc2_plsm.py": tdmpc2_plsm}  # fmt: skip
+    paper_beta = {"cwm_plsm.py": 0.1, "spr_plsm.py": 5.0, "repo_plsm.py": 1e-7, "tdmpc_plsm.py": 0.1, "tdmpc2_plsm.py": 0.1}
     for name in S.PRESETS:
         for run in S.expand(S.Args(preset=name)):
             assert run.argv[1] == run.script and run.argv[-2:] == ("--run-dir", run.run_dir)
             module = modules[run.script]
             args = tyro.cli(module.Args, args=list(run.argv[2:]))
             assert args.env == run.env and args.seed == run.seed and args.plsm == (run.variant == "plsm")
-            if run.script == "tdmpc_plsm.py":
+            if run.script in ("tdmpc_plsm.py", "tdmpc2_plsm.py"):
                 args = module.resolve_defaults(args)
             expected = 0.001 if run.env == "humanoid-walk" else paper_beta[run.script]
             assert args.beta == expected, (name, run.env)
