@@ -746,6 +746,17 @@ class Progress:
         return False
 
 
+def machine(device: torch.device) -> dict:
+    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all match."""
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
+    return {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
+            "torch": torch.__version__, "gpu": gpu}  # fmt: skip
+
+
 def eta(done: float, total: float, since: float) -> str:
     """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
     if done <= 0:
@@ -851,6 +862,11 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    machine_info = machine(device)
+    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
+    if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
+        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
+              "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
 
     model = WorldModel(env.obs_dim, env.action_dim, args).to(device)
     scale = RunningScale(args.tau).to(device)
@@ -976,6 +992,7 @@ if __name__ == "__main__":
         "script": "tdmpc2_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
         "global_step": global_step, "wall_time_s": wall_before + train_time,
         "sps": 0.0 if args.eval_only else (global_step - step_base) / train_time, "args": asdict(args),
+        "machine": machine_info,
         "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
         "eval_returns": [float(r) for r in returns], "eval_curve": eval_curve, "skipped_updates": skipped,
     }  # fmt: skip

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 os.environ.setdefault("MUJOCO_GL", "disable")
@@ -317,6 +317,7 @@ def test_smoke_plsm(plsm_run):
     assert s["eval_return_mean"] == s["eval_curve"][-1][1] and 0 <= s["eval_return_mean"] <= 100
     assert s["args"]["action_repeat"] == 2 and s["args"]["discount"] == 0.95 and s["args"]["iterations"] == 2
     assert s["sps"] > 0 and s["wall_time_s"] > 0 and s["skipped_updates"] == 0
+    check_machine(s)
     scalars = read_scalars(plsm_run)
     for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/consistency_loss",
                 "losses/reward_loss", "losses/value_loss", "losses/pi_loss", "losses/total_loss", "losses/plsm_reg",
