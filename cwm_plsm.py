@@ -906,9 +906,11 @@ if __name__ == "__main__":
                     print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={sps} {terms_str} ETA {left} for training",
                           flush=True)  # fmt: skip
             if args.skip_nonfinite and not epoch_batches:
+                writer.close()  # the skip counts logged so far reach the disk before the exit
                 fail(f"--skip-nonfinite skipped every batch of epoch {epoch} (the loss was never finite; {skipped} skipped "
                      "in all): the run cannot train, so it stops")  # fmt: skip
             if bad := nonfinite_parameter(encoder, transition):
+                writer.close()
                 fail(f"non-finite parameter {bad} after epoch {epoch} (global_step {global_step}); no model was saved")
             epoch_loss = (epoch_sum / epoch_batches).item() if epoch_batches else math.nan  # one host sync per epoch
             writer.add_scalar("charts/epoch_loss", epoch_loss, global_step)
