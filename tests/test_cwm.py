@@ -401,8 +401,9 @@ def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
     last = proc.stderr.strip().splitlines()[-1]
     assert proc.returncode != 0 and "Traceback" not in proc.stderr and not (tmp_path / "skip" / "summary.json").exists()
     assert last.startswith("cwm_plsm.py: error: --skip-nonfinite skipped every batch of epoch 2"), last
-    # epoch 1 trains its first batch or two before the loss overflows (which one depends on the CPU's kernels), then
-    # every batch is skipped: all of epoch 1's 7 but those, and all 7 of epoch 2, counted one by one
+    # epoch 1 trains its first batch (13 skipped on the CPUs seen so far; one more finite step would make it 12) before
+    # the loss overflows, then every batch is skipped, each logged: the log must hold every count the error line gives
+    # (it once lost the last, which the writer had not flushed before the exit)
     counts = read_scalars(tmp_path / "skip")["charts/skipped_batches"]
     assert counts == list(range(1, len(counts) + 1)) and len(counts) in (12, 13), counts
     assert f"{len(counts)} skipped in all" in last
