@@ -31,7 +31,7 @@ def run_script(data_dir):
     return run
 
 
-def check_machine(summary: dict, threads: int | None = None) -> None:
+def check_machine(summary: dict) -> None:
     """summary.json names what picks the kernels (the CPU, torch's vector ISA, threads, torch): a seed reproduces a
     run's numbers only where these match, so a user comparing numbers must be able to see them."""
     import torch
@@ -41,4 +41,4 @@ def check_machine(summary: dict, threads: int | None = None) -> None:
     assert m["cpu_capability"] == torch.backends.cpu.get_cpu_capability() and m["torch"] == torch.__version__
     assert isinstance(m["cpu"], str) and m["cpu"] and m["gpu"] is None
     assert set(m["isa"]) <= {"avx2", "avx512f", "avx512_bf16", "amx_bf16"}
-    assert m["threads"] == (threads or int(os.environ.get("OMP_NUM_THREADS", "1")))
+    assert m["threads"] == int(os.environ.get("OMP_NUM_THREADS", "1"))  # what run_script gives its subprocesses
