@@ -2,6 +2,7 @@
 
     python benchmarks/tdmpc2_speed.py                         # walker-walk, model sizes 5 and 1, fp32 and --bf16
     python benchmarks/tdmpc2_speed.py --model-sizes 5 --repeats 5 --env acrobot-swingup
+    python benchmarks/tdmpc2_speed.py --checkpoint            # checkpoint.pt size and write time, default config
 
 For --plsm and --no-plsm at each model size it prints the median wall time of one plan() (horizon 3, 512 samples
 of which 24 policy trajectories, 6 iterations) and one update() (batch 256, horizon 3), fp32 and --bf16, the
@@ -52,6 +53,36 @@ def hms(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
+def checkpoint_figures(env_name: str) -> None:
+    """Size and write time of checkpoint.pt at the default config (5M model), with the buffer of a whole default run
+    (1M env steps: 1000 episodes of 500 decisions) and without it, as tdmpc2_plsm.py writes it."""
+    import tempfile
+
+    args = T.resolve_defaults(T.Args(env=env_name))
+    domain, task = T.parse_env(env_name)
+    env = T.DMCEnv(domain, task, 1, args.action_repeat, args.episode_length)
+    model, scale = T.WorldModel(env.obs_dim, env.action_dim, args), T.RunningScale(args.tau)
+    optim, pi_optim = T.make_optimizers(model, args)
+    ep_len, episodes = args.episode_length // args.action_repeat, T.replay_capacity(args)
+    buf = T.ReplayBuffer(episodes, ep_len, env.obs_dim, env.action_dim, args.horizon, "cpu")
+    for _ in range(episodes):
+        buf.add(torch.randn(ep_len + 1, env.obs_dim), torch.rand(ep_len, env.action_dim) * 2 - 1, torch.rand(ep_len))
+    T.update(model, optim, pi_optim, scale, buf, args)  # so that both Adams hold their moments
+    state = {"args": vars(args), "model": model.state_dict(), "scale": scale.state_dict(), "optim": optim.state_dict(),
+             "pi_optim": pi_optim.state_dict(), "buffer": buf.state_dict(), "rng": T.rng_state((env, env)),
+             "global_step": args.total_timesteps, "n_updates": 0, "skipped": 0, "eval_curve": [], "eval_returns": [],
+             "train_time": 0.0}  # fmt: skip
+    with tempfile.TemporaryDirectory() as d:
+        for buffer in (True, False):
+            path = Path(d) / "checkpoint.pt"
+            t = time.perf_counter()
+            T.save_checkpoint(path, {**state, "buffer": state["buffer"] if buffer else None})
+            dt = time.perf_counter() - t
+            what = f"with the {episodes}-episode buffer" if buffer else "--no-checkpoint-buffer"
+            print(f"{env_name} checkpoint.pt, model size {args.model_size}, {what}: {path.stat().st_size / 2**20:.1f} "
+                  f"MiB, written in {dt:.2f} s")  # fmt: skip
+
+
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="walker-walk")
@@ -62,9 +93,13 @@ if __name__ == "__main__":
     p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default); on a shared, "
                    "loaded CPU 1 thread avoids OpenMP contention")  # fmt: skip
+    p.add_argument("--checkpoint", action="store_true", help="only time a checkpoint.pt write at the default config")
     cli = p.parse_args()
     if cli.threads:
         torch.set_num_threads(cli.threads)
+    if cli.checkpoint:
+        checkpoint_figures(cli.env)
+        sys.exit(0)
     device = torch.device("cuda" if torch.cuda.is_available() and not cli.cpu else "cpu")
     name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
     load = f", load average {os.getloadavg()[0]:.1f}" if hasattr(os, "getloadavg") else ""
