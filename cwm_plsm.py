@@ -457,9 +457,18 @@ class SlotTransition(nn.Module):
         B, K, D = z.shape
         a = one_hot(a, self.num_actions, z)
         a = a[:, None].expand(B, K, -1) if self.copy_action else a.view(B, K, self.slot_actions)
-        pairs = torch.cat([z[:, :, None].expand(B, K, K, D), z[:, None].expand(B, K, K, D)], dim=-1)
-        not_self = 1.0 - torch.eye(K, device=z.device, dtype=z.dtype)
-        messages = (self.edge(pairs) * not_self[None, :, :, None]).sum(dim=2)
+        # c-swm's edge list: the K (K - 1) ordered pairs (k, j != k), k-major, so that k's messages are contiguous; a
+        # K x K grid with the diagonal masked out would run the edge MLP on K pairs per sample for nothing
+        m = torch.arange(K - 1, device=z.device)
+        k = torch.arange(K, device=z.device)[:, None]
+        rows, cols = k.expand(K, K - 1).reshape(-1), (m + (m >= k)).reshape(-1)  # j = m, skipping m = k
+        last = self.edge[-1]
+        if K > 1:  # the edge MLP's last layer is affine: sum_j last(x_kj) = last(sum_j x_kj) + (K - 2) b, so the sum
+            # moves before it and that layer runs on K rows per sample, not K (K - 1): a third less edge work
+            x = self.edge[:-1](torch.cat([z[:, rows], z[:, cols]], dim=-1)).view(B, K, K - 1, -1).sum(dim=2)
+            messages = last(x) + (K - 2) * last.bias
+        else:
+            messages = z.new_zeros(B, K, last.out_features)
         x = torch.cat([z, messages, a], dim=-1)
         if self.query is None:
             return z + self.dynamics(x), None

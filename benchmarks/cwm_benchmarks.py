@@ -5,6 +5,8 @@
     python benchmarks/cwm_benchmarks.py eval       # evaluation time and peak memory at 10,000 eval episodes, flat
                                                    # models and the 9-slot C-SWM (PLSM) model
     python benchmarks/cwm_benchmarks.py checkpoint # checkpoint.pt size and write time at the default config
+    python benchmarks/cwm_benchmarks.py cswm       # the slot model's training step against a re-statement of c-swm's
+                                                   # modules as c-swm runs them, same weights, interleaved, fp32
     python benchmarks/cwm_benchmarks.py bf16       # one training step (forward, backward, Adam) fp32 against --bf16,
                                                    # interleaved in one process, medians of --repeats, paper CNN,
                                                    # small extractor and the 9-slot C-SWM, batch 512 / 1024
@@ -104,6 +106,162 @@ def bf16_rows(repeats: int) -> None:
               flush=True)  # fmt: skip
 
 
+def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> None:
+    """cwm_plsm.py's slot model (--arch slots --no-plsm, and PLSM) against a re-statement of c-swm's modules as c-swm
+    runs them, on the same weights and batch: one training step (forward, backward, Adam), interleaved, fp32."""
+    import statistics
+    import time
+
+    import torch
+    import torch.nn as nn
+    from torch.utils.flop_counter import FlopCounterMode
+
+    sys.path.insert(0, str(ROOT))
+    import cwm_plsm as C
+
+    class CswmRestated(nn.Module):
+        """c-swm's EncoderCNNSmall, EncoderMLP (fc1, fc2, ln, fc3), TransitionGNN (explicit fully connected edge list
+        of B K (K-1) edges, edge_mlp, node_mlp on [z, a, segment-sum of messages]) and contrastive_loss, written
+        again from the fact sheet (../shared/reference/cwm.md, 2.3 and 2.5)."""
+
+        def __init__(self, K, D, A, hidden=512):
+            super().__init__()
+            self.K, self.D, self.A = K, D, A
+            self.obj_extractor = nn.Sequential(nn.Conv2d(3, hidden // 16, 10, stride=10), nn.BatchNorm2d(hidden // 16),
+                                               nn.ReLU(), nn.Conv2d(hidden // 16, K, 1), nn.Sigmoid())  # fmt: skip
+            self.fc1, self.fc2 = nn.Linear(25, hidden), nn.Linear(hidden, hidden)
+            self.ln, self.fc3 = nn.LayerNorm(hidden), nn.Linear(hidden, D)
+            self.edge_mlp = C.mlp(2 * D, hidden, hidden)
+            self.node_mlp = C.mlp(D + A + hidden, D, hidden)
+            self.edge_lists = {}
+
+        def obj_encoder(self, objs):
+            h = torch.relu(self.fc1(objs.view(-1, self.K, 25)))
+            return self.fc3(torch.relu(self.ln(self.fc2(h))))
+
+        def edge_list(self, B, device):  # c-swm's _get_edge_list_fully_connected, cached per batch size
+            if B not in self.edge_lists:
+                adj = torch.ones(self.K, self.K) - torch.eye(self.K)
+                edges = adj.nonzero().repeat(B, 1)
+                offset = torch.arange(0, B * self.K, self.K)[:, None].expand(B, self.K * (self.K - 1)).reshape(-1)
+                self.edge_lists[B] = (edges + offset[:, None]).t().to(device)
+            return self.edge_lists[B]
+
+        def transition(self, states, action):
+            B = states.shape[0]
+            node_attr = states.reshape(-1, self.D)
+            row, col = self.edge_list(B, states.device)
+            edge_attr = self.edge_mlp(torch.cat([node_attr[row], node_attr[col]], dim=1))
+            action_vec = torch.zeros(B, self.A * self.K).scatter_(1, action[:, None], 1).view(-1, self.A)
+            node_attr = torch.cat([node_attr, action_vec], dim=-1)
+            agg = node_attr.new_zeros(node_attr.shape[0], edge_attr.shape[1])  # unsorted_segment_sum
+            agg.scatter_add_(0, row[:, None].expand(-1, edge_attr.shape[1]), edge_attr)
+            return self.node_mlp(torch.cat([node_attr, agg], dim=1)).view(B, self.K, self.D)
+
+        def energy(self, state, action, next_state, no_trans=False):
+            diff = state - next_state if no_trans else state + self.transition(state, action) - next_state
+            return 2.0 * diff.pow(2).sum(2).mean(1)  # 0.5 / sigma^2 with sigma = 0.5
+
+        def loss(self, obs, action, next_obs, perm):
+            state = self.obj_encoder(self.obj_extractor(obs))
+            next_state = self.obj_encoder(self.obj_extractor(next_obs))
+            pos = self.energy(state, action, next_state).mean()
+            neg = torch.relu(1.0 - self.energy(state, action, state[perm], no_trans=True)).mean()
+            return pos + neg
+
+    def load_ours_into(ref, enc, tr):
+        """c-swm's parameters from cwm_plsm's: the same layers, the node MLP's input columns reordered [z, m, a] ->
+        [z, a, m]."""
+        with torch.no_grad():
+            ref.obj_extractor.load_state_dict(enc.cnn.state_dict())
+            for mine, theirs in ((enc.mlp[0], ref.fc1), (enc.mlp[2], ref.fc2), (enc.mlp[3], ref.ln), (enc.mlp[5], ref.fc3)):
+                theirs.load_state_dict(mine.state_dict())
+            ref.edge_mlp.load_state_dict(tr.edge.state_dict())
+            ref.node_mlp.load_state_dict(tr.dynamics.state_dict())
+            D, H = ref.D, tr.edge[-1].out_features
+            w = tr.dynamics[0].weight
+            ref.node_mlp[0].weight.copy_(torch.cat([w[:, :D], w[:, D + H :], w[:, D : D + H]], 1))
+
+    def peak_gflops(dtype, n=1024, reps=20) -> float:
+        a, b = torch.randn(n, n, dtype=dtype), torch.randn(n, n, dtype=dtype)
+        for _ in range(3):
+            a @ b
+        t = time.perf_counter()
+        for _ in range(reps):
+            a @ b
+        return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
+
+    machine = C.machine(torch.device("cpu"))
+    print(f"machine: {machine}")
+    peak = peak_gflops(torch.float32)
+    print(f"fp32 matmul peak of this run (1024^2 @ 1024^2): {peak:.0f} GFLOP/s")
+    print(f"\nmedians of {repeats} interleaved steps after 2 warm-up rounds, batch {batch}, fp32")
+    print("| slots K | model | step ms | GFLOP per step | GFLOP/s (% of peak) | transitions/s | speed vs c-swm's |")
+    print("|---|---|---|---|---|---|---|")
+    for K in slot_counts:
+        A, D = 4, 2  # c-swm's action_dim is per slot: the one-hot over A K actions, viewed as (K, A)
+        obs8, nxt8 = (torch.randint(0, 256, (batch, 3, 50, 50), dtype=torch.uint8) for _ in range(2))
+        obs, nxt = obs8.float() / 255, nxt8.float() / 255  # c-swm's HDF5 holds floats in [0, 1]
+        act, perm = torch.randint(0, A * K, (batch,)), torch.randperm(batch)
+        steps, losses = {}, {}
+        for name, plsm in (("cwm_plsm slots --no-plsm", False), ("cwm_plsm slots PLSM", True)):
+            torch.manual_seed(0)
+            args = C.resolve_defaults(C.Args(env="shapes", arch="slots", num_objects=K, plsm=plsm))
+            enc, tr = C.build_model(args, (3, 50, 50), A * K, torch.device("cpu"))
+            opt = C.make_optimizer(enc, tr, args)
+
+            def ours(enc=enc, tr=tr, opt=opt, args=args):
+                terms, _, _ = C.step_losses(enc, tr, obs8, nxt8, act, perm, args, 2.0 / K)
+                opt.zero_grad(set_to_none=True)
+                loss = sum(terms.values())
+                loss.backward()
+                opt.step()
+                return loss
+
+            steps[name] = ours
+            if not plsm:
+                ref = CswmRestated(K, D, A)
+                load_ours_into(ref, enc, tr)
+                ref_opt = torch.optim.Adam(ref.parameters(), lr=args.learning_rate)
+
+                def theirs(ref=ref, ref_opt=ref_opt):
+                    loss = ref.loss(obs, act, nxt, perm)
+                    ref_opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    ref_opt.step()
+                    return loss
+
+                losses["c-swm re-stated"] = theirs().item()  # first step on the same weights: the same loss
+                losses["cwm_plsm slots --no-plsm"] = ours().item()
+                steps["c-swm re-stated"] = theirs
+        flops = {}
+        for name, fn in steps.items():
+            with FlopCounterMode(display=False) as counter:
+                fn()
+            flops[name] = counter.get_total_flops() / 1e9
+        if profile:
+            for name, fn in steps.items():
+                with torch.profiler.profile() as prof:
+                    for _ in range(3):
+                        fn()
+                print(f"\nprofile, {name}, K = {K} (3 steps):")
+                print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=12))
+        times = {name: [] for name in steps}
+        for i in range(repeats + 2):
+            for name, fn in steps.items():
+                t = time.perf_counter()
+                fn()
+                if i >= 2:
+                    times[name].append(time.perf_counter() - t)
+        med = {name: statistics.median(ts) for name, ts in times.items()}
+        for name in steps:
+            rate = flops[name] / med[name]
+            print(f"| {K} | {name} | {1e3 * med[name]:.1f} | {flops[name]:.1f} | {rate:.0f} ({100 * rate / peak:.0f}%) | "
+                  f"{batch / med[name]:.0f} | {med['c-swm re-stated'] / med[name]:.2f}x |", flush=True)  # fmt: skip
+        print(f"first-step loss on the same weights and batch, K = {K}: cwm_plsm {losses['cwm_plsm slots --no-plsm']:.6f}, "
+              f"c-swm re-stated {losses['c-swm re-stated']:.6f}")  # fmt: skip
+
+
 def python(code: str) -> list[float]:
     out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
     return [float(x) for x in out.split()]
@@ -111,14 +269,19 @@ def python(code: str) -> list[float]:
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint", "bf16"])
-    p.add_argument("--repeats", type=int, default=20, help="bf16: timed steps per precision (medians), after 2 warm-ups")
+    p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint", "bf16", "cswm"])
+    p.add_argument("--repeats", type=int, default=20, help="bf16, cswm: timed steps per variant (medians), after 2 warm-ups")
+    p.add_argument("--slots", type=int, nargs="+", default=[5, 9], help="cswm: the slot counts K (objects) to time")
+    p.add_argument("--batch-size", type=int, default=1024, help="cswm: the batch (c-swm's 1024)")
+    p.add_argument("--profile", action="store_true", help="cswm: also print torch.profiler's top ops of each model")
     a = p.parse_args()
     import torch
 
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     if a.what == "bf16":
         bf16_rows(a.repeats)
+    elif a.what == "cswm":
+        cswm_rows(a.repeats, a.slots, a.batch_size, a.profile)
     elif a.what == "datagen":
         print("| dataset | train + eval episodes | time (s) | peak RSS (GiB) | cache on disk (MiB) |\n|---|---|---|---|---|")
         for name, counts in [("shapes", "1000 x 100 + 10000 x 10"), ("cubes", "1000 x 100 + 10000 x 10"),
