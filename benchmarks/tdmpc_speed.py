@@ -3,6 +3,7 @@
     python benchmarks/tdmpc_speed.py                    # CPU (or the GPU, when there is one): fp32, --bf16, reference
     python benchmarks/tdmpc_speed.py --compile          # also the torch.compile'd forward passes
     python benchmarks/tdmpc_speed.py --env humanoid-walk
+    python benchmarks/tdmpc_speed.py --no-bf16          # fp32 and reference only (a CPU without bfloat16 units)
     python benchmarks/tdmpc_speed.py --end-to-end       # a short run: 500 seeding updates, then 100 planned steps
 
 For --plsm and --no-plsm it prints the median wall time of one plan() (full horizon 5, 512 samples + 25 policy
@@ -136,16 +137,16 @@ def interleaved(calls: dict, repeats: int, device, warmup: int = 2) -> dict:
     return {name: statistics.median(ts) for name, ts in times.items()}
 
 
-def matmul_peaks(device, repeats: int = 20, n: int = 2048) -> dict:
-    """fp32 and bf16 (autocast, as --bf16 runs) matmul FLOP/s, interleaved in this run"""
+def matmul_peaks(device, repeats: int = 20, n: int = 2048, bf16_too: bool = True) -> dict:
+    """fp32 and bf16 (autocast, as --bf16 runs) matmul FLOP/s, interleaved in this run (bf16 NaN when skipped)"""
     a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
 
     def bf16():
         with torch.autocast(device.type, dtype=torch.bfloat16):
             return a @ b
 
-    medians = interleaved({"fp32": lambda: a @ b, "bf16": bf16}, repeats, device)
-    return {k: 2 * n**3 / v for k, v in medians.items()}
+    medians = interleaved({"fp32": lambda: a @ b, **({"bf16": bf16} if bf16_too else {})}, repeats, device)
+    return {"bf16": float("nan"), **{k: 2 * n**3 / v for k, v in medians.items()}}
 
 
 def end_to_end(cli, env, device) -> None:
@@ -233,6 +234,8 @@ if __name__ == "__main__":
     p.add_argument("--repeats", type=int, default=20, help="timed repetitions per variant (medians), after 2 warm-ups")
     p.add_argument("--end-to-end", action="store_true", help="time a short run (500 seeding updates, 100 planned steps)")
     p.add_argument("--compile", action="store_true", help="also time the torch.compile'd forward passes")
+    p.add_argument("--no-bf16", action="store_true", help="skip the --bf16 rows (on a CPU without bfloat16 units, where "
+                   "bfloat16 is emulated and an order of magnitude slower)")  # fmt: skip
     p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
     p.add_argument("--checkpoint", action="store_true", help="only time a checkpoint.pt write with a full 1M-step buffer")
     cli = p.parse_args()
@@ -248,7 +251,7 @@ if __name__ == "__main__":
         end_to_end(cli, env, device)
         sys.exit()
     rows = []
-    peaks = matmul_peaks(device, cli.repeats)
+    peaks = matmul_peaks(device, cli.repeats, bf16_too=not cli.no_bf16)
     for plsm in (False, True):
         args = T.resolve_defaults(T.Args(env=cli.env, plsm=plsm))
         torch.manual_seed(0)
@@ -264,7 +267,7 @@ if __name__ == "__main__":
         batch = buf.sample(args.batch_size)
         losses = {}
         for name, loss_fn, bf16 in (("fp32", T.model_loss, False), ("step-by-step", reference_loss, False),
-                                    ("bf16", T.model_loss, True)):  # fmt: skip
+                                    ("bf16", T.model_loss, True))[: 2 if cli.no_bf16 else 3]:  # fmt: skip
             torch.manual_seed(2)
             with T.autocast(replace(args, bf16=bf16), device):
                 losses[name] = loss_fn(model, target, batch, replace(args, bf16=bf16))[0].item()
@@ -274,6 +277,8 @@ if __name__ == "__main__":
         variants = {"fp32": (args, T.estimate_value, T.model_loss, True),
                     "bf16": (replace(args, bf16=True), T.estimate_value, T.model_loss, True),
                     "reference": (args, reference_value, reference_loss, False)}  # fmt: skip
+        if cli.no_bf16:
+            del variants["bf16"]
         if cli.compile:
             variants["compiled"] = (args, torch.compile(T.estimate_value), torch.compile(T.model_loss), True)
         calls = {}
