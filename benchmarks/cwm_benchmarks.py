@@ -210,7 +210,7 @@ def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> Non
             enc, tr = C.build_model(args, (3, 50, 50), A * K, torch.device("cpu"))
             opt = C.make_optimizer(enc, tr, args)
 
-            def ours(enc=enc, tr=tr, opt=opt, args=args):
+            def ours(enc=enc, tr=tr, opt=opt, args=args, obs8=obs8, nxt8=nxt8, act=act, perm=perm, K=K):
                 terms, _, _ = C.step_losses(enc, tr, obs8, nxt8, act, perm, args, 2.0 / K)
                 opt.zero_grad(set_to_none=True)
                 loss = sum(terms.values())
@@ -224,7 +224,7 @@ def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> Non
                 load_ours_into(ref, enc, tr)
                 ref_opt = torch.optim.Adam(ref.parameters(), lr=args.learning_rate)
 
-                def theirs(ref=ref, ref_opt=ref_opt):
+                def theirs(ref=ref, ref_opt=ref_opt, obs=obs, act=act, nxt=nxt, perm=perm):
                     loss = ref.loss(obs, act, nxt, perm)
                     ref_opt.zero_grad(set_to_none=True)
                     loss.backward()
