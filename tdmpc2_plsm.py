@@ -6,6 +6,7 @@ TD-MPC2:  z = e(s),  z' = d(z, a) (ends in SimNorm)                             
 Both: reward R(z, a) and an ensemble of Qs by two-hot regression, a max-entropy policy prior, MPPI planning over z.
 """
 
+import functools
 import json
 import math
 import os
@@ -59,6 +60,9 @@ class Args:
     """skip an update whose loss is not finite (counted in charts/skipped_updates) instead of stopping the run"""
     bf16: bool = False
     """autocast the matmuls to bfloat16; weights, Adam's state, losses, targets and MPPI scores stay fp32 (default fp32)"""
+    compile: bool = False
+    """torch.compile the plan's value estimate and the update's model loss (tdmpc2's compile, on in its config); the
+    Qs' dropout inside them then draws from inductor's own generator, so the numbers differ from an eager run's"""
     progress_interval: float = 10.0
     """seconds between progress lines on the terminal (training, pretraining updates, evaluation); 0 prints them all"""
 
@@ -188,7 +192,7 @@ EVAL_FROM_CLI = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wa
                  "progress_interval")  # fmt: skip
 # arguments a resumed run may change; any other difference is refused, since it would change the run
 RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_freq", "checkpoint_buffer", "resume", "run_dir", "track",
-                     "wandb_project_name", "wandb_entity", "save_model", "capture_video", "cuda",
+                     "wandb_project_name", "wandb_entity", "save_model", "capture_video", "cuda", "compile",
                      "progress_interval")  # fmt: skip
 
 
@@ -397,6 +401,28 @@ def soft_ce(logits: torch.Tensor, target: torch.Tensor, args: Args) -> torch.Ten
     return -(two_hot(target, args) * F.log_softmax(logits, -1)).sum(-1, keepdim=True)
 
 
+class Mish(torch.autograd.Function):
+    """tdmpc2's Mish, x tanh(softplus(x)), with one exp: for u = e^x, tanh(log(1 + u)) = n / (n + 2), n = u (u + 2).
+    torch's F.mish spends three transcendentals (exp, log1p, tanh), and Mish was 40% of a size-1 plan. As accurate in
+    float32: against float64 over [-100, 100] both err by at most 3.8e-6 relative, and the gradients by 1.3e-6 (F.mish
+    9.7e-7) absolute. The backward recomputes u from x: d/dx = t + x (1 - t^2) u / (1 + u), t = n / (n + 2)."""
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x)
+        u = torch.exp(x.clamp(max=20.0))  # beyond 20, t = 1 in float32, and e^x would overflow n
+        n = u * (u + 2)
+        return x * (n / (n + 2))
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> torch.Tensor:
+        (x,) = ctx.saved_tensors
+        u = x.clamp(max=20.0).exp_()
+        sigmoid = u / (u + 1)
+        t = u.mul_(u + 2).div_(u + 2)  # in place: n = u (u + 2), then t = n / (n + 2)
+        return torch.addcmul(torch.ones_like(t), t, t, value=-1).mul_(x).mul_(sigmoid).add_(t).mul_(grad)
+
+
 def simnorm(x: torch.Tensor, group: int) -> torch.Tensor:
     """tdmpc2's SimNorm: a softmax over each group of `group` entries, so z lies on a product of simplices"""
     return F.softmax(x.unflatten(-1, (-1, group)), -1).flatten(-2)
@@ -412,7 +438,7 @@ class NormedLinear(nn.Linear):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.ln(super().forward(x))
-        return simnorm(x, self.simnorm_dim) if self.simnorm_dim else F.mish(x)
+        return simnorm(x, self.simnorm_dim) if self.simnorm_dim else Mish.apply(x)
 
 
 def mlp(inp: int, hidden: list[int], out: int, simnorm_dim: int = 0) -> nn.Sequential:
@@ -446,7 +472,7 @@ class QEnsemble(nn.Module):
             y = torch.baddbmm(pick(self.b[i]), y, pick(self.w[i]))
             if i < 2:
                 y = F.dropout(y, self.dropout, True) if (i == 0 and dropout and self.dropout) else y
-                y = F.mish(F.layer_norm(y, y.shape[-1:]) * pick(self.ln_w[i]) + pick(self.ln_b[i]))
+                y = Mish.apply(F.layer_norm(y, y.shape[-1:]) * pick(self.ln_w[i]) + pick(self.ln_b[i]))
         return y
 
 
@@ -511,6 +537,8 @@ class WorldModel(nn.Module):
         if kind == "all":
             return net(x.flatten(0, -2), None, dropout).unflatten(1, x.shape[:-1]).to(z.dtype)
         idx = torch.randperm(self.args.num_q, device=z.device)[:2]
+        if self.args.num_q == 2:  # both, in either order, which min and mean ignore; and --compile: inductor crashes on
+            idx = None  # w[randperm(2)] (torch 2.13, its randperm-index pattern)
         q = two_hot_inv(net(x.flatten(0, -2), idx, dropout).to(z.dtype), self.args).unflatten(1, x.shape[:-1])
         return q.min(0).values if kind == "min" else q.sum(0) / 2
 
@@ -870,6 +898,9 @@ if __name__ == "__main__":
 
     model = WorldModel(env.obs_dim, env.action_dim, args).to(device)
     scale = RunningScale(args.tau).to(device)
+    plan_fn, loss_fn = plan, model_loss
+    if args.compile:  # the loops of small matmuls and element-wise ops (Mish, SimNorm, two-hot) that inductor can fuse
+        plan_fn, loss_fn = functools.partial(plan, value_fn=torch.compile(estimate_value)), torch.compile(model_loss)
     name = "TD-MPC2 + PLSM" if args.plsm else "TD-MPC2"
     n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("_target_Qs"))
     print(f"{name} on {args.env}: obs {env.obs_dim}, actions {env.action_dim}, action repeat {AR}, discount "
@@ -881,7 +912,7 @@ if __name__ == "__main__":
         model.load_state_dict(saved["model"])
         global_step = saved["global_step"]
         video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-        returns = evaluate(model, eval_env, args, device, plan, video, progress)
+        returns = evaluate(model, eval_env, args, device, plan_fn, video, progress)
         eval_curve, skipped = [[global_step, float(np.mean(returns))]], 0
     else:
         optim, pi_optim = make_optimizers(model, args)
@@ -907,7 +938,7 @@ if __name__ == "__main__":
             while not done:
                 i = global_step // AR  # the decision's index in the run
                 if i > seed_steps:
-                    action, mean, stats = plan(model, obs, mean, args, False)
+                    action, mean, stats = plan_fn(model, obs, mean, args, False)
                     plan_stats.append(stats)
                 else:
                     action = torch.empty(env.action_dim, device=device).uniform_(-1, 1)
@@ -920,7 +951,7 @@ if __name__ == "__main__":
                 if i >= seed_steps:
                     num_updates, phase_start = seed_steps if i == seed_steps else 1, time.time()
                     for k in range(num_updates):
-                        stats = update(model, optim, pi_optim, scale, buffer, args)
+                        stats = update(model, optim, pi_optim, scale, buffer, args, loss_fn)
                         n_updates += 1
                         if stats is None:
                             skipped += 1
@@ -963,7 +994,7 @@ if __name__ == "__main__":
                 global_step >= args.total_timesteps
             ):
                 video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-                returns = evaluate(model, eval_env, args, device, plan, video, progress)
+                returns = evaluate(model, eval_env, args, device, plan_fn, video, progress)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
                 print(f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "

@@ -3,6 +3,7 @@
     python benchmarks/tdmpc2_speed.py                         # walker-walk, model sizes 5 and 1, fp32 and --bf16
     python benchmarks/tdmpc2_speed.py --model-sizes 5 --repeats 5 --env acrobot-swingup
     python benchmarks/tdmpc2_speed.py --checkpoint            # checkpoint.pt size and write time, default config
+    python benchmarks/tdmpc2_speed.py --no-bf16 --compile     # fp32 eager against --compile (no bf16 units here)
 
 For --plsm and --no-plsm at each model size it prints the median wall time of one plan() (horizon 3, 512 samples
 of which 24 policy trajectories, 6 iterations) and one update() (batch 256, horizon 3), fp32 and --bf16, the
@@ -94,6 +95,9 @@ if __name__ == "__main__":
     p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default); on a shared, "
                    "loaded CPU 1 thread avoids OpenMP contention")  # fmt: skip
     p.add_argument("--checkpoint", action="store_true", help="only time a checkpoint.pt write at the default config")
+    p.add_argument("--compile", action="store_true", help="also time --compile (torch.compile'd value estimate and loss)")
+    p.add_argument("--no-bf16", action="store_true", help="skip the --bf16 rows (emulated, so slow, on a CPU without "
+                   "bfloat16 units)")  # fmt: skip
     cli = p.parse_args()
     if cli.threads:
         torch.set_num_threads(cli.threads)
@@ -118,24 +122,32 @@ if __name__ == "__main__":
                 buf.add(torch.randn(501, env.obs_dim, device=device), torch.rand(500, env.action_dim, device=device) * 2 - 1,
                         torch.rand(500, device=device))  # fmt: skip
             obs = torch.randn(env.obs_dim, device=device)
-            calls = {}
-            for precision, a in (("fp32", args), ("bf16", replace(args, bf16=True))):
+            calls, variants = {}, {"fp32": (args, T.estimate_value, T.model_loss)}
+            if not cli.no_bf16:
+                variants["bf16"] = (replace(args, bf16=True), T.estimate_value, T.model_loss)
+            if cli.compile:
+                variants["compiled"] = (args, torch.compile(T.estimate_value), torch.compile(T.model_loss))
+            for precision, (a, value_fn, loss_fn) in variants.items():
                 optim, pi_optim = T.make_optimizers(model, a)
                 scale = T.RunningScale(a.tau).to(device)
-                calls[f"{precision} plan"] = functools.partial(T.plan, model, obs, None, a, False)
-                calls[f"{precision} update"] = functools.partial(T.update, model, optim, pi_optim, scale, buf, a)
+                calls[f"{precision} plan"] = functools.partial(T.plan, model, obs, None, a, False, value_fn)
+                calls[f"{precision} update"] = functools.partial(T.update, model, optim, pi_optim, scale, buf, a, loss_fn)
             medians = interleaved(calls, cli.repeats, device)
             n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("_target"))
-            for precision in ("fp32", "bf16"):
+            for precision in variants:
                 rows.append((size, n_params, plsm, precision, medians[f"{precision} plan"], medians[f"{precision} update"],
                              args))  # fmt: skip
     print(f"\nmedians of {cli.repeats} interleaved repetitions after 2 warm-up rounds ({cli.env}, action repeat 2)")
     print(f"| model size | parameters | variant | precision | plan ms | update ms | (plan + update) per env step ms | "
-          f"{cli.total_timesteps // 1000}k env steps, training | one evaluation (10 episodes) |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+          f"{cli.total_timesteps // 1000}k env steps, training | one evaluation (10 episodes) | "
+          "plan, update speed vs fp32 |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    base = {(size, plsm): (tp, tu) for size, _, plsm, precision, tp, tu, _ in rows if precision == "fp32"}
     for size, n_params, plsm, precision, tp, tu, args in rows:
         decisions, seed = args.total_timesteps // 2, args.learning_starts // 2
         train = seed * tu + (decisions - seed) * (tp + tu)  # random seed steps, then one update per seed decision
         evaluation = 10 * 500 * tp
+        bp, bu = base[(size, plsm)]
         print(f"| {size} | {n_params / 1e6:.2f}M | {'plsm' if plsm else 'tdmpc2'} | {precision} | {1e3 * tp:.1f} | "
-              f"{1e3 * tu:.1f} | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | {hms(evaluation)} |")  # fmt: skip
+              f"{1e3 * tu:.1f} | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | {hms(evaluation)} | "
+              f"{bp / tp:.2f}x, {bu / tu:.2f}x |")  # fmt: skip

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -141,6 +142,22 @@ def test_min_and_avg_of_two_random_qs():
     assert set(bootstrap.unique().tolist()) <= {1.0, 2.0, 3.0, 4.0}  # the TD target: min of 2 random target Qs
 
 
+def test_mish_matches_torchs():
+    """The one-exp Mish against F.mish and float64, values and gradients, from deep negatives to past the clamp"""
+    x = torch.cat([torch.linspace(-100, 100, 20001), torch.tensor([-1e4, -88.0, 19.99, 20.0, 20.01, 1e4])])
+    x64 = x.double().requires_grad_()
+    ref = F.mish(x64)
+    (ref_grad,) = torch.autograd.grad(ref.sum(), x64)
+    x32 = x.clone().requires_grad_()
+    y = T.Mish.apply(x32)
+    (grad,) = torch.autograd.grad(y.sum(), x32)
+    assert y.dtype == grad.dtype == torch.float32 and torch.isfinite(y).all() and torch.isfinite(grad).all()
+    torch.testing.assert_close(y.double(), ref.detach(), rtol=4e-6, atol=1e-30)
+    torch.testing.assert_close(grad.double(), ref_grad, rtol=0, atol=2e-6)
+    torch.testing.assert_close(y, F.mish(x), rtol=4e-6, atol=1e-30)
+    assert torch.autograd.gradcheck(T.Mish.apply, (torch.randn(64, dtype=torch.float64, requires_grad=True) * 5,))
+
+
 def test_simnorm_and_the_policy():
     x = torch.randn(3, 24) * 5
     s = T.simnorm(x, 8)
@@ -226,6 +243,21 @@ def test_update_changes_the_model_and_skips_nonfinite():
     bad = T.update(model, optim, pi_optim, scale, buf, replace(args, skip_nonfinite=False))
     with pytest.raises(SystemExit, match=r"non-finite (reward_loss|value_loss) at update 3 "):
         T.episode_means([stats, stats, stats, bad], 4, 400, False)
+
+
+def test_compiled_q_matches_eager_with_two_qs():
+    """--compile with --num-q 2, where the 2 random Qs are the whole ensemble: indexing them by a randperm crashed
+    inductor (torch 2.13), so they are used as they are. The compiled mean of the pair equals eager's. (Only
+    the Q is compiled here: compiling the whole value estimate or loss costs 40 s to minutes on this CI's CPU.)"""
+    args = tiny_args(num_q=2)
+    torch.manual_seed(0)
+    model = T.WorldModel(5, 1, args)
+    for w in model._Qs.w:  # tdmpc2 zeroes the last layer: give it weights, so that the two Qs differ
+        torch.nn.init.normal_(w)
+    z, a = T.simnorm(torch.randn(16, 16), 8), torch.rand(16, 1) * 2 - 1
+    eager = model.Q(z, a, "avg")
+    assert eager.shape == (16, 1) and not torch.equal(eager, model.Q(z, a, "min"))
+    torch.testing.assert_close(torch.compile(model.Q)(z, a, "avg"), eager, rtol=1e-4, atol=1e-5)
 
 
 def test_bf16_keeps_the_loss_and_fp32_state():
