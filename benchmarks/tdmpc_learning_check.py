@@ -1,4 +1,5 @@
-"""The CPU learning check of tdmpc_plsm.py: plot runs' eval curves against the reference's; prints the points.
+"""The CPU learning checks of tdmpc_plsm.py and tdmpc2_plsm.py: plot runs' eval curves against the reference's;
+prints the points.
 
     python tdmpc_plsm.py --env cartpole-swingup --total-timesteps 100000 --eval-freq 20000 --eval-episodes 5 \\
         --checkpoint-freq 20000 --run-dir runs/learn_cartpole_plsm        # about 1.5 h on 2 idle cores
@@ -7,9 +8,12 @@
     python benchmarks/tdmpc_learning_check.py runs/learn_cartpole_plsm runs/learn_cartpole_tdmpc \\
         --out docs/img/tdmpc_cartpole_check.png
 
-It reads each run's summary.json, or its checkpoint.pt while the run is still going. The reference curve is
-nicklashansen/tdmpc's v1 results CSV for cartpole-swingup (mean over 5 seeds, 10 eval episodes; fact sheet
-"Reference learning curves").
+    python benchmarks/tdmpc_learning_check.py runs/walker_plsm runs/walker_tdmpc2 --out docs/img/tdmpc2_walker_check.png
+
+It reads each run's summary.json, or its checkpoint.pt while the run is still going. The reference curves: for
+tdmpc_plsm.py nicklashansen/tdmpc's v1 results CSV for cartpole-swingup (mean over 5 seeds, 10 eval episodes; fact
+sheet "Reference learning curves"); for tdmpc2_plsm.py the 100k-step point of nicklashansen/tdmpc2's walker-walk CSV
+(mean of its 3 seeds, 947.7, 966.7 and 971.3, for the 5M model).
 """
 
 import argparse
@@ -22,20 +26,30 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import torch  # noqa: E402
 
-REFERENCE = {"cartpole-swingup": [(20_000, 98), (40_000, 574), (60_000, 825), (100_000, 859), (200_000, 873)]}
+REFERENCE = {  # (model, env): (label, points)
+    ("TD-MPC", "cartpole-swingup"): (
+        "TD-MPC v1 CSV, 5 seeds",
+        [(20_000, 98), (40_000, 574), (60_000, 825), (100_000, 859), (200_000, 873)],
+    ),
+    ("TD-MPC2", "walker-walk"): ("TD-MPC2 CSV, 5M model, 3 seeds", [(100_000, 962)]),
+}
 
 
-def read_run(run_dir: Path) -> tuple[list, str, str]:
-    """(eval curve, env, label) of a finished or running tdmpc_plsm.py run."""
+def read_run(run_dir: Path) -> tuple[list, str, str, str]:
+    """(eval curve, env, model, label) of a finished or running tdmpc_plsm.py or tdmpc2_plsm.py run."""
     if (run_dir / "summary.json").exists():
         s = json.loads((run_dir / "summary.json").read_text())
-        curve, env, plsm = s["eval_curve"], s["env"], s["plsm"]
+        curve, args = s["eval_curve"], s["args"]
     elif (run_dir / "checkpoint.pt").exists():
         ckpt = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
-        curve, env, plsm = ckpt["eval_curve"], ckpt["args"]["env"], ckpt["args"]["plsm"]
+        curve, args = ckpt["eval_curve"], ckpt["args"]
     else:
         raise SystemExit(f"error: {run_dir} holds neither summary.json nor checkpoint.pt")
-    return [(int(s), float(r)) for s, r in curve], env, "TD-MPC + PLSM (ours)" if plsm else "TD-MPC (ours)"
+    model = "TD-MPC2" if "model_size" in args else "TD-MPC"  # only tdmpc2_plsm.py has --model-size
+    label = f"{model} + PLSM (ours)" if args["plsm"] else f"{model} (ours)"
+    if model == "TD-MPC2":
+        label += f", size {args['model_size']}"
+    return [(int(s), float(r)) for s, r in curve], args["env"], model, label
 
 
 if __name__ == "__main__":
@@ -44,24 +58,26 @@ if __name__ == "__main__":
     p.add_argument("--out", type=Path, default=None, help="the PNG (default: {first run_dir}/learning_check.png)")
     a = p.parse_args()
     runs = [read_run(d) for d in a.run_dirs]
-    envs = {env for _, env, _ in runs}
-    if len(envs) > 1:
-        raise SystemExit(f"error: the runs are of different envs: {sorted(envs)}")
-    env = envs.pop()
-    ref = dict(REFERENCE.get(env, []))
-    steps = sorted({s for curve, _, _ in runs for s, _ in curve})
-    print("| env steps | " + " | ".join(label for _, _, label in runs) + " | reference TD-MPC (v1, 5 seeds) |")
+    kinds = {(model, env) for _, env, model, _ in runs}
+    if len(kinds) > 1:
+        raise SystemExit(f"error: the runs are of different scripts or envs: {sorted(kinds)}")
+    model, env = kinds.pop()
+    ref_label, ref = REFERENCE.get((model, env), ("reference", []))
+    ref = dict(ref)
+    steps = sorted({s for curve, *_ in runs for s, _ in curve})
+    print("| env steps | " + " | ".join(label for *_, label in runs) + f" | {ref_label} |")
     print("|---" * (len(runs) + 2) + "|")
     for step in steps:
-        cells = [f"{dict(curve)[step]:.1f}" if step in dict(curve) else "" for curve, _, _ in runs]
+        cells = [f"{dict(curve)[step]:.1f}" if step in dict(curve) else "" for curve, *_ in runs]
         print(f"| {step} | " + " | ".join(cells) + f" | {ref.get(step, '')} |")
     fig, ax = plt.subplots(figsize=(5.5, 3.5))
-    for curve, _, label in runs:
-        ax.plot(*zip(*curve), marker="o", label=f"{label}, 1 seed")
+    for curve, *_, label in runs:
+        if curve:
+            ax.plot(*zip(*curve), marker="o", label=f"{label}, 1 seed")
     if ref:
-        last = max(max(steps), 100_000)
+        last = max(max(steps, default=0), 100_000)
         ax.plot(*zip(*[(s, r) for s, r in ref.items() if s <= last]), marker="s", ls="--", color="gray",
-                label="TD-MPC v1 CSV, 5 seeds")  # fmt: skip
+                label=ref_label)  # fmt: skip
     ax.set(xlabel="env steps", ylabel="eval return", title=env)
     ax.grid(alpha=0.3)
     ax.legend()

@@ -361,6 +361,16 @@ def test_smoke_plsm(plsm_run):
     assert (plsm_run / "eval_curve.png").stat().st_size > 0
 
 
+def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
+    out = tmp_path / "check.png"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(plsm_run),
+                           "--out", str(out)], capture_output=True, text=True, check=True)  # fmt: skip
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "| env steps | TD-MPC2 + PLSM (ours), size 5 | reference |"  # no reference for cartpole
+    curve = json.loads((plsm_run / "summary.json").read_text())["eval_curve"]
+    assert lines[2:4] == [f"| {step} | {ret:.1f} |  |" for step, ret in curve] and out.stat().st_size > 0
+
+
 def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
     run_dir = tmp_path / "killed"
     flags = [*TINY, "--run-dir", str(run_dir), "--checkpoint-freq", "200"]
