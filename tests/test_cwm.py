@@ -611,7 +611,7 @@ def test_slots_keep_the_lowest_loss_model_through_resume_and_save(run_script, tm
 
 @pytest.mark.parametrize("arch", ["flat", "slots"])
 def test_bf16_keeps_the_loss_and_fp32_state(arch):
-    """--bf16 autocasts the encoder's and transition's matmuls only: on a fixed batch the total loss moves by < 2%,
+    """--bf16 autocasts the encoder's and transition's matmuls only: on a fixed batch the total loss moves by < 1%,
     every loss term and latent comes back fp32, and the weights, gradients, BatchNorm statistics and Adam's state
     stay fp32 after a step."""
     obs, next_obs = (torch.randint(0, 256, (32, 3, 50, 50), dtype=torch.uint8) for _ in range(2))
@@ -627,7 +627,7 @@ def test_bf16_keeps_the_loss_and_fp32_state(arch):
         losses[bf16] = loss = sum(terms.values())
         loss.backward()
         optimizer.step()
-    assert abs(losses[True] / losses[False] - 1) < 0.02, (losses[True].item(), losses[False].item())
+    assert abs(losses[True] / losses[False] - 1) < 0.01, (losses[True].item(), losses[False].item())
     assert losses[True] != losses[False]  # the matmuls did run in bfloat16
     tensors = [*encoder.parameters(), *transition.parameters(), *encoder.buffers()]
     assert all(t.dtype == torch.float32 for t in tensors if t.dtype != torch.long)

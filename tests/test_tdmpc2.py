@@ -275,7 +275,7 @@ def test_bf16_keeps_the_loss_and_fp32_state():
             total, stats, zs, terms = T.model_loss(model, batch, replace(args, bf16=bf16))
         assert all(t.dtype == torch.float32 for t in (total, zs, *terms.values()))
         losses[bf16] = total
-    assert abs(losses[True] / losses[False] - 1) < 0.02 and losses[True] != losses[False]
+    assert abs(losses[True] / losses[False] - 1) < 0.01 and losses[True] != losses[False]  # 1.1e-4 seen
     bf_args = replace(args, bf16=True)
     optim, pi_optim = T.make_optimizers(model, bf_args)
     stats = T.update(model, optim, pi_optim, T.RunningScale(0.01), buf, bf_args)
