@@ -188,9 +188,10 @@ MODEL_SIZE = {
 # what --eval-only reads from the command line; everything else comes from the checkpoint, so it plans as the run did
 EVAL_FROM_CLI = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wandb_project_name", "wandb_entity",
                  "capture_video", "run_dir", "save_model", "eval_only", "checkpoint", "checkpoint_freq",
-                 "checkpoint_buffer", "resume", "skip_nonfinite", "episode_length", "eval_episodes",
+                 "checkpoint_buffer", "resume", "skip_nonfinite", "episode_length", "eval_episodes", "compile",
                  "progress_interval")  # fmt: skip
-# arguments a resumed run may change; any other difference is refused, since it would change the run
+# arguments a resumed run may change; any other difference is refused, since it would change the run (--compile
+# changes only the random draws inside the compiled functions: such a resume is not bit-identical, but the same model)
 RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_freq", "checkpoint_buffer", "resume", "run_dir", "track",
                      "wandb_project_name", "wandb_entity", "save_model", "capture_video", "cuda", "compile",
                      "progress_interval")  # fmt: skip
@@ -404,8 +405,9 @@ def soft_ce(logits: torch.Tensor, target: torch.Tensor, args: Args) -> torch.Ten
 class Mish(torch.autograd.Function):
     """tdmpc2's Mish, x tanh(softplus(x)), with one exp: for u = e^x, tanh(log(1 + u)) = n / (n + 2), n = u (u + 2).
     torch's F.mish spends three transcendentals (exp, log1p, tanh), and Mish was 40% of a size-1 plan. As accurate in
-    float32: against float64 over [-100, 100] both err by at most 3.8e-6 relative, and the gradients by 1.3e-6 (F.mish
-    9.7e-7) absolute. The backward recomputes u from x: d/dx = t + x (1 - t^2) u / (1 + u), t = n / (n + 2)."""
+    float32: on float32 inputs in [-100, 100], against float64, 2.2e-7 relative (F.mish 1.7e-7) where |mish| > 1e-30,
+    and the gradients within 1.3e-6 (F.mish 9.7e-7) absolute. The backward recomputes u from x:
+    d/dx = t + x (1 - t^2) u / (1 + u), t = n / (n + 2)."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:

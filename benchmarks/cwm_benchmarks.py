@@ -109,6 +109,7 @@ def bf16_rows(repeats: int) -> None:
 def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> None:
     """cwm_plsm.py's slot model (--arch slots --no-plsm, and PLSM) against a re-statement of c-swm's modules as c-swm
     runs them, on the same weights and batch: one training step (forward, backward, Adam), interleaved, fp32."""
+    import math
     import statistics
     import time
 
@@ -233,6 +234,8 @@ def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> Non
 
                 losses["c-swm re-stated"] = theirs().item()  # first step on the same weights: the same loss
                 losses["cwm_plsm slots --no-plsm"] = ours().item()
+                if not math.isclose(*losses.values(), rel_tol=1e-5):  # a wrong weight mapping: no table to print
+                    raise SystemExit(f"error: the two models' first-step losses differ: {losses}")
                 steps["c-swm re-stated"] = theirs
         flops = {}
         for name, fn in steps.items():

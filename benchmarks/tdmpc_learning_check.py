@@ -47,8 +47,8 @@ def read_run(run_dir: Path) -> tuple[list, str, str, str]:
         raise SystemExit(f"error: {run_dir} holds neither summary.json nor checkpoint.pt")
     model = "TD-MPC2" if "model_size" in args else "TD-MPC"  # only tdmpc2_plsm.py has --model-size
     label = f"{model} + PLSM (ours)" if args["plsm"] else f"{model} (ours)"
-    if model == "TD-MPC2":
-        label += f", size {args['model_size']}"
+    if model == "TD-MPC2":  # the widths, not --model-size, which explicit --mlp-dim / --latent-dim override
+        label += f", mlp {args['mlp_dim']}, latent {args['latent_dim']}"
     return [(int(s), float(r)) for s, r in curve], args["env"], model, label
 
 

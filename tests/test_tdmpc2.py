@@ -152,9 +152,9 @@ def test_mish_matches_torchs():
     y = T.Mish.apply(x32)
     (grad,) = torch.autograd.grad(y.sum(), x32)
     assert y.dtype == grad.dtype == torch.float32 and torch.isfinite(y).all() and torch.isfinite(grad).all()
-    torch.testing.assert_close(y.double(), ref.detach(), rtol=4e-6, atol=1e-30)
+    torch.testing.assert_close(y.double(), ref.detach(), rtol=5e-7, atol=1e-30)  # 2.2e-7 seen
     torch.testing.assert_close(grad.double(), ref_grad, rtol=0, atol=2e-6)
-    torch.testing.assert_close(y, F.mish(x), rtol=4e-6, atol=1e-30)
+    torch.testing.assert_close(y, F.mish(x), rtol=5e-7, atol=1e-30)
     assert torch.autograd.gradcheck(T.Mish.apply, (torch.randn(64, dtype=torch.float64, requires_grad=True) * 5,))
 
 
@@ -257,6 +257,9 @@ def test_compiled_q_matches_eager_with_two_qs():
     z, a = T.simnorm(torch.randn(16, 16), 8), torch.rand(16, 1) * 2 - 1
     eager = model.Q(z, a, "avg")
     assert eager.shape == (16, 1) and not torch.equal(eager, model.Q(z, a, "min"))
+    both = T.two_hot_inv(model.Q(z, a, "all"), args)  # (2, 16, 1): the pair is the whole ensemble
+    torch.testing.assert_close(eager, both.mean(0))
+    torch.testing.assert_close(model.Q(z, a, "min"), both.min(0).values)
     torch.testing.assert_close(torch.compile(model.Q)(z, a, "avg"), eager, rtol=1e-4, atol=1e-5)
 
 
@@ -366,7 +369,7 @@ def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(plsm_run),
                            "--out", str(out)], capture_output=True, text=True, check=True)  # fmt: skip
     lines = proc.stdout.splitlines()
-    assert lines[0] == "| env steps | TD-MPC2 + PLSM (ours), size 5 | reference |"  # no reference for cartpole
+    assert lines[0] == "| env steps | TD-MPC2 + PLSM (ours), mlp 32, latent 16 | reference |"  # none for cartpole
     curve = json.loads((plsm_run / "summary.json").read_text())["eval_curve"]
     assert lines[2:4] == [f"| {step} | {ret:.1f} |  |" for step, ret in curve] and out.stat().st_size > 0
 
