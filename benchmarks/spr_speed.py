@@ -35,28 +35,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from timing import interleaved  # noqa: E402
+
 import spr_plsm as S  # noqa: E402
-
-
-def timed(fn, device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t = time.perf_counter()
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return time.perf_counter() - t
-
-
-def interleaved(calls: dict, repeats: int, device, warmup: int = 2) -> dict:
-    """{name: fn} -> {name: [seconds per timed round]}, the calls taking turns (A, B, A, B, ...)"""
-    times = {name: [] for name in calls}
-    for i in range(warmup + repeats):
-        for name, fn in calls.items():
-            t = timed(fn, device)
-            if i >= warmup:
-                times[name].append(t)
-    return times
 
 
 def peaks(device, repeats: int) -> dict:

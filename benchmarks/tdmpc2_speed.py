@@ -7,7 +7,9 @@
 
 For --plsm and --no-plsm at each model size it prints the median wall time of one plan() (horizon 3, 512 samples
 of which 24 policy trajectories, 6 iterations) and one update() (batch 256, horizon 3), fp32 and --bf16, the
-variants taking turns (A, B, A, B, ...) on the same weights so that the host's drift hits all alike. From the medians
+variants taking turns (A, B, A, B, ...) on the same weights so that the host's drift hits all alike, and the achieved
+FLOP/s (matmul FLOPs of one plan and one update, counted by torch.utils.flop_counter) as a % of the fp32 or bf16 matmul
+peak (2048^2 @ 2048^2) measured in the same run, each against its own precision's peak. From the medians
 it projects one run of --total-timesteps env steps as tdmpc2_plsm.py runs it: seed decisions of random actions, one
 update per seed decision at the end of seeding, then one plan and one update per decision; evaluation is given
 apart (one plan per eval decision, 10 episodes of 500 decisions each).
@@ -16,49 +18,34 @@ apart (one plan per eval decision, 10 episodes of 500 decisions each).
 import argparse
 import functools
 import os
-import statistics
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
 import torch
+from torch.utils.flop_counter import FlopCounterMode
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from timing import checkpoint_write_figures, interleaved, matmul_peaks, medians  # noqa: E402
+
 import tdmpc2_plsm as T  # noqa: E402
-
-
-def timed(fn, device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t = time.perf_counter()
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return time.perf_counter() - t
-
-
-def interleaved(calls: dict, repeats: int, device, warmup: int = 2) -> dict:
-    """{name: fn} -> {name: median seconds}, the calls taking turns after `warmup` rounds"""
-    times = {name: [] for name in calls}
-    for i in range(warmup + repeats):
-        for name, fn in calls.items():
-            t = timed(fn, device)
-            if i >= warmup:
-                times[name].append(t)
-    return {name: statistics.median(ts) for name, ts in times.items()}
 
 
 def hms(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
+def flops(fn) -> int:
+    """the matmul FLOPs of one fn() (forward and backward), as torch's FlopCounterMode counts them"""
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return counter.get_total_flops()
+
+
 def checkpoint_figures(env_name: str) -> None:
     """Size and write time of checkpoint.pt at the default config (5M model), with the buffer of a whole default run
     (1M env steps: 1000 episodes of 500 decisions) and without it, as tdmpc2_plsm.py writes it."""
-    import tempfile
-
     args = T.resolve_defaults(T.Args(env=env_name))
     domain, task = T.parse_env(env_name)
     env = T.DMCEnv(domain, task, 1, args.action_repeat, args.episode_length)
@@ -73,22 +60,14 @@ def checkpoint_figures(env_name: str) -> None:
              "pi_optim": pi_optim.state_dict(), "buffer": buf.state_dict(), "rng": T.rng_state((env, env)),
              "global_step": args.total_timesteps, "n_updates": 0, "skipped": 0, "eval_curve": [], "eval_returns": [],
              "train_time": 0.0}  # fmt: skip
-    with tempfile.TemporaryDirectory() as d:
-        for buffer in (True, False):
-            path = Path(d) / "checkpoint.pt"
-            t = time.perf_counter()
-            T.save_checkpoint(path, {**state, "buffer": state["buffer"] if buffer else None})
-            dt = time.perf_counter() - t
-            what = f"with the {episodes}-episode buffer" if buffer else "--no-checkpoint-buffer"
-            print(f"{env_name} checkpoint.pt, model size {args.model_size}, {what}: {path.stat().st_size / 2**20:.1f} "
-                  f"MiB, written in {dt:.2f} s")  # fmt: skip
+    checkpoint_write_figures(T.save_checkpoint, state, f"{env_name} (model size {args.model_size})", episodes)
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="walker-walk")
     p.add_argument("--model-sizes", type=int, nargs="+", default=[5, 1])
-    p.add_argument("--repeats", type=int, default=10, help="timed repetitions per variant (medians), after 2 warm-ups")
+    p.add_argument("--repeats", type=int, default=20, help="timed repetitions per variant (medians), after 2 warm-ups")
     p.add_argument("--total-timesteps", type=int, default=100_000, help="env steps of the projected run")
     p.add_argument("--no-plsm-too", action=argparse.BooleanOptionalAction, default=True, help="also time --no-plsm")
     p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
@@ -110,6 +89,7 @@ if __name__ == "__main__":
     print(f"device: {name}; torch {torch.__version__}{load}")
     domain, task = T.parse_env(cli.env)
     env = T.DMCEnv(domain, task, 1, 2, 1000)
+    peaks = matmul_peaks(device, cli.repeats, bf16_too=not cli.no_bf16)
     rows = []
     for size in cli.model_sizes:
         for plsm in (True, False) if cli.no_plsm_too else (True,):
@@ -132,22 +112,28 @@ if __name__ == "__main__":
                 scale = T.RunningScale(a.tau).to(device)
                 calls[f"{precision} plan"] = functools.partial(T.plan, model, obs, None, a, False, value_fn)
                 calls[f"{precision} update"] = functools.partial(T.update, model, optim, pi_optim, scale, buf, a, loss_fn)
-            medians = interleaved(calls, cli.repeats, device)
+            med = medians(interleaved(calls, cli.repeats, device))
+            counted = flops(calls["fp32 plan"]), flops(calls["fp32 update"])  # the same matmuls in every variant
             n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("_target"))
             for precision in variants:
-                rows.append((size, n_params, plsm, precision, medians[f"{precision} plan"], medians[f"{precision} update"],
-                             args))  # fmt: skip
-    print(f"\nmedians of {cli.repeats} interleaved repetitions after 2 warm-up rounds ({cli.env}, action repeat 2)")
-    print(f"| model size | parameters | variant | precision | plan ms | update ms | (plan + update) per env step ms | "
-          f"{cli.total_timesteps // 1000}k env steps, training | one evaluation (10 episodes) | "
-          "plan, update speed vs fp32 |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    base = {(size, plsm): (tp, tu) for size, _, plsm, precision, tp, tu, _ in rows if precision == "fp32"}
-    for size, n_params, plsm, precision, tp, tu, args in rows:
+                rows.append((size, n_params, plsm, precision, med[f"{precision} plan"], med[f"{precision} update"],
+                             args, counted))  # fmt: skip
+    print(f"\nmatmul peaks (2048^2 @ 2048^2, medians of {cli.repeats}, interleaved): fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
+          f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
+    print(f"medians of {cli.repeats} interleaved repetitions after 2 warm-up rounds ({cli.env}, action repeat 2); "
+          "GFLOP/s as a % of the variant's precision's peak")  # fmt: skip
+    print(f"| model size | parameters | variant | precision | plan ms | plan GFLOP/s (% peak) | update ms | "
+          f"update GFLOP/s (% peak) | (plan + update) per env step ms | {cli.total_timesteps // 1000}k env steps, "
+          "training | one evaluation (10 episodes) | plan, update speed vs fp32 |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    base = {(size, plsm): (tp, tu) for size, _, plsm, precision, tp, tu, *_ in rows if precision == "fp32"}
+    for size, n_params, plsm, precision, tp, tu, args, (fp, fu) in rows:
         decisions, seed = args.total_timesteps // 2, args.learning_starts // 2
         train = seed * tu + (decisions - seed) * (tp + tu)  # random seed steps, then one update per seed decision
         evaluation = 10 * 500 * tp
         bp, bu = base[(size, plsm)]
+        peak = peaks["bf16" if precision == "bf16" else "fp32"]
         print(f"| {size} | {n_params / 1e6:.2f}M | {'plsm' if plsm else 'tdmpc2'} | {precision} | {1e3 * tp:.1f} | "
-              f"{1e3 * tu:.1f} | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | {hms(evaluation)} | "
-              f"{bp / tp:.2f}x, {bu / tu:.2f}x |")  # fmt: skip
+              f"{fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%) | {1e3 * tu:.1f} | "
+              f"{fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%) | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | "
+              f"{hms(evaluation)} | {bp / tp:.2f}x, {bu / tu:.2f}x |")  # fmt: skip

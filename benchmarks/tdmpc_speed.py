@@ -21,7 +21,6 @@ import functools
 import os
 import statistics
 import sys
-import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -30,6 +29,8 @@ import torch.nn.functional as F
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from timing import checkpoint_write_figures, interleaved, matmul_peaks, medians, timed  # noqa: E402
+
 import tdmpc_plsm as T  # noqa: E402
 
 
@@ -116,39 +117,6 @@ def reference_loss(model, target, batch, args):
     return (total[:, 0] * weights).mean(), prio.detach(), stats, torch.stack(zs), {}  # as model_loss: no per-sample terms
 
 
-def timed(fn, device) -> float:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    t = time.perf_counter()
-    fn()
-    if device.type == "cuda":
-        torch.cuda.synchronize()
-    return time.perf_counter() - t
-
-
-def interleaved(calls: dict, repeats: int, device, warmup: int = 2) -> dict:
-    """{name: fn} -> {name: median seconds}, the calls taking turns (A, B, A, B, ...) so that drift hits all alike."""
-    times = {name: [] for name in calls}
-    for i in range(warmup + repeats):
-        for name, fn in calls.items():
-            t = timed(fn, device)
-            if i >= warmup:
-                times[name].append(t)
-    return {name: statistics.median(ts) for name, ts in times.items()}
-
-
-def matmul_peaks(device, repeats: int = 20, n: int = 2048, bf16_too: bool = True) -> dict:
-    """fp32 and bf16 (autocast, as --bf16 runs) matmul FLOP/s, interleaved in this run (bf16 NaN when skipped)"""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-
-    def bf16():
-        with torch.autocast(device.type, dtype=torch.bfloat16):
-            return a @ b
-
-    medians = interleaved({"fp32": lambda: a @ b, **({"bf16": bf16} if bf16_too else {})}, repeats, device)
-    return {"bf16": float("nan"), **{k: 2 * n**3 / v for k, v in medians.items()}}
-
-
 def end_to_end(cli, env, device) -> None:
     """A short run as tdmpc_plsm.py's loop runs it, fp32 against --bf16 (acrobot's default model): two seed episodes of
     random actions, 500 updates (the end of seeding), then 100 planned agent steps with one update each. The two take
@@ -203,8 +171,6 @@ def end_to_end(cli, env, device) -> None:
 
 def checkpoint_figures(env_name: str) -> None:
     """Size and write time of checkpoint.pt at the default config, with the buffer of a whole 1M-env-step run."""
-    import tempfile
-
     args = T.resolve_defaults(T.Args(env=env_name))
     domain, task = T.parse_env(env_name)
     env = T.DMCEnv(domain, task, 1, args.action_repeat, 1000)
@@ -218,14 +184,7 @@ def checkpoint_figures(env_name: str) -> None:
     T.update(model, target, optim, pi_optim, buf, args, 0)  # so that Adam has its moments
     state = {"args": vars(args), "model": model.state_dict(), "target": target.state_dict(), "optim": optim.state_dict(),
              "pi_optim": pi_optim.state_dict(), "buffer": buf.state_dict(), "rng": T.rng_state((env,))}  # fmt: skip
-    with tempfile.TemporaryDirectory() as d:
-        for buffer in (True, False):
-            path = Path(d) / "checkpoint.pt"
-            t = time.perf_counter()
-            T.save_checkpoint(path, {**state, "buffer": state["buffer"] if buffer else None})
-            dt = time.perf_counter() - t
-            what = f"with the {episodes}-episode buffer" if buffer else "--no-checkpoint-buffer"
-            print(f"{env_name} checkpoint.pt {what}: {path.stat().st_size / 2**20:.1f} MiB, written in {dt:.2f} s")
+    checkpoint_write_figures(T.save_checkpoint, state, env_name, episodes)
 
 
 if __name__ == "__main__":
@@ -287,9 +246,9 @@ if __name__ == "__main__":
             pi_optim = torch.optim.Adam(model._pi.parameters(), lr=a.learning_rate, fused=fused)
             calls[f"{variant} plan"] = functools.partial(T.plan, model, obs, None, a.horizon, 0.05, a, True, value_fn)
             calls[f"{variant} update"] = functools.partial(T.update, model, target, optim, pi_optim, buf, a, 0, loss_fn)
-        medians = interleaved(calls, cli.repeats, device)
+        med = medians(interleaved(calls, cli.repeats, device))
         for variant in variants:
-            t_plan, t_upd = medians[f"{variant} plan"], medians[f"{variant} update"]
+            t_plan, t_upd = med[f"{variant} plan"], med[f"{variant} update"]
             rows.append((("plsm" if plsm else "tdmpc"), variant, t_plan, t_upd, f_plan, f_update, args.action_repeat))
     print(f"\nmatmul peaks (2048^2 @ 2048^2, medians of {cli.repeats}, interleaved): fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
           f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
