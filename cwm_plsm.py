@@ -335,6 +335,14 @@ def output_shape(cnn: nn.Module, obs_shape: tuple) -> torch.Size:
     return out.shape[1:]
 
 
+def conv_input(obs: torch.Tensor, channels_last: bool) -> torch.Tensor:
+    """uint8 frames -> floats in [0, 1], channels_last (NHWC in memory) where that layout's convolutions are faster;
+    the values, and flatten's order after the CNN, are the same in either layout"""
+    if channels_last:
+        obs = obs.contiguous(memory_format=torch.channels_last)  # on the uint8 frames: a quarter of the bytes to move
+    return obs.float() / 255.0
+
+
 class Encoder(nn.Module):
     """z = e(s): a CNN over the (stacked) frames, then an MLP to |z|."""
 
@@ -352,9 +360,10 @@ class Encoder(nn.Module):
             self.cnn = object_extractor("small", c, small_maps)
         n = output_shape(self.cnn, obs_shape).numel()
         self.mlp = mlp(n, latent_dim, hidden)
+        self.channels_last = kind == "cnn"  # faster for the 3x3 CNN on the CPU, slower for the 10x10 patches (docs: Speed)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mlp(self.cnn(obs.float() / 255.0).flatten(1))
+        return self.mlp(self.cnn(conv_input(obs, self.channels_last)).flatten(1))
 
 
 def one_hot(a: torch.Tensor, num_actions: int, like: torch.Tensor) -> torch.Tensor:
@@ -426,9 +435,10 @@ class SlotEncoder(nn.Module):
         self.cnn = object_extractor(extractor, obs_shape[0], num_slots)
         hw = output_shape(self.cnn, obs_shape)[1:].numel()
         self.mlp = mlp(hw, slot_dim, hidden)
+        self.channels_last = extractor != "small"  # as in Encoder: faster for the medium and large extractors
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.mlp(self.cnn(obs.float() / 255.0).flatten(2))  # (B, K, D)
+        return self.mlp(self.cnn(conv_input(obs, self.channels_last)).flatten(2))  # (B, K, D)
 
 
 class SlotTransition(nn.Module):

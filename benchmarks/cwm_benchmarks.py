@@ -10,6 +10,9 @@
     python benchmarks/cwm_benchmarks.py bf16       # one training step (forward, backward, Adam) fp32 against --bf16,
                                                    # interleaved in one process, medians of --repeats, paper CNN,
                                                    # small extractor and the 9-slot C-SWM, batch 512 / 1024
+    python benchmarks/cwm_benchmarks.py layout     # one training step with the encoder's input NCHW against
+                                                   # channels_last, interleaved, fp32: paper CNN, large and medium
+                                                   # extractors (the layouts cwm_plsm.py picks)
 
 Each measurement but bf16 runs in a fresh subprocess (peak RSS is that process's own) with a fresh data cache. bf16
 pays off only where the CPU has bfloat16 matrix units (AMX, `amx_bf16` in /proc/cpuinfo); on AVX2 or plain AVX-512
@@ -104,6 +107,62 @@ def bf16_rows(repeats: int) -> None:
         fp32, bf = statistics.median(times[False]), statistics.median(times[True])
         print(f"| {name} | {B} | {1e3 * fp32:.1f} | {1e3 * bf:.1f} | {B / fp32:.0f} | {B / bf:.0f} | {fp32 / bf:.2f}x |",
               flush=True)  # fmt: skip
+
+
+def layout_rows(repeats: int, models: list, batch: int | None) -> None:
+    """One training step (forward, backward, Adam) with the encoder's input NCHW against channels_last (what
+    cwm_plsm.py uses for the paper CNN and the medium / large extractors), on the same model, taking turns (A, B, A, B);
+    the first step's losses of the two layouts are printed side by side (fresh copies of the same weights)."""
+    import copy
+    import statistics
+    import time
+
+    import torch
+
+    sys.path.insert(0, str(ROOT))
+    import cwm_plsm as C
+
+    print(f"machine: {C.machine(torch.device('cpu'))}")
+    print("| model | encoder | batch | NCHW step (ms) | channels_last step (ms) | speed-up | first-step loss NCHW, "
+          "channels_last |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
+    cases = {"flat": ("flat, shapes", dict(env="shapes"), (3, 50, 50), 20),
+             "cubes": ("cswm-plsm, cubes", dict(env="cubes", arch="slots"), (3, 50, 50), 36),
+             "pong": ("cswm-plsm, pong", dict(env="pong", arch="slots"), (6, 50, 50), 6)}  # fmt: skip
+    for name, kw, shape, n_actions in (cases[m] for m in models):
+        torch.manual_seed(0)
+        args = C.resolve_defaults(C.Args(**kw))
+        enc, tr = C.build_model(args, shape, n_actions, torch.device("cpu"))
+        B = batch or args.batch_size
+        obs, nxt = (torch.randint(0, 256, (B, *shape), dtype=torch.uint8) for _ in range(2))
+        act, neg = torch.randint(0, n_actions, (B,)), torch.randperm(B)
+
+        def make_step(enc, tr, args=args, batch=(obs, nxt, act, neg)):
+            opt = C.make_optimizer(enc, tr, args)
+
+            def one_step(channels_last):
+                enc.channels_last = channels_last
+                terms, _, _ = C.step_losses(enc, tr, *batch, args, 1.0)
+                opt.zero_grad(set_to_none=True)
+                loss = sum(terms.values())
+                loss.backward()
+                opt.step()
+                return loss.item()
+
+            return one_step
+
+        first = [make_step(copy.deepcopy(enc), copy.deepcopy(tr))(layout) for layout in (False, True)]
+        step = make_step(enc, tr)
+        times = {False: [], True: []}
+        for i in range(repeats + 2):  # 2 warm-up rounds
+            for layout in (False, True):
+                t = time.perf_counter()
+                step(layout)
+                if i >= 2:
+                    times[layout].append(time.perf_counter() - t)
+        nchw, cl = statistics.median(times[False]), statistics.median(times[True])
+        print(f"| {name} | {args.encoder if args.arch != 'slots' else args.extractor} | {B} | {1e3 * nchw:.1f} | "
+              f"{1e3 * cl:.1f} | {nchw / cl:.2f}x | {first[0]:.6f}, {first[1]:.6f} |", flush=True)  # fmt: skip
 
 
 def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> None:
@@ -272,10 +331,20 @@ def python(code: str) -> list[float]:
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint", "bf16", "cswm"])
-    p.add_argument("--repeats", type=int, default=20, help="bf16, cswm: timed steps per variant (medians), after 2 warm-ups")
+    p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint", "bf16", "cswm", "layout"])
+    p.add_argument(
+        "--repeats", type=int, default=20, help="bf16, cswm, layout: timed steps per variant (medians), after 2 warm-ups"
+    )
     p.add_argument("--slots", type=int, nargs="+", default=[5, 9], help="cswm: the slot counts K (objects) to time")
-    p.add_argument("--batch-size", type=int, default=1024, help="cswm: the batch (c-swm's 1024)")
+    p.add_argument("--batch-size", type=int, default=None, help="cswm: the batch (default c-swm's 1024); layout: "
+                   "instead of each model's default batch")  # fmt: skip
+    p.add_argument(
+        "--models",
+        nargs="+",
+        choices=["flat", "cubes", "pong"],
+        default=["flat", "cubes", "pong"],
+        help="layout: the models to time (flat: paper CNN on shapes; cubes: large extractor; pong: medium)",
+    )
     p.add_argument("--profile", action="store_true", help="cswm: also print torch.profiler's top ops of each model")
     a = p.parse_args()
     import torch
@@ -283,8 +352,10 @@ if __name__ == "__main__":
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads")
     if a.what == "bf16":
         bf16_rows(a.repeats)
+    elif a.what == "layout":
+        layout_rows(a.repeats, a.models, a.batch_size)
     elif a.what == "cswm":
-        cswm_rows(a.repeats, a.slots, a.batch_size, a.profile)
+        cswm_rows(a.repeats, a.slots, a.batch_size or 1024, a.profile)
     elif a.what == "datagen":
         print("| dataset | train + eval episodes | time (s) | peak RSS (GiB) | cache on disk (MiB) |\n|---|---|---|---|---|")
         for name, counts in [("shapes", "1000 x 100 + 10000 x 10"), ("cubes", "1000 x 100 + 10000 x 10"),
