@@ -336,9 +336,9 @@ def output_shape(cnn: nn.Module, obs_shape: tuple) -> torch.Size:
 
 
 def conv_input(obs: torch.Tensor, channels_last: bool) -> torch.Tensor:
-    """uint8 frames -> floats in [0, 1], channels_last (NHWC in memory) where that layout's convolutions are faster;
-    the values, and flatten's order after the CNN, are the same in either layout"""
-    if channels_last:
+    """uint8 frames -> floats in [0, 1], channels_last (NHWC in memory) where that layout's convolutions were measured
+    faster (on the CPU; a GPU keeps NCHW); the values, and flatten's order after the CNN, are the same either way"""
+    if channels_last and obs.device.type == "cpu":
         obs = obs.contiguous(memory_format=torch.channels_last)  # on the uint8 frames: a quarter of the bytes to move
     return obs.float() / 255.0
 

@@ -14,9 +14,9 @@
                                                    # channels_last, interleaved, fp32: paper CNN, large and medium
                                                    # extractors (the layouts cwm_plsm.py picks)
 
-Each measurement but bf16 runs in a fresh subprocess (peak RSS is that process's own) with a fresh data cache. bf16
-pays off only where the CPU has bfloat16 matrix units (AMX, `amx_bf16` in /proc/cpuinfo); on AVX2 or plain AVX-512
-it is emulated and slower than fp32, and the machine line the benchmark prints says which this was.
+Each measurement but bf16, cswm and layout runs in a fresh subprocess (peak RSS is that process's own) with a fresh
+data cache. bf16 pays off only where the CPU has bfloat16 matrix units (AMX, `amx_bf16` in /proc/cpuinfo); on AVX2 or
+plain AVX-512 it is emulated and slower than fp32, and the machine line the benchmark prints says which this was.
 """
 
 import argparse

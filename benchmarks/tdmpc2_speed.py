@@ -113,7 +113,8 @@ if __name__ == "__main__":
                 calls[f"{precision} plan"] = functools.partial(T.plan, model, obs, None, a, False, value_fn)
                 calls[f"{precision} update"] = functools.partial(T.update, model, optim, pi_optim, scale, buf, a, loss_fn)
             med = medians(interleaved(calls, cli.repeats, device))
-            counted = flops(calls["fp32 plan"]), flops(calls["fp32 update"])  # the same matmuls in every variant
+            # the same matmuls in every variant; counting runs one more (untimed) plan and update on this model
+            counted = flops(calls["fp32 plan"]), flops(calls["fp32 update"])
             n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("_target"))
             for precision in variants:
                 rows.append((size, n_params, plsm, precision, med[f"{precision} plan"], med[f"{precision} update"],

@@ -1,4 +1,5 @@
-"""Timing helpers shared by the speed benchmarks (benchmarks/*_speed.py); the scripts themselves never import this.
+"""Timing helpers shared by the speed benchmarks (benchmarks/*_speed.py import it as a sibling file, so run them as
+`python benchmarks/NAME.py`); the training scripts (*_plsm.py) never import it.
 
 Every ratio a benchmark prints is taken within one run: the variants take turns (A, B, A, B, ...), so that the host's
 drift hits all of them alike, and each figure is a median of the timed rounds after the warm-up rounds.

@@ -650,28 +650,35 @@ def test_bf16_run_warns_where_the_cpu_has_no_bf16_units(run_script, tmp_path):
 def test_channels_last_encoders_compute_what_nchw_does(kind, monkeypatch):
     """The encoders take channels_last input where it is faster (paper CNN, medium and large extractors) and NCHW for
     the small extractor. Both layouts compute the same function: in float64 the latents and every gradient agree to
-    rounding; in float32 the latents agree to 1e-5 (gradients through BatchNorm and ReLU can differ by ~1%)."""
+    rounding; in float32 the latents agree to 1e-5 and the gradients to 5% of their norm, + 1e-5 (BatchNorm and ReLU amplify
+    rounding there). A hook checks that the CNN really receives the layout that the flag asks for."""
     torch.manual_seed(0)
     shape = (6, 50, 50)
     enc = C.Encoder(shape, "cnn", 0, 64, 8) if kind == "cnn" else C.SlotEncoder(shape, kind, 3, 4, 64)
     assert enc.channels_last == (kind != "small")
+    seen = []
+    enc.cnn.register_forward_pre_hook(lambda m, inp: seen.append(inp[0].is_contiguous(memory_format=torch.channels_last)))
     obs = torch.randint(0, 256, (8, *shape), dtype=torch.uint8)
-    assert C.conv_input(obs, True).is_contiguous(memory_format=torch.channels_last)
-    z32 = {}
-    for layout in (False, True):
-        enc.channels_last = layout
-        z32[layout] = enc(obs).detach()
-    torch.testing.assert_close(z32[True], z32[False], rtol=1e-4, atol=1e-5)
+
+    def run():
+        out = {}
+        for layout in (False, True):
+            enc.channels_last = layout
+            enc.zero_grad()
+            z = enc(obs)
+            z.pow(2).sum().backward()
+            out[layout] = z.detach(), [p.grad.clone() for p in enc.parameters()]
+        assert seen[-2:] == [False, True]
+        return out
+
+    out = run()
+    torch.testing.assert_close(out[True][0], out[False][0], rtol=1e-4, atol=1e-5)
+    for g_cl, g in zip(out[True][1], out[False][1]):
+        assert (g_cl - g).norm() <= 5e-2 * g.norm() + 1e-5  # a bias before BatchNorm has a true gradient of 0
     to_float = C.conv_input
     monkeypatch.setattr(C, "conv_input", lambda o, channels_last: to_float(o, channels_last).double())
     enc.double()
-    out = {}
-    for layout in (False, True):
-        enc.channels_last = layout
-        enc.zero_grad()
-        z = enc(obs)
-        z.pow(2).sum().backward()
-        out[layout] = z.detach(), [p.grad.clone() for p in enc.parameters()]
+    out = run()
     torch.testing.assert_close(out[True][0], out[False][0], rtol=1e-10, atol=1e-12)
     for g_cl, g in zip(out[True][1], out[False][1]):
         torch.testing.assert_close(g_cl, g, rtol=1e-9, atol=1e-12)
