@@ -114,10 +114,10 @@ def layout_rows(repeats: int, models: list, batch: int | None) -> None:
     cwm_plsm.py uses for the paper CNN and the medium / large extractors), on the same model, taking turns (A, B, A, B);
     the first step's losses of the two layouts are printed side by side (fresh copies of the same weights)."""
     import copy
-    import statistics
-    import time
+    import functools
 
     import torch
+    from timing import interleaved, medians
 
     sys.path.insert(0, str(ROOT))
     import cwm_plsm as C
@@ -153,14 +153,9 @@ def layout_rows(repeats: int, models: list, batch: int | None) -> None:
 
         first = [make_step(copy.deepcopy(enc), copy.deepcopy(tr))(layout) for layout in (False, True)]
         step = make_step(enc, tr)
-        times = {False: [], True: []}
-        for i in range(repeats + 2):  # 2 warm-up rounds
-            for layout in (False, True):
-                t = time.perf_counter()
-                step(layout)
-                if i >= 2:
-                    times[layout].append(time.perf_counter() - t)
-        nchw, cl = statistics.median(times[False]), statistics.median(times[True])
+        calls = {layout: functools.partial(step, layout) for layout in (False, True)}
+        med = medians(interleaved(calls, repeats, torch.device("cpu")))  # after 2 warm-up rounds
+        nchw, cl = med[False], med[True]
         print(f"| {name} | {args.encoder if args.arch != 'slots' else args.extractor} | {B} | {1e3 * nchw:.1f} | "
               f"{1e3 * cl:.1f} | {nchw / cl:.2f}x | {first[0]:.6f}, {first[1]:.6f} |", flush=True)  # fmt: skip
 
