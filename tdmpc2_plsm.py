@@ -327,12 +327,6 @@ class DMCEnv:
     def render(self, size: int = 256) -> np.ndarray:
         return self.env.physics.render(size, size, camera_id=self.camera_id)
 
-    def rng_state(self):
-        return self.env.task.random.get_state()
-
-    def set_rng_state(self, state) -> None:
-        self.env.task.random.set_state(state)
-
 
 class ReplayBuffer:
     """tdmpc2's Buffer (torchrl SliceSampler, strict_length): whole episodes, uniform sub-trajectories of horizon + 1
@@ -725,28 +719,23 @@ def read_checkpoint(path, keys: tuple) -> dict:
     return ckpt
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+def atomic_write(path: Path, write) -> None:
+    """write(tmp) to a temporary file, then rename it: a kill during the write leaves the previous file intact."""
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
+    write(tmp)
     os.replace(tmp, path)
 
 
-def np_to_saved(state: tuple) -> list:
-    """A numpy RandomState state in types that torch.load(weights_only=True) accepts."""
-    kind, keys, pos, has_gauss, cached = state
-    return [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached]
-
-
-def saved_to_np(state: list) -> tuple:
-    kind, keys, pos, has_gauss, cached = state
-    return kind, keys.numpy(), pos, has_gauss, cached
+def save_checkpoint(path: Path, state: dict) -> None:
+    atomic_write(path, functools.partial(torch.save, state))
 
 
 def rng_state(envs) -> dict:
-    """Every RNG the run draws from: python, numpy, torch and the environments' task RNGs."""
-    state = {"python": random.getstate(), "numpy": np_to_saved(np.random.get_state()), "torch": torch.get_rng_state(),
-             "envs": [np_to_saved(e.rng_state()) for e in envs]}  # fmt: skip
+    """Every RNG the run draws from: python, numpy, torch and the environments' task RNGs; numpy's states keep their
+    key array as a tensor, a type that torch.load(weights_only=True) accepts."""
+    np_states = [np.random.get_state()] + [e.env.task.random.get_state() for e in envs]
+    saved = [[kind, torch.from_numpy(keys.copy()), *rest] for kind, keys, *rest in np_states]
+    state = {"python": random.getstate(), "numpy": saved[0], "torch": torch.get_rng_state(), "envs": saved[1:]}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -754,10 +743,9 @@ def rng_state(envs) -> dict:
 
 def set_rng_state(state: dict, envs) -> None:
     random.setstate(state["python"])
-    np.random.set_state(saved_to_np(state["numpy"]))
     torch.set_rng_state(state["torch"])
-    for e, s in zip(envs, state["envs"]):
-        e.set_rng_state(saved_to_np(s))
+    for rng, (kind, keys, *rest) in zip([np.random, *(e.env.task.random for e in envs)], [state["numpy"], *state["envs"]]):
+        rng.set_state((kind, keys.numpy(), *rest))
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
@@ -793,12 +781,6 @@ def eta(done: float, total: float, since: float) -> str:
         return "?"
     left = int(max(total - done, 0) * (time.time() - since) / done)
     return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
-
-
-def write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def evaluate(model, env, args, device, plan_fn=plan, video_path: Path | None = None, progress: Progress | None = None):
@@ -1029,7 +1011,7 @@ if __name__ == "__main__":
         "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
         "eval_returns": [float(r) for r in returns], "eval_curve": eval_curve, "skipped_updates": skipped,
     }  # fmt: skip
-    write_json(run_dir / "summary.json", summary)
+    atomic_write(run_dir / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
     plot_curve(run_dir / "eval_curve.png", eval_curve, f"{args.eval_episodes} episodes, {args.env}")
     print(f"wrote {run_dir / 'summary.json'} and {run_dir / 'eval_curve.png'}")
     writer.close()
