@@ -70,7 +70,7 @@ if __name__ == "__main__":
     for step in steps:
         cells = [f"{dict(curve)[step]:.1f}" if step in dict(curve) else "" for curve, *_ in runs]
         print(f"| {step} | " + " | ".join(cells) + f" | {ref.get(step, '')} |")
-    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    fig, ax = plt.subplots(figsize=(5.5, 4.2))
     for curve, *_, label in runs:
         if curve:
             ax.plot(*zip(*curve), marker="o", label=f"{label}, 1 seed")
@@ -80,7 +80,7 @@ if __name__ == "__main__":
                 label=ref_label)  # fmt: skip
     ax.set(xlabel="env steps", ylabel="eval return", title=env)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), fontsize="small")  # below the axes: no curve hides
     fig.tight_layout()
     out = a.out or a.run_dirs[0] / "learning_check.png"
     out.parent.mkdir(parents=True, exist_ok=True)
