@@ -3,7 +3,8 @@
     python benchmarks/tdmpc2_speed.py                         # walker-walk, model sizes 5 and 1, fp32 and --bf16
     python benchmarks/tdmpc2_speed.py --model-sizes 5 --repeats 5 --env acrobot-swingup
     python benchmarks/tdmpc2_speed.py --checkpoint            # checkpoint.pt size and write time, default config
-    python benchmarks/tdmpc2_speed.py --no-bf16 --compile     # fp32 eager against --compile (no bf16 units here)
+    python benchmarks/tdmpc2_speed.py --compile               # also --compile, fp32 and --bf16
+    python benchmarks/tdmpc2_speed.py --no-bf16 --compile     # fp32 eager against --compile (no bf16 units)
 
 For --plsm and --no-plsm at each model size it prints the median wall time of one plan() (horizon 3, 512 samples
 of which 24 policy trajectories, 6 iterations) and one update() (batch 256, horizon 3), fp32 and --bf16, the
@@ -107,6 +108,9 @@ if __name__ == "__main__":
                 variants["bf16"] = (replace(args, bf16=True), T.estimate_value, T.model_loss)
             if cli.compile:
                 variants["compiled"] = (args, torch.compile(T.estimate_value), torch.compile(T.model_loss))
+            if cli.compile and not cli.no_bf16:  # what a CPU with bf16 units (or a GPU) would run
+                variants["bf16 compiled"] = (replace(args, bf16=True), torch.compile(T.estimate_value),
+                                             torch.compile(T.model_loss))  # fmt: skip
             for precision, (a, value_fn, loss_fn) in variants.items():
                 optim, pi_optim = T.make_optimizers(model, a)
                 scale = T.RunningScale(a.tau).to(device)
@@ -133,7 +137,7 @@ if __name__ == "__main__":
         train = seed * tu + (decisions - seed) * (tp + tu)  # random seed steps, then one update per seed decision
         evaluation = 10 * 500 * tp
         bp, bu = base[(size, plsm)]
-        peak = peaks["bf16" if precision == "bf16" else "fp32"]
+        peak = peaks["bf16" if precision.startswith("bf16") else "fp32"]
         print(f"| {size} | {n_params / 1e6:.2f}M | {'plsm' if plsm else 'tdmpc2'} | {precision} | {1e3 * tp:.1f} | "
               f"{fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%) | {1e3 * tu:.1f} | "
               f"{fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%) | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | "
