@@ -2,6 +2,7 @@
 
     python benchmarks/cwm_benchmarks.py datagen    # generation time, peak memory and disk size of each default dataset
     python benchmarks/cwm_benchmarks.py train      # training throughput (transitions/s), paper CNN and small extractor
+    python benchmarks/cwm_benchmarks.py train --bf16-too   # the same, fp32 against --bf16 end to end, --repeats rounds
     python benchmarks/cwm_benchmarks.py eval       # evaluation time and peak memory at 10,000 eval episodes, flat
                                                    # models and the 9-slot C-SWM (PLSM) model
     python benchmarks/cwm_benchmarks.py checkpoint # checkpoint.pt size and write time at the default config
@@ -21,6 +22,7 @@ plain AVX-512 it is emulated and slower than fp32, and the machine line the benc
 
 import argparse
 import json
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -328,7 +330,10 @@ if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("what", choices=["datagen", "train", "eval", "checkpoint", "bf16", "cswm", "layout"])
     p.add_argument(
-        "--repeats", type=int, default=20, help="bf16, cswm, layout: timed steps per variant (medians), after 2 warm-ups"
+        "--repeats",
+        type=int,
+        default=20,
+        help="bf16, cswm, layout: timed steps per variant (medians), after 2 warm-ups; train --bf16-too: rounds",
     )
     p.add_argument("--slots", type=int, nargs="+", default=[5, 9], help="cswm: the slot counts K (objects) to time")
     p.add_argument("--batch-size", type=int, default=None, help="cswm: the batch (default c-swm's 1024); layout: "
@@ -341,6 +346,8 @@ if __name__ == "__main__":
         help="layout: the models to time (flat: paper CNN on shapes; cubes: large extractor; pong: medium)",
     )
     p.add_argument("--profile", action="store_true", help="cswm: also print torch.profiler's top ops of each model")
+    p.add_argument("--bf16-too", action="store_true",
+                   help="train: also --bf16, the precisions' one-epoch runs taking turns --repeats times")  # fmt: skip
     a = p.parse_args()
     import torch
 
@@ -361,15 +368,28 @@ if __name__ == "__main__":
                 size = sum(f.stat().st_size for f in Path(d).iterdir()) / 2**20
             print(f"| {name} | {counts} | {seconds:.1f} | {rss:.2f} | {size:.0f} |", flush=True)
     elif a.what == "train":
-        print("| encoder | batch | transitions/s |\n|---|---|---|")
+        precisions = ([], ["--bf16"]) if a.bf16_too else ([],)
+        rounds = a.repeats if a.bf16_too else 1
+        both = " fp32 | bf16 | speedup (ratio of medians; median of per-round ratios)" if a.bf16_too else ""
+        print(f"| encoder | batch | transitions/s{both} |")
+        print("|---|---|---|" + ("---|---|" if a.bf16_too else ""))
         with tempfile.TemporaryDirectory() as d:
             for encoder, episodes in (("cnn", 60), ("small", 600)):
-                run = Path(d) / encoder
-                subprocess.run([sys.executable, str(ROOT / "cwm_plsm.py"), "--env", "shapes", "--encoder", encoder,
-                                "--train-episodes", str(episodes), "--eval-episodes", "100", "--epochs", "1",
-                                "--data-dir", d, "--run-dir", str(run)], check=True, capture_output=True)  # fmt: skip
-                sps = json.loads((run / "summary.json").read_text())["sps"]
-                print(f"| {encoder} | 512 | {sps:.0f} |", flush=True)
+                sps = {i: [] for i in range(len(precisions))}
+                for r in range(rounds):  # the precisions take turns, each run a fresh process on the cached data
+                    for i, extra in enumerate(precisions):
+                        run = Path(d) / f"{encoder}_{i}_{r}"
+                        cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), "--env", "shapes", "--encoder", encoder,
+                               "--train-episodes", str(episodes), "--eval-episodes", "100", "--epochs", "1",
+                               "--data-dir", d, "--run-dir", str(run), *extra]  # fmt: skip
+                        subprocess.run(cmd, check=True, capture_output=True)
+                        sps[i].append(json.loads((run / "summary.json").read_text())["sps"])
+                med = [statistics.median(v) for v in sps.values()]
+                row = f"| {encoder} | 512 | {med[0]:.0f} |"
+                if a.bf16_too:
+                    per_round = statistics.median(b / f for f, b in zip(sps[0], sps[1]))
+                    row += f" {med[1]:.0f} | {med[1] / med[0]:.2f}x; {per_round:.2f}x |"
+                print(row, flush=True)
     elif a.what == "checkpoint":  # the state --checkpoint-freq writes, at the default config (paper CNN, shapes)
         sys.path.insert(0, str(ROOT))
         import time

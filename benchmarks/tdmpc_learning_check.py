@@ -49,6 +49,8 @@ def read_run(run_dir: Path) -> tuple[list, str, str, str]:
     label = f"{model} + PLSM (ours)" if args["plsm"] else f"{model} (ours)"
     if model == "TD-MPC2":  # the widths, not --model-size, which explicit --mlp-dim / --latent-dim override
         label += f", mlp {args['mlp_dim']}, latent {args['latent_dim']}"
+    if args.get("bf16"):
+        label += ", --bf16"
     return [(int(s), float(r)) for s, r in curve], args["env"], model, label
 
 

@@ -374,6 +374,15 @@ def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
     assert lines[2:4] == [f"| {step} | {ret:.1f} |  |" for step, ret in curve] and out.stat().st_size > 0
 
 
+def test_learning_check_labels_a_bf16_run(plsm_run, tmp_path):
+    summary = json.loads((plsm_run / "summary.json").read_text())
+    summary["args"]["bf16"] = True
+    (tmp_path / "summary.json").write_text(json.dumps(summary))
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(tmp_path),
+                           "--out", str(tmp_path / "check.png")], capture_output=True, text=True, check=True)  # fmt: skip
+    assert proc.stdout.splitlines()[0] == "| env steps | TD-MPC2 + PLSM (ours), mlp 32, latent 16, --bf16 | reference |"
+
+
 def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
     run_dir = tmp_path / "killed"
     flags = [*TINY, "--run-dir", str(run_dir), "--checkpoint-freq", "200"]
