@@ -95,8 +95,9 @@ def table(out: Path, envs, seeds) -> str:
 
             def cell(h, key="hits_at_1", runs=runs):
                 v = 100 * np.array([r["eval"][str(h)][key] for r in runs])
-                sem = v.std(ddof=1) / np.sqrt(len(v)) if len(v) > 1 else float("nan")
-                return f"{v.mean():.1f} ± {sem:.1f}"
+                if len(v) == 1:  # one seed: no spread to give
+                    return f"{v[0]:.1f}"
+                return f"{v.mean():.1f} ± {v.std(ddof=1) / np.sqrt(len(v)):.1f}"
 
             minutes = np.mean([r["wall_time_s"] for r in runs]) / 60
             lines.append(

@@ -90,3 +90,5 @@ def test_compare_table(tmp_path):
     lines = cwm_compare.table(tmp_path, ["shapes"], [1, 2]).splitlines()
     assert lines[2] == "| shapes | plsm (n=2) | 85.0 ± 5.0 | 85.0 ± 5.0 | 85.0 ± 5.0 | 85.0 ± 5.0 | 2.0 |"
     assert lines[3].startswith("| shapes | cwm (n=2) | 60.0 ± 10.0 |")
+    one_seed = cwm_compare.table(tmp_path, ["shapes"], [1]).splitlines()
+    assert one_seed[2] == "| shapes | plsm (n=1) | 90.0 | 90.0 | 90.0 | 90.0 | 2.0 |"  # no spread from one seed
