@@ -224,8 +224,9 @@ def check_args(args: Args) -> None:
     if not args.v_min < args.v_max or not math.isfinite(args.v_max - args.v_min):
         problems.append(f"C51 needs --v-min < --v-max, a finite span apart, got {args.v_min}, {args.v_max}")
     capacity = min(args.buffer_size, args.total_timesteps)
-    if args.buffer_size <= max(args.n_step, args.jumps) + 4:
-        problems.append(f"--buffer-size must exceed --n-step / --jumps + 4, got {args.buffer_size}")
+    least = args.n_step + args.jumps + 6  # ReplayBuffer.valid_mask never samples the 3 oldest nor the n + K + 2 newest
+    if args.buffer_size < least:
+        problems.append(f"--buffer-size must be at least {least} (--n-step + --jumps + 6), got {args.buffer_size}")
     elif args.learning_starts > capacity:  # the buffer never holds --learning-starts steps: no update would run
         problems.append(f"--learning-starts {args.learning_starts} exceeds the replay capacity {capacity} (the smaller "
                         "of --buffer-size and --total-timesteps): the run would never update")  # fmt: skip
@@ -293,11 +294,11 @@ class ReplayBuffer:
         self.priorities[i] = 1.0  # rlpyt's default priority 1 (1^alpha) for new samples
         self.cursor, self.size = (i + 1) % self.capacity, min(self.size + 1, self.capacity)
 
-    def valid_mask(self, horizon: int) -> np.ndarray:
-        """Indices t whose obs t+horizon is stored and whose frame stack was not overwritten."""
+    def valid_mask(self, n_step: int, jumps: int) -> np.ndarray:
+        """The indices rlpyt's sum tree can sample (sum_tree.py AsyncSumTree.advance): not the 3 oldest steps
+        (off_forward 3: ring slots 0..2 until it wraps), nor the 1 + n + (K + 1) newest (off_backward)."""
         logical = (np.arange(self.capacity) - (self.cursor - self.size)) % self.capacity
-        lo = 3 if self.size == self.capacity else 0
-        return (logical >= lo) & (logical < self.size - horizon)
+        return (logical >= 3) & (logical < self.size - (n_step + jumps + 2))
 
     def stacks(self, idx: np.ndarray) -> np.ndarray:
         back = np.arange(3, -1, -1)
@@ -306,7 +307,7 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int, beta: float, n_step: int, jumps: int, gamma: float, n_step_done: str = "reference"):
         """A PER batch of indices t (proportional to p^alpha) with normalized IS weights, built by batch()."""
-        p = np.where(self.valid_mask(max(n_step, jumps)), self.priorities, 0.0)
+        p = np.where(self.valid_mask(n_step, jumps), self.priorities, 0.0)
         cum = np.cumsum(p)
         idx = np.minimum(np.searchsorted(cum, np.random.random(batch_size) * cum[-1], side="right"), self.capacity - 1)
         weights = (1.0 / (p[idx] + 1e-5)) ** beta  # the 1e-5 of SPR's sample_batch
@@ -330,7 +331,8 @@ class ReplayBuffer:
                 "returns": (alive * gamma ** np.arange(n_step) * r).sum(1), "done_n": done_n}  # fmt: skip
 
     def update_priorities(self, idx: np.ndarray, priorities: np.ndarray) -> None:
-        self.priorities[idx] = priorities**self.alpha
+        idx, first = np.unique(idx, return_index=True)  # an index drawn twice keeps its first priority, as rlpyt's
+        self.priorities[idx] = priorities[first] ** self.alpha  # update_batch_priorities (np.unique return_index)
 
     def state_dict(self) -> dict:
         n = self.size
@@ -880,7 +882,7 @@ if __name__ == "__main__":
             stack, life_pos = push_frame(stack, frame), 0 if done else life_pos + 1
 
             ready = global_step >= args.learning_starts and buffer.size >= args.learning_starts
-            if ready and buffer.valid_mask(max(args.n_step, args.jumps)).any():
+            if ready and buffer.valid_mask(args.n_step, args.jumps).any():
                 learn_since = learn_since or (global_step - 1, time.time())
                 prog = (global_step - args.learning_starts) / max(1, args.pri_beta_steps - args.learning_starts)
                 prog = min(1.0, max(0.0, prog))

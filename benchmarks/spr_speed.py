@@ -246,7 +246,7 @@ def compare_n_step_done(game: str = "Breakout", steps: int = 3000, seed: int = 1
     much one PER batch's priorities move, at the default config and a fresh init (same weights, noise, augmentation)."""
     args = S.Args()
     buf, games = random_stream(game, steps, seed)
-    idx = np.flatnonzero(buf.valid_mask(max(args.n_step, args.jumps)))
+    idx = np.flatnonzero(buf.valid_mask(args.n_step, args.jumps))
     ref = buf.batch(idx, args.n_step, args.jumps, args.gamma)
     any_ = buf.batch(idx, args.n_step, args.jumps, args.gamma, "any")
     differ = ref["done_n"] != any_["done_n"]  # both 0 means no done in t..t+n-1, hence the same bootstrap obs too

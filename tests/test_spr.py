@@ -228,8 +228,8 @@ def test_replay_n_step_returns_stacks_and_priorities():
         buf.add(np.full((84, 84), t, np.uint8), life, t % 3, 1.0 if t % 2 else 0.0, float(t == 12))
         life = 0 if t == 12 else life + 1
     gamma, n = 0.5, 4
-    valid = buf.valid_mask(n)
-    assert valid[: 30 - n].all() and not valid[30 - n :].any()
+    valid = buf.valid_mask(n, 2)  # rlpyt's tree: not slots 0..2, nor the 1 + n + (K + 1) = 8 newest steps
+    assert not valid[:3].any() and valid[3:22].all() and not valid[22:].any()
     buf.priorities[:] = 0
     buf.priorities[[10, 20]] = [1.0, 4.0]  # p^alpha
     batch = buf.sample(2000, beta=0.5, n_step=n, jumps=2, gamma=gamma, n_step_done="any")
@@ -250,6 +250,8 @@ def test_replay_n_step_returns_stacks_and_priorities():
     np.testing.assert_array_equal(batch["actions"][i20], [20 % 3, 21 % 3, 22 % 3])
     buf.update_priorities(np.array([10]), np.array([9.0]))
     assert buf.priorities[10] == pytest.approx(3.0)  # stored as p^alpha
+    buf.update_priorities(np.array([10, 20, 10]), np.array([16.0, 4.0, 25.0]))  # index 10 drawn twice
+    assert buf.priorities[10] == pytest.approx(4.0) and buf.priorities[20] == pytest.approx(2.0)  # the first one kept
 
 
 def life_loss_stream(dones_at, length: int) -> S.ReplayBuffer:
@@ -345,8 +347,8 @@ def test_replay_wraps_around():
     for t in range(23):
         buf.add(np.full((84, 84), t, np.uint8), t, 0, 0.0, 0.0)
     assert buf.size == 10 and buf.cursor == 3
-    valid = np.flatnonzero(buf.valid_mask(2))  # logical 3..7 -> steps 16..20 -> slots 6..9, 0
-    assert sorted(valid) == [0, 6, 7, 8, 9]
+    valid = np.flatnonzero(buf.valid_mask(1, 0))  # logical 3..6 (not the 3 oldest, nor the 3 newest) -> steps 16..19
+    assert sorted(valid) == [6, 7, 8, 9]
     np.testing.assert_array_equal(buf.stacks(np.array([0]))[0, :, 0, 0], [17, 18, 19, 20])
 
 
@@ -364,7 +366,7 @@ NAN, INF = float("nan"), float("inf")
         (dict(total_timesteps=-5), "--total-timesteps must be an integer in [1, inf)"),
         (dict(learning_starts=-1), "--learning-starts must be an integer in [0, inf)"),
         (dict(eval_episodes=0), "--eval-episodes must be an integer in [1, inf)"),
-        (dict(buffer_size=8), "--buffer-size must exceed"),
+        (dict(buffer_size=8), "--buffer-size must be at least 21 (--n-step + --jumps + 6), got 8"),
         (dict(v_min=10.0), "C51 needs --v-min < --v-max"),
         (dict(gamma=1.5), "--gamma must be a finite number in (0, 1], got 1.5"),
         (dict(checkpoint_freq=-1), "--checkpoint-freq must be an integer in [0, inf)"),
@@ -507,7 +509,8 @@ def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
     assert (tmp_path / "e" / "videos" / "eval.mp4").stat().st_size > 1000
 
 
-# 10 random steps, then 2 updates per step; an evaluation at step 25 ends the first period of --skip-nonfinite
+# 20 random steps, then 2 updates per step from step 21 (the first with a sampleable index: 3 + n + K + 2 = 20 steps
+# never are); an evaluation at step 25 ends the first period of --skip-nonfinite
 NONFINITE = [*TINY, "--learning-starts", "20", "--total-timesteps", "30", "--eval-freq", "25", "--eval-freq-episodes", "1",
              "--eval-max-steps", "20"]  # fmt: skip
 
@@ -515,11 +518,11 @@ NONFINITE = [*TINY, "--learning-starts", "20", "--total-timesteps", "30", "--eva
 @pytest.mark.parametrize(
     "flags,message",
     [  # 1e39 is inf in float32: the SPR weight makes the loss term inf, the learning rate the parameters after one step
-        (["--spr-weight", "1e39"], "non-finite loss term spr at global_step 20; no checkpoint was written"),
-        (["--learning-rate", "1e39", "--skip-nonfinite"], "non-finite parameters at global_step 20 (--skip-nonfinite"),
-        (["--spr-weight", "1e39", "--skip-nonfinite"], "--skip-nonfinite skipped all 12 updates from global_step 0 to 25"),
+        (["--spr-weight", "1e39"], "non-finite loss term spr at global_step 21; no checkpoint was written"),
+        (["--learning-rate", "1e39", "--skip-nonfinite"], "non-finite parameters at global_step 21 (--skip-nonfinite"),
+        (["--spr-weight", "1e39", "--skip-nonfinite"], "--skip-nonfinite skipped all 10 updates from global_step 0 to 25"),
         # one good update (parameters near 1e30, finite), then an overflowing loss on every batch: the first period
-        # (steps 20-25) had a good update and is evaluated, the second (26-30) had none
+        # (steps 21-25) had a good update and is evaluated, the second (26-30) had none
         (["--learning-rate", "1e30", "--skip-nonfinite"], "--skip-nonfinite skipped all 10 updates from global_step 25"),
     ],
 )
@@ -530,7 +533,7 @@ def test_nonfinite_values_stop_with_one_line(flags, message, run_script, tmp_pat
     assert message in lines[-1] and not (tmp_path / "run" / "summary.json").exists(), lines[-1]
     if "1e30" in flags:
         assert "eval at global_step=25: " in proc.stdout  # the first period went on
-        assert read_scalars(tmp_path / "run")["charts/skipped_updates"][-1] == (30, 21.0)
+        assert read_scalars(tmp_path / "run")["charts/skipped_updates"][-1] == (30, 19.0)
 
 
 def test_progress_lines_in_every_long_phase(run_script, tmp_path):
@@ -541,9 +544,9 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     out = run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "run")).stdout.splitlines()
     steps = [line for line in out if line.startswith("global_step=")]
     assert [int(line.split()[0].removeprefix("global_step=")) for line in steps] == list(range(1, 31))
-    assert all(re.search(r" episodic_return=nan, random prefill, ETA (\d+:\d\d:\d\d|\?)$", line) for line in steps[:19])
+    assert all(re.search(r" episodic_return=nan, random prefill, ETA (\d+:\d\d:\d\d|\?)$", line) for line in steps[:20])
     training = r" episodic_return=nan total=\S+ td=\S+ spr=\S+ plsm_reg=\S+ z_norm=\S+ h_norm=\S+, ETA \d+:\d\d:\d\d$"
-    assert all(re.search(training, line) for line in steps[19:]) and steps[-1].endswith(", ETA 0:00:00")
+    assert all(re.search(training, line) for line in steps[20:]) and steps[-1].endswith(", ETA 0:00:00")
     evals = [line for line in out if line.startswith("  eval episodes ")]
     assert [line.split(",")[0:2] for line in evals] == [["  eval episodes 1-1/1", f" step {t}/20"] for t in range(20)] + [
         ["  eval episodes 1-2/2", f" step {t}/20"] for t in range(20)
