@@ -548,7 +548,10 @@ class RunningScale(nn.Module):
         self.register_buffer("value", torch.ones(1))
 
     def update(self, x: torch.Tensor) -> None:
-        p = torch.quantile(x.detach().float().flatten(1), torch.tensor([0.05, 0.95], device=x.device), dim=0)
+        """S <- lerp(S, max(1, p95 - p5 of x), tau), in x's dtype: the model's, which the buffer follows through the
+        module's .to() / .double() (tdmpc2's common/scale.py fixes float32 for both)"""
+        q = torch.tensor([0.05, 0.95], device=x.device, dtype=x.dtype)
+        p = torch.quantile(x.detach().flatten(1), q, dim=0)
         self.value.lerp_((p[1] - p[0]).clamp(min=1.0), self.tau)
 
 
@@ -577,19 +580,20 @@ def plan(model: WorldModel, obs: torch.Tensor, prev_mean: torch.Tensor | None, a
     with autocast(args, obs.device):
         H, A, P, dev = args.horizon, model.act_dim, args.num_pi_trajs, obs.device
         z = model.encode(obs[None])
-        pi_actions = torch.empty(H, P, A, device=dev)
+        dtype = z.dtype  # the model's (fp32 under --bf16, where encode casts back): the plan's buffers and draws
+        pi_actions = torch.empty(H, P, A, device=dev, dtype=dtype)
         zp = z.expand(P, -1)
         for t in range(H):  # the policy's trajectories, sampled once per plan
             pi_actions[t] = model.pi(zp)[0]
             if t < H - 1:
                 zp, _ = model.next(zp, pi_actions[t])
         z = z.expand(args.num_samples, -1)
-        mean = torch.zeros(H, A, device=dev)
-        std = torch.full((H, A), args.max_std, device=dev)
+        mean = torch.zeros(H, A, device=dev, dtype=dtype)
+        std = torch.full((H, A), args.max_std, device=dev, dtype=dtype)
         if prev_mean is not None:
             mean[:-1] = prev_mean[1:]  # warm start: the previous plan's mean, shifted by one step
         for _ in range(args.iterations):
-            noise = torch.randn(H, args.num_samples - P, A, device=dev)
+            noise = torch.randn(H, args.num_samples - P, A, device=dev, dtype=dtype)
             actions = torch.cat([pi_actions, (mean[:, None] + std[:, None] * noise).clamp(-1, 1)], 1)
             value = value_fn(model, z, actions, args).nan_to_num(0)[:, 0]
             elite_value, elite_idx = torch.topk(value, args.num_elites)
@@ -602,7 +606,7 @@ def plan(model: WorldModel, obs: torch.Tensor, prev_mean: torch.Tensor | None, a
         gumbel = -torch.empty_like(score).exponential_().log()
         action = elite_actions[0, (score.log() + gumbel).argmax()]  # tdmpc2's gumbel_softmax_sample: one elite by score
         if not eval_mode:
-            action = action + std[0] * torch.randn(A, device=dev)
+            action = action + std[0] * torch.randn(A, device=dev, dtype=dtype)
         return action.clamp(-1, 1), mean, {"plan_elite_value": elite_value.mean(), "plan_std": std[0].mean()}
 
 

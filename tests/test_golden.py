@@ -1,10 +1,10 @@
 """Reference-fixture tests: this repo's modules, loaded with the reference implementations' own parameters and fed
 their stored batches and noise draws, must reproduce the numbers the reference code computed.
 
-The fixtures in tests/data/ were computed by the reference code itself (nicklashansen/tdmpc, mila-iqia/spr with
-rlpyt at SPR's pin, zchuning/repo, tkipf/c-swm), patched only to run on a CPU; tests/data/README.md gives their
-provenance, keys and tolerances. Each test maps the reference parameter names onto this repo's layers (the mapping is
-written once, in the test), runs this repo's own loss and update code, and compares every stored output.
+The fixtures in tests/data/ were computed by the reference code itself (nicklashansen/tdmpc, nicklashansen/tdmpc2,
+mila-iqia/spr with rlpyt at SPR's pin, zchuning/repo, tkipf/c-swm), patched only to run on a CPU; tests/data/README.md
+gives their provenance, keys and tolerances. Each test maps the reference parameter names onto this repo's layers (the
+mapping is written once, in the test), runs this repo's own loss and update code, and compares every stored output.
 """
 
 import ast
@@ -24,6 +24,7 @@ from conftest import ROOT
 import cwm_plsm as C
 import repo_plsm
 import spr_plsm as S
+import tdmpc2_plsm as T2
 import tdmpc_plsm as T
 
 DATA = ROOT / "tests" / "data"
@@ -50,6 +51,32 @@ def compare(pairs: dict, tol: float, label: str) -> dict:
     bad = {name: f"{d:.3e}" for name, d in diffs.items() if not d <= tol}  # `not <=` also catches NaN
     assert not bad, f"{label}: {len(bad)} of {len(diffs)} tensors differ from the reference by more than {tol:g}: {bad}"
     return diffs
+
+
+@contextlib.contextmanager
+def locals_of(codes: dict):
+    """{name: code object} -> {name: the locals of the frames running that code, read as each returns}; a later call's
+    values replace an earlier one's. sys.setprofile reads them from outside, so nothing inside changes."""
+    seen = {name: {} for name in codes}
+    names = {code: name for name, code in codes.items()}
+
+    def hook(frame, event, arg):
+        if event == "return" and frame.f_code in names:
+            seen[names[frame.f_code]].update(frame.f_locals)
+
+    previous = sys.getprofile()
+    sys.setprofile(hook)
+    try:
+        yield seen
+    finally:
+        sys.setprofile(previous)
+
+
+@contextlib.contextmanager
+def locals_at_return(code):
+    """Collect the locals of every frame running `code` as it returns (sys.setprofile, so nothing inside changes)."""
+    with locals_of({"f": code}) as seen:
+        yield seen["f"]
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -94,7 +121,7 @@ def in_reference_layout(tensors: dict, layout: dict) -> dict:
     return {ref: view(tensors[ours]) for ref, (ours, view) in layout.items() if tensors[ours] is not None}
 
 
-def load_told(model: T.TOLD, state: dict, layout: dict) -> None:
+def load_told(model: nn.Module, state: dict, layout: dict) -> None:
     params = dict(model.named_parameters())
     assert sorted(layout) == sorted(state), "the mapping must cover every reference parameter"
     assert sum(p.numel() for p in params.values()) == sum(t.numel() for t in state.values()), "and every one of ours"
@@ -228,6 +255,287 @@ def test_tdmpc_update_matches_reference(plsm, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------------------------------
+# TD-MPC2 (nicklashansen/tdmpc2 @ e9f5932), one TDMPC2.plan and one TDMPC2.update (model, policy, target Qs), float64:
+# the baseline and PLSM built on the reference in tdmpc2_plsm.py's form (tests/data/README.md, section 7)
+#
+# tdmpc2_plsm.py's own WorldModel, RunningScale and optimisers, loaded with the reference parameters and made float64
+# with `.double()` (the script computes in its model's dtype), run the script's own plan() and update() once each on
+# the stored inputs. Every random draw is the reference's: torch.randn / randn_like / randperm and Tensor.exponential_
+# hand out the stored draws in the recorded order, each checked for its kind and shape, and F.dropout applies the
+# stored masks. From outside, a profile hook reads the locals of plan, model_loss, policy_loss and RunningScale.update
+# as they return, and a wrapper around clip_grad_norm_ keeps the gradients before clipping (π's clip is active).
+# ---------------------------------------------------------------------------------------------------------------------
+TDMPC2_FIXTURES = {False: "tdmpc2_update.pt", True: "tdmpc2_plsm_update.pt"}
+TDMPC2_TOL = 1e-10  # README section 7: float64; the rounding of another layout sits about 4 orders below
+# config keys that are tdmpc2_plsm.Args fields of the same name and meaning (`lr` is --learning-rate)
+TDMPC2_ARGS = ("latent_dim", "mlp_dim", "enc_dim", "num_enc_layers", "num_q", "simnorm_dim", "dropout", "batch_size",
+               "enc_lr_scale", "grad_clip_norm", "consistency_coef", "reward_coef", "value_coef", "rho", "tau",
+               "discount", "horizon", "iterations", "num_samples", "num_elites", "num_pi_trajs", "temperature",
+               "min_std", "max_std", "log_std_min", "log_std_max", "entropy_coef", "num_bins", "vmin", "vmax", "plsm",
+               "beta")  # fmt: skip
+# the reference's Q ensemble leaf -> (QEnsemble's ParameterList, a view of it in the reference's layout): weights are
+# stored (Q, in, out) here and (Q, out, in) there; biases and LayerNorm affines carry a broadcast dim, (Q, 1, out)
+TDMPC2_Q_LEAVES = {
+    "weight": ("w", lambda t: t.transpose(1, 2)),
+    "bias": ("b", lambda t: t[:, 0]),
+    "ln.weight": ("ln_w", lambda t: t[:, 0]),
+    "ln.bias": ("ln_b", lambda t: t[:, 0]),
+}
+
+
+def tdmpc2_layout(reference_names) -> dict:
+    """reference name -> (this repo's parameter name, a view of it in the reference's layout), README section 7:
+    `_encoder.state.k` is `_encoder.k`; `_Qs.params.k.<leaf>` and `_target_Qs_params.k.<leaf>` are `_Qs` and
+    `_target_Qs` QEnsembles, layer k of each list; `_dynamics`, `_reward`, `_pi` and PLSM's `_query` are the same."""
+    layout = {}
+    for ref in reference_names:
+        if ref.startswith(("_Qs.params.", "_target_Qs_params.")):
+            ensemble = "_Qs" if ref.startswith("_Qs.") else "_target_Qs"
+            layer, leaf = ref.split("params.", 1)[1].split(".", 1)
+            field, view = TDMPC2_Q_LEAVES[leaf]
+            layout[ref] = (f"{ensemble}.{field}.{layer}", view)
+        else:
+            layout[ref] = (ref.replace("_encoder.state.", "_encoder."), lambda t: t)
+    return layout
+
+
+class TDMPC2Draws:
+    """The reference's random draws in its recorded order (`draws_*_order`, e.g. "mppi_noise[1] (randn)"): each call
+    of a patched function takes the next one, which must be of that function and of the shape asked for. The Q dropout
+    masks (the "Bernoulli" entries) form a queue of their own: in update_pi the reference draws the masks of all 5
+    members before the pair's randperm, while the script draws the pair first and runs those two members only, so a
+    two-member call applies rows randperm[:2] of the mask, the pair the last randperm drew."""
+
+    def __init__(self, draws: dict, order: list):
+        self.queue, self.masks, self.pair = [], [], None
+        for entry in order:
+            name, kind = entry.rstrip(")").rsplit(" (", 1)
+            key, _, index = name.partition("[")
+            value = draws[key][int(index.rstrip("]"))] if index else draws[key]
+            (self.masks if kind == "Bernoulli" else self.queue).append((name, kind, value))
+
+    def take(self, kind: str, shape) -> torch.Tensor:
+        assert self.queue, f"the script drew more than the reference: {kind} {tuple(shape)}"
+        name, stored_kind, value = self.queue.pop(0)
+        assert (kind, tuple(shape)) == (stored_kind, tuple(value.shape)), (
+            f"draw {name}: the reference's {stored_kind} {tuple(value.shape)}, the script's {kind} {tuple(shape)}"
+        )
+        return value
+
+    def randn(self, *size, dtype=None, **_) -> torch.Tensor:
+        size = tuple(size[0]) if len(size) == 1 and not isinstance(size[0], int) else size
+        return self.take("randn", size).to(dtype or torch.get_default_dtype())
+
+    def randn_like(self, x: torch.Tensor, **_) -> torch.Tensor:
+        return self.take("randn_like", x.shape).to(x.dtype)
+
+    def randperm(self, n: int, **_) -> torch.Tensor:
+        perm = self.take("randperm", (n,))
+        self.pair = perm[:2]
+        return perm.clone()
+
+    def exponential_(self, tensor: torch.Tensor, lambd: float = 1.0, **_) -> torch.Tensor:
+        assert lambd == 1.0
+        return tensor.copy_(self.take("exponential_", tensor.shape))
+
+    def dropout(self, y: torch.Tensor, p: float, training: bool = True, inplace: bool = False) -> torch.Tensor:
+        """y (members, N, units); a stored mask is (5, *batch, units), True keeping a unit: y * (mask / (1 - p))"""
+        assert training and not inplace and self.masks, "a dropout the reference did not draw"
+        name, _, mask = self.masks.pop(0)
+        mask = mask.flatten(1, -2)
+        mask = mask[self.pair] if len(y) < len(mask) else mask
+        assert mask.shape == y.shape, f"mask {name}: {tuple(mask.shape)} for the script's {tuple(y.shape)}"
+        return y * (mask.to(y.dtype) / (1 - p))
+
+    def patch(self, mp: pytest.MonkeyPatch) -> None:
+        mp.setattr(torch, "randn", self.randn)
+        mp.setattr(torch, "randn_like", self.randn_like)
+        mp.setattr(torch, "randperm", self.randperm)
+        mp.setattr(torch.Tensor, "exponential_", lambda tensor, *a, **kw: self.exponential_(tensor, *a, **kw))
+        mp.setattr(torch.nn.functional, "dropout", self.dropout)
+
+    def assert_used_up(self) -> None:
+        left = [name for name, _, _ in self.queue + self.masks]
+        assert not left, f"the script drew less than the reference; left: {left}"
+
+
+class TDMPC2FixtureBuffer:
+    """The stored batch as tdmpc2_plsm.ReplayBuffer.sample returns it: obs (H+1, B, obs), action (H, B, A), reward
+    (H, B, 1). The reference's `terminated` is all zero (no termination head, `episodic` false), as DMC's is."""
+
+    def __init__(self, batch: dict):
+        assert not batch["terminated"].any()
+        self.batch = batch["obs"], batch["action"], batch["reward"]
+
+    def sample(self, batch_size: int):
+        assert batch_size == self.batch[0].shape[1]
+        return self.batch
+
+
+def tdmpc2_args(cfg: dict) -> T2.Args:
+    assert not cfg["episodic"] and not cfg["multitask"] and cfg["obs"] == "state" and not cfg["compile"]
+    assert cfg["termination_coef"] == 1 and cfg["task_dim"] == 0  # unused: no termination head, one task
+    return T2.resolve_defaults(T2.Args(**{k: cfg[k] for k in TDMPC2_ARGS}, learning_rate=cfg["lr"]))
+
+
+def run_tdmpc2_fixture(fx: dict) -> dict:
+    """The script's plan() at the reference parameters, then its update() on the stored batch, both with the stored
+    draws. Returns what they computed, recorded from outside."""
+    cfg, out = fx["config"], fx["outputs"]
+    args = tdmpc2_args(cfg)
+    torch.manual_seed(0)  # the init is overwritten below; seeded only so that nothing depends on the global RNG
+    model = T2.WorldModel(cfg["obs_dim"], cfg["action_dim"], args).double()
+    state = {**fx["reference_params"], **fx["target_params"]}
+    layout = tdmpc2_layout(state)
+    load_told(model, state, layout)
+    scale = T2.RunningScale(args.tau).double()
+    scale.value.copy_(out["scale_before"])  # the fixture's 1.25, so that the clamp at 1 hides nothing
+    optim, pi_optim = T2.make_optimizers(model, args)
+    names = {p: n for n, p in model.named_parameters()}
+    rec = {"args": args, "model": model, "layout": layout, "optim": optim, "pi_optim": pi_optim, "scale": scale,
+           "values": [], "clips": []}  # fmt: skip
+
+    def value_fn(*a):  # the plan's value estimate, one call per MPPI iteration
+        rec["values"].append(T2.estimate_value(*a))
+        return rec["values"][-1]
+
+    real_clip = torch.nn.utils.clip_grad_norm_
+
+    def recording_clip(parameters, max_norm, *a, **kw):  # the gradients and norm before clipping
+        parameters = list(parameters)
+        without = [n for n, p in model.named_parameters() if p.grad is None and not n.startswith("_target_Qs.")]
+        grads = {names[p]: p.grad.clone() for p in parameters}
+        rec["clips"].append({"grads": grads, "without_grad": without, "norm": real_clip(parameters, max_norm, *a, **kw)})
+        return rec["clips"][-1]["norm"]
+
+    plan_in = fx["plan"]
+    assert plan_in["t0"] is False and plan_in["eval_mode"] is False  # warm start from prev_mean; the action noise on
+    codes = {"plan": T2.plan.__wrapped__.__code__, "model_loss": T2.model_loss.__code__,
+             "policy_loss": T2.policy_loss.__code__, "scale_update": T2.RunningScale.update.__code__}  # fmt: skip
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(torch.nn.utils, "clip_grad_norm_", recording_clip)
+        for part in ("plan", "update"):
+            draws = TDMPC2Draws(fx[f"draws_{part}"], fx[f"draws_{part}_order"])
+            with mp.context() as draw_mp, locals_of(codes) as seen:
+                draws.patch(draw_mp)
+                if part == "plan":
+                    rec["action"], rec["mean"], _ = T2.plan(model, plan_in["obs"][0], plan_in["prev_mean"], args, False,
+                                                            value_fn=value_fn)  # fmt: skip
+                else:
+                    rec["stats"] = T2.update(model, optim, pi_optim, scale, TDMPC2FixtureBuffer(fx["batch"]), args)
+            draws.assert_used_up()
+            rec.update({k: v for k, v in seen.items() if v})
+    return rec
+
+
+def tdmpc2_pairs_by_group(fx: dict, rec: dict) -> dict:
+    """{group: {name: (project, reference)}} for every stored tensor output (the README's `plan` and `outputs`)."""
+    out, ref_plan, args = fx["outputs"], fx["plan"], rec["args"]
+    P, L, terms = rec["plan"], rec["model_loss"], rec["model_loss"]["terms"]
+    groups = {}
+    groups["plan"] = {
+        "pi_actions": (P["pi_actions"], ref_plan["pi_actions"]),
+        "values": (torch.stack(rec["values"]), ref_plan["values"]),
+        "actions_last_iteration": (P["actions"], ref_plan["actions_last_iteration"]),
+        "elite_value": (P["elite_value"], ref_plan["elite_value"][:, 0]),
+        "elite_actions": (P["elite_actions"], ref_plan["elite_actions"]),
+        "score": (P["score"], ref_plan["score"][:, 0]),
+        "mean": (rec["mean"], ref_plan["mean"]),
+        "prev_mean_after": (rec["mean"], ref_plan["prev_mean_after"]),  # plan() hands back the warm start's mean
+        "std": (P["std"], ref_plan["std"]),
+        "action_before_noise": (P["elite_actions"][0, tdmpc2_chosen_elite(P)], ref_plan["action_before_noise"]),
+        "std0_used_for_noise": (P["std"][0], ref_plan["std0_used_for_noise"]),
+        "action": (rec["action"], ref_plan["action"]),
+    }
+    total = L["total"]
+    groups["losses"] = {
+        "consistency_loss": (terms["consistency_loss"], out["consistency_loss"]),
+        "reward_loss": (terms["reward_loss"], out["reward_loss"]),
+        "value_loss": (terms["value_loss"], out["value_loss"]),
+        # the reference's total_loss is without the PLSM term, which its backward added (README section 7)
+        "total_loss": (total - args.beta * terms["plsm_reg"] if args.plsm else total, out["total_loss"]),
+        "td_target": (L["td"], out["td_target"]),
+        "next_z": (L["next_z"], out["next_z"]),
+        "zs": (torch.stack(L["zs"]), out["zs"]),
+        "q_logits": (L["qs"], out["q_logits"]),
+        "reward_logits": (L["reward_logits"], out["reward_logits"]),
+        "pi_loss": (rec["stats"]["pi_loss"], out["pi_loss"]),
+        "pi_q_scaled": (rec["policy_loss"]["qs"], out["pi_q_scaled"]),  # Q / S, after the scale's update
+        "scale_update_input": (rec["scale_update"]["x"], out["scale_update_input"]),
+        "scale_update_percentiles": (rec["scale_update"]["p"], out["scale_update_percentiles"]),
+        "scale_after": (rec["scale"].value, out["scale_after"]),
+        "pi_scale (returned)": (rec["stats"]["pi_scale"], out["reference_return"]["pi_scale"]),
+        # the script logs the scaled entropy as pi_entropy (docs/tdmpc2_plsm.md)
+        "pi_scaled_entropy (returned)": (rec["stats"]["pi_entropy"], out["reference_return"]["pi_scaled_entropy"]),
+    }
+    if args.plsm:  # PLSM:
+        groups["losses"].update({"plsm_loss": (terms["plsm_reg"], out["plsm_loss"]),
+                                 "total_loss_with_plsm": (total, out["total_loss_with_plsm"]),
+                                 "hs": (torch.stack(L["hs"]), out["hs"])})  # fmt: skip
+    (model_clip, pi_clip), layout = rec["clips"], rec["layout"]
+    grads = in_reference_layout(model_clip["grads"], {r: v for r, v in layout.items() if v[0] in model_clip["grads"]})
+    groups["model_grads"] = {f"grad {n}": (grads[n], g) for n, g in out["grads"].items()}
+    groups["model_grads"]["grad_norm"] = (rec["stats"]["grad_norm"], out["grad_norm"])
+    groups["pi_grads"] = {f"pi_grad {n}": (pi_clip["grads"][n], g) for n, g in out["pi_grads"].items()}
+    groups["pi_grads"]["pi_grad_norm"] = (pi_clip["norm"], out["pi_grad_norm"])
+    after = in_reference_layout(dict(rec["model"].named_parameters()), layout)
+    groups["params_after_update"] = {n: (after[n], p) for n, p in out["params_after_update"].items()}
+    groups["target_after_update"] = {n: (after[n], p) for n, p in out["target_after_update"].items()}
+    return groups
+
+
+def tdmpc2_chosen_elite(plan_locals: dict) -> torch.Tensor:
+    """the elite plan() took: its Gumbel-max over the last iteration's scores, from the draws it made"""
+    return (plan_locals["score"].log() + plan_locals["gumbel"]).argmax()
+
+
+TDMPC2_GROUPS = ["plan", "losses", "model_grads", "pi_grads", "params_after_update", "target_after_update"]
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["tdmpc2", "tdmpc2-plsm"])
+def tdmpc2_update(request):
+    fx = load(TDMPC2_FIXTURES[request.param])
+    rec = run_tdmpc2_fixture(fx)
+    return TDMPC2_FIXTURES[request.param], fx, rec, tdmpc2_pairs_by_group(fx, rec)
+
+
+def test_tdmpc2_fixture_setup(tdmpc2_update):
+    """The reference's optimiser groups are the script's, the plan picks the reference's elites and elite exactly, the
+    model loss reaches every parameter but π's, and every stored output is compared below."""
+    name, fx, rec, groups = tdmpc2_update
+    assert fx["commit"].startswith("e9f5932") and fx["config"]["plsm"] == rec["args"].plsm
+    layout, out = rec["layout"], fx["outputs"]
+    ours = {n: ref for ref, (n, _) in layout.items()}
+    params = {p: n for n, p in rec["model"].named_parameters()}
+    for optim, ref in ((rec["optim"], fx["optimizer"]["model"]), (rec["pi_optim"], fx["optimizer"]["pi"])):
+        assert {k: optim.defaults[k] for k in ("betas", "eps", "weight_decay")} == {
+            k: ref["defaults"][k] for k in ("betas", "eps", "weight_decay")}  # fmt: skip
+        lrs = {ours[params[p]]: g["lr"] for g in optim.param_groups for p in g["params"]}
+        assert lrs == {n: g["lr"] for g in ref["groups"] for n in g["params"]}, f"{name}: optimiser groups differ"
+    P = rec["plan"]
+    assert torch.equal(P["elite_idx"], fx["plan"]["elite_idxs"]), f"{name}: elites {P['elite_idx']}"
+    assert tdmpc2_chosen_elite(P) == fx["plan"]["rand_idx"], f"{name}: chosen elite {tdmpc2_chosen_elite(P)}"
+    model_clip, pi_clip = rec["clips"]
+    assert sorted(ours[n] for n in model_clip["without_grad"]) == sorted(out["params_without_grad"])
+    clip = rec["args"].grad_clip_norm
+    assert (model_clip["norm"] > clip, pi_clip["norm"] > clip) == (out["model_clip_active"], out["pi_clip_active"])
+    assert out["termination_loss"] == 0  # no termination head (`episodic` false): the script has none
+    checked = {n.removeprefix("grad ").removeprefix("pi_grad ") for pairs in groups.values() for n in pairs}
+    tensors = {k for k, v in {**out, **fx["plan"]}.items() if isinstance(v, torch.Tensor)}
+    exact = {"elite_idxs", "rand_idx", "termination_loss", "obs", "prev_mean", "scale_before"}  # asserted above; inputs
+    assert tensors - exact <= checked, f"{name}: outputs not compared: {tensors - exact - checked}"
+    assert set(out["grads"]) | set(out["pi_grads"]) <= checked and len(out["grads"]) == (48 if rec["args"].plsm else 40)
+    assert set(out["params_after_update"]) | set(out["target_after_update"]) == set(layout)
+
+
+@pytest.mark.parametrize("group", TDMPC2_GROUPS)
+def test_tdmpc2_matches_reference(tdmpc2_update, group):
+    """Each group of the reference's numbers, at the README's 1e-10 relative (float64)."""
+    name, _, _, groups = tdmpc2_update
+    compare(groups[group], TDMPC2_TOL, f"{name} {group}")
+
+
+# ---------------------------------------------------------------------------------------------------------------------
 # SPR (mila-iqia/spr + rlpyt at SPR's pin), one optimize_agent update, float32
 #
 # SPR against its reference fixture, tests/data/spr_update.pt (README section 2): one `optimize_agent` update of
@@ -281,23 +589,6 @@ def spr_args(cfg: dict) -> S.Args:
                   spr_weight=cfg["model_spr_weight"], momentum_tau=cfg["momentum_tau"],
                   clip_grad_norm=cfg["clip_grad_norm"], learning_rate=cfg["optimizer"]["lr"],
                   adam_eps=cfg["optimizer"]["eps"], pri_alpha=cfg["pri_alpha"], pri_beta0=cfg["pri_beta"])  # fmt: skip
-
-
-@contextlib.contextmanager
-def locals_at_return(code):
-    """Collect the locals of every frame running `code` as it returns (sys.setprofile, so nothing inside changes)."""
-    seen = {}
-
-    def hook(frame, event, arg):
-        if event == "return" and frame.f_code is code:
-            seen.update(frame.f_locals)
-
-    previous = sys.getprofile()
-    sys.setprofile(hook)
-    try:
-        yield seen
-    finally:
-        sys.setprofile(previous)
 
 
 def run_spr_fixture(spr_fx: dict, mutate=None) -> dict:
@@ -916,3 +1207,95 @@ def test_cswm_eval_ranking_matches_reference():
     for chunk in (7, 100):  # the chunked eval ranks as c-swm's one batch does
         metrics = C.ranking_metrics(target, pred, chunk=chunk)
         assert metrics == {"hits_at_1": ev["hits_at_1"], "mrr": ev["mrr"]}, metrics
+
+
+# ---------------------------------------------------------------------------------------------------------------------
+# SPR's replay sampling (mila-iqia/spr @ 0b9dd4e on rlpyt b32d589d): n-step returns, done_n, bootstrap frames, actions
+# and dones at chosen indices of a synthetic 300-step stream with life losses and game overs at every n-step offset
+# ---------------------------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def replay_fx():
+    return torch.load(DATA / "spr_replay_sample.pt", weights_only=False)
+
+
+def stream_buffer(fx: dict, capacity: int) -> S.ReplayBuffer:
+    """The stream through ReplayBuffer.add as the training loop adds it: each (2, 4) frame tiled to 84 x 84, its
+    position in the life, the raw reward (the buffer stores whatever it is given) and d_t."""
+    s, buf = fx["stream"], S.ReplayBuffer(capacity, fx["config"]["pri_alpha"])
+    for t in range(fx["config"]["stream_length"]):
+        frame = np.tile(s["frames"][t, 0].numpy(), (42, 21))
+        buf.add(frame, int(s["life_pos"][t]), int(s["actions"][t]), float(s["rewards"][t]), float(s["dones"][t]))
+    return buf
+
+
+def replay_batch(fx: dict, part: str, n_step_done: str = "reference") -> tuple[dict, dict, dict]:
+    cfg, p = fx["config"], fx[part]
+    capacity = min(p["buffer_T"], 100_000)  # spr_plsm.py's ring holds min(--buffer-size, --total-timesteps) steps
+    buf = stream_buffer(fx, capacity)
+    assert buf.cursor == p["cursor_after_stream"] % capacity
+    idx = p["T_idxs"].numpy()
+    got = buf.batch(idx, cfg["n_step_return"], cfg["jumps"], cfg["discount"], n_step_done)
+    return buf, got, p["outputs"]
+
+
+def frames_of(stacks: np.ndarray) -> np.ndarray:
+    """Undo the tiling: (..., 84, 84) -> the (..., 1, 2, 4) frames the reference stored."""
+    return stacks[..., None, :2, :4]
+
+
+@pytest.mark.parametrize("part", ["main", "wrap"])
+def test_spr_replay_sampleable_set_matches_reference(replay_fx, part):
+    """rlpyt's sum tree never samples the 3 oldest slots nor the 1 + n + (K + 1) = 17 newest steps."""
+    cfg, p = replay_fx["config"], replay_fx[part]
+    buf = stream_buffer(replay_fx, min(p["buffer_T"], 100_000))
+    got = np.flatnonzero(buf.valid_mask(cfg["n_step_return"], cfg["jumps"]))
+    np.testing.assert_array_equal(got, np.sort(p["sampleable_slots"].numpy()))
+
+
+@pytest.mark.parametrize("part", ["main", "wrap"])
+def test_spr_replay_batch_matches_reference(replay_fx, part):
+    """Returns to 1e-6, done_n, the bootstrap frames, the observation rows up to the first done, a_t..a_{t+K} and
+    d_t..d_{t+K} exactly; in the wrapped ring, the two reference behaviours this repo does not copy (its docs)."""
+    _, got, ref = replay_batch(replay_fx, part)
+    s, t = replay_fx["stream"], replay_fx[part]["stream_t"].numpy()
+    K = replay_fx["config"]["jumps"]
+    np.testing.assert_allclose(got["returns"], ref["return_n"].double().numpy(), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(frames_of(got["next_obs"]), ref["bootstrap_obs"].numpy())
+    np.testing.assert_array_equal(got["dones"], ref["done_seq"].numpy())
+    first = np.where(ref["done_seq"].any(1), ref["done_seq"].int().argmax(1), K)  # rows after it: stored, not copied
+    obs, ref_obs = frames_of(got["obs"]), ref["obs"][:, : K + 1].numpy()
+    for i, j in enumerate(first):
+        np.testing.assert_array_equal(obs[i, : j + 1], ref_obs[i, : j + 1], err_msg=f"stream t={t[i]}")
+    textbook_actions = s["actions"].numpy()[t[:, None] + np.arange(K + 1)]
+    np.testing.assert_array_equal(got["actions"], textbook_actions)
+    ref_actions, ref_done_n = ref["all_action"][:, 1 : K + 2].numpy(), ref["done_n"].numpy()
+    if part == "main":
+        np.testing.assert_array_equal(got["actions"], ref_actions)
+        np.testing.assert_array_equal(got["done_n"], ref_done_n)
+        return
+    # the reference's last n - 1 ring slots store any(d_t..d_{t+9}) (compute_returns' copy branch); this repo d_t
+    assert t[ref_done_n != ref["done_seq"][:, 0].numpy()].tolist() == [247, 248, 249, 250, 251, 252, 254, 255]
+    np.testing.assert_array_equal(got["done_n"], ref["done_seq"][:, 0].numpy())  # d_t everywhere, as in SPR's own ring
+    # extract_sequences puts the one wrapped row last at ring slot 0 (t = 256): the reference's a_t.. are a_257..
+    shifted = np.flatnonzero((got["actions"] != ref_actions).any(1))
+    assert t[shifted].tolist() == [256]
+    np.testing.assert_array_equal(ref_actions[shifted[0]], s["actions"].numpy()[257:263])
+
+
+def test_spr_replay_n_step_done_any_is_the_textbook_done(replay_fx):
+    """--n-step-done any: done_n = any(d_t..d_{t+9}), the same returns."""
+    _, got, ref = replay_batch(replay_fx, "main", "any")
+    np.testing.assert_array_equal(got["done_n"], ref["textbook_done_n"].numpy())
+    np.testing.assert_allclose(got["returns"], ref["return_n"].double().numpy(), rtol=0, atol=1e-6)
+
+
+def test_spr_replay_draws_only_sampleable_indices_and_keeps_the_first_duplicate_priority(replay_fx):
+    cfg, p = replay_fx["config"], replay_fx["main"]
+    buf = stream_buffer(replay_fx, 100_000)
+    np.random.seed(0)
+    draw = lambda: buf.sample(128, 0.4, cfg["n_step_return"], cfg["jumps"], cfg["discount"])["idx"]
+    drawn = np.concatenate([draw() for _ in range(10)])
+    assert set(drawn) <= set(p["sampleable_slots"].tolist()) and {3, 282} <= set(drawn)
+    idx = np.array([40, 7, 40, 282, 7])
+    buf.update_priorities(idx, np.array([4.0, 9.0, 16.0, 25.0, 36.0]))
+    assert buf.priorities[[40, 7, 282]].tolist() == [2.0, 3.0, 5.0]  # p^alpha of each index's first priority
