@@ -7,14 +7,20 @@ Trained on offline transitions from ``datasets.py`` and scored, as c-swm, by Hit
 latent predictions ranked against every other eval sample's prediction.
 """
 
+import difflib
+import importlib.util
 import json
 import math
 import os
 import random
+import shlex
+import signal
+import sys
+import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 import torch
@@ -37,7 +43,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be used when available"""
     track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
+    """if toggled, this experiment will be tracked with Weights and Biases (needs wandb: pip install -e '.[track]')"""
     wandb_project_name: str = "plsm"
     """the wandb's project name"""
     wandb_entity: str | None = None
@@ -49,9 +55,12 @@ class Args:
     eval_only: bool = False
     """only evaluate the model in --checkpoint (no training)"""
     checkpoint: str | None = None
-    """a model.pt to evaluate with --eval-only"""
-    checkpoint_freq: int = 0
-    """write the whole training state to {run_dir}/checkpoint.pt every N epochs, atomically (0: never)"""
+    """a model.pt (or a run's checkpoint.pt) of this script to evaluate with --eval-only"""
+    checkpoint_freq: int = 1
+    """write the whole training state (model, Adam, RNGs, counters: 72 MiB at the default config) to
+    {run_dir}/checkpoint.pt every N epochs but the last, atomically (0: never). Ctrl-C and SIGTERM stop the run and fall
+    back to the last periodic checkpoint: at the default 1, a kill loses at most the epoch in progress, about 6 min on a
+    2-core CPU at the default config (100k transitions at 296/s), or the last epoch and the evaluation (2 min more)"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt (the same seed then gives the same numbers)"""
     skip_nonfinite: bool = False
@@ -180,8 +189,18 @@ DATA_DEFAULTS = {"shapes": (1000, 100, 10000, 100), "cubes": (1000, 100, 10000, 
                  "spaceinvaders": (1000, 10, 100, 200), "dsprites": (1000, 100, 10000, 100), "bouncing": (1000, 20, 1000, 100),
                  "movi": (None, 20, None, 100), "heart": (1000, 20, 1000, 100), "wall": (1000, 20, 1000, 100)}  # fmt: skip
 EVAL_LENGTH = 10
+ENVS = get_args(Args.__annotations__["env"])
+# (frame shape (C, H, W), frames stacked per observation, actions; None: 4 per object) of datasets.py's sets, for the
+# memory estimate made before generating them (tests/test_cwm.py checks it against the data)
+DATA_SHAPES = {"shapes": ((3, 50, 50), 1, None), "cubes": ((3, 50, 50), 1, None), "pong": ((3, 50, 50), 2, 6),
+               "spaceinvaders": ((3, 50, 50), 2, 6), "dsprites": ((3, 64, 64), 1, 32), "bouncing": ((3, 64, 64), 4, 0),
+               "movi": ((3, 64, 64), 4, 0), "heart": ((3, 48, 48), 1, 9), "wall": ((3, 40, 40), 1, 4)}  # fmt: skip
+EVAL_COST = 1.0  # an eval episode's time in training transitions, for the run's ETA before evaluation (paper CNN: 0.86)
 RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "bf16", "margin", "hinge", "keep",
                "beta", "dynamics_weight_decay", "z_l1", "z_l2", "dsprites_path", "movi_dir")  # fmt: skip
+MODEL_KEYS = ("args", "encoder", "transition", "obs_shape", "num_actions")  # model.pt (--save-model)
+STATE_KEYS = ("args", "encoder", "transition", "optimizer", "rng", "epoch", "global_step", "step", "skipped", "train_time")
+EVAL_KEYS = ("args", "encoder", "transition")  # what --eval-only needs, from a model.pt or a checkpoint.pt
 SHAPING_ARGS = ("env", "num_objects", "encoder", "small_maps", "hidden_dim", "latent_dim", "plsm", "query_dim", "arch",
                 "bottleneck", "topk", "hybrid_split", "extractor", "num_slots", "slot_dim", "copy_action")  # fmt: skip
 
@@ -251,6 +270,37 @@ def acted_objects(args: Args) -> int | None:
     return args.num_objects if args.env in ("shapes", "cubes") else 4 if args.env == "dsprites" else None
 
 
+def check_env_flag(argv: list[str]) -> None:
+    """An --env outside the datasets in one line with the closest names (tyro's own refusal is a box of usage text).
+    Runs on the command line before tyro parses it."""
+    given = [a.split("=", 1)[1] for a in argv if a.startswith("--env=")] + [b for a, b in zip(argv, argv[1:]) if a == "--env"]
+    key = {e.lower().replace("_", "").replace("-", ""): e for e in ENVS}  # case, "_" and "-" do not count
+    for env in given:
+        if env not in ENVS:
+            close = difflib.get_close_matches(env.lower().replace("_", "").replace("-", ""), key, n=3, cutoff=0.6)
+            hint = f"; did you mean {' or '.join(key[c] for c in close)}?" if close else ""
+            fail(f"--env {env} is not a dataset of cwm_plsm.py{hint} (every choice: python cwm_plsm.py --help, "
+                 "docs/cwm_plsm.md#usage)")  # fmt: skip
+
+
+def not_a_directory(path: Path) -> Path | None:
+    """The first existing part of ``path`` (itself or a parent) if it is not a directory, else None."""
+    existing = next((p for p in (path, *path.parents) if p.exists()), None)
+    return existing if existing is not None and not existing.is_dir() else None
+
+
+def run_dir_problem(run_dir: Path) -> str | None:
+    """Why the run directory cannot be written, found before anything is created there (None: it can)."""
+    if blocker := not_a_directory(run_dir):
+        return f"{'it' if blocker == run_dir else blocker} is a file, not a directory"
+    existing = next(p for p in (run_dir, *run_dir.parents) if p.exists())
+    try:  # a probe in the nearest existing folder: the real errno (read-only file system, permission denied, ...)
+        os.rmdir(tempfile.mkdtemp(prefix=".plsm_write_test_", dir=existing))
+    except OSError as err:
+        return f"cannot create files in {existing} ({err.strerror or err})"
+    return None
+
+
 def check_args(args: Args) -> None:
     """Stop with one clear line on bad input, before any work is done. Run before and after resolve_defaults."""
     problems = out_of_bounds(args)
@@ -263,18 +313,29 @@ def check_args(args: Args) -> None:
     if any(not 1 <= k <= args.num_objects for k in args.eval_objects):
         problems.append(f"--eval-objects must be in [1, --num-objects={args.num_objects}], got {args.eval_objects}")
     if args.dsprites_path is not None and not Path(args.dsprites_path).is_file():
-        problems.append(f"--dsprites-path {args.dsprites_path} does not exist; give dsprites_ndarray_*.npz or omit it")
-    if args.env == "movi" and (args.movi_dir is None or not Path(args.movi_dir, "train").is_dir()):
-        problems.append(
-            f"--env movi needs --movi-dir with train/ and validation/ folders of exported MOVi-E frames "
-            f"(got {args.movi_dir}); without MOVi-E, use --env bouncing, its action-free stand-in"
-        )
+        why = "is a directory" if Path(args.dsprites_path).is_dir() else "does not exist"
+        problems.append(f"--dsprites-path {args.dsprites_path}: {why}; give dsprites_ndarray_*.npz, or omit it for "
+                        "procedural sprites")  # fmt: skip
+    if args.env == "movi" and args.movi_dir is None:
+        problems.append("--env movi needs --movi-dir with train/ and validation/ folders of exported MOVi-E frames; "
+                        "without MOVi-E, use --env bouncing, its action-free stand-in")  # fmt: skip
+    elif args.env == "movi" and not all(Path(args.movi_dir, split).is_dir() for split in ("train", "validation")):
+        why = "does not exist" if not Path(args.movi_dir).exists() else "is a file" if Path(args.movi_dir).is_file() else (
+            "lacks train/ or validation/"
+        )  # fmt: skip
+        problems.append(f"--movi-dir {args.movi_dir}: {why}; it needs train/ and validation/ folders of exported MOVi-E "
+                        "frames, train/<video>/<frame>.png")  # fmt: skip
+    data_dir = Path(args.data_dir) if args.data_dir else datasets.default_data_dir()
+    if blocker := not_a_directory(data_dir):  # an unwritable one is fine: datasets.py then keeps the data in memory
+        problems.append(f"--data-dir {data_dir}: {blocker} is a file, not a directory")
     if args.topk > args.query_dim:
         problems.append(f"--topk must be in [1, --query-dim={args.query_dim}], got {args.topk}")
     if args.arch == "hybrid" and not args.plsm:
         problems.append("--arch hybrid is PLSM on half of z; its baseline is --arch flat --no-plsm")
     if args.arch == "hybrid" and not 0 < round(args.hybrid_split * args.latent_dim) < args.latent_dim:
-        problems.append(f"--hybrid-split must leave both halves of z non-empty, got {args.hybrid_split}")
+        low, high = 0.5 / args.latent_dim, 1 - 0.5 / args.latent_dim
+        problems.append(f"--hybrid-split must be in ({low:.4g}, {high:.4g}) with --latent-dim {args.latent_dim}, so that both "
+                        f"halves of z are non-empty, got {args.hybrid_split}")  # fmt: skip
     if args.arch == "slots" and args.bottleneck != "l2":
         problems.append("--bottleneck topk / z-l2 are flat-model ablations; use --arch flat")
     objects = acted_objects(args)
@@ -285,30 +346,57 @@ def check_args(args: Args) -> None:
                         f"({objects} in {args.env}), got --num-slots {args.num_slots}; pass --copy-action True")  # fmt: skip
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
-        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
+    if args.eval_only and args.checkpoint is None:
+        problems.append("--eval-only needs --checkpoint pointing to a model.pt (or a run's checkpoint.pt)")
+    if args.checkpoint is not None and not args.eval_only:
+        problems.append("--checkpoint is read only with --eval-only; to continue a run, pass --resume --run-dir DIR")
+    if args.eval_only and args.resume:
+        problems.append("--eval-only and --resume exclude each other")
+    if args.run_dir is not None and (why := run_dir_problem(Path(args.run_dir))):
+        problems.append(f"--run-dir {args.run_dir}: {why}")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
     if problems:
         fail("; ".join(problems))
 
 
+def data_shape(args: Args) -> tuple[tuple, int, tuple, tuple]:
+    """(observation shape, actions, (training episodes, bytes each), (eval episodes, bytes each)) of the data ``args``
+    describe, from DATA_SHAPES and the episode counts, before any of it is generated."""
+    (c, h, w), stack, actions = DATA_SHAPES[args.env]
+    train_n, train_len, eval_n, _ = DATA_DEFAULTS[args.env]
+    train_n, eval_n = args.train_episodes or train_n, args.eval_episodes or eval_n
+    if args.env == "movi":  # one episode per video folder, at most
+        videos = [sum(p.is_dir() for p in Path(args.movi_dir, s).iterdir()) for s in ("train", "validation")]
+        train_n, eval_n = min(train_n or videos[0], videos[0]), min(eval_n or videos[1], videos[1])
+    actions = 4 * args.num_objects if actions is None else actions
+    return (c * stack, h, w), actions, (train_n, (train_len + stack) * c * h * w), (eval_n, (EVAL_LENGTH + stack) * c * h * w)
+
+
 def load_split(args: Args, split: str, present_objects: int | None = None) -> datasets.Episodes:
-    """The training or eval set of ``args.env``, from the cache or freshly generated."""
+    """The training or eval set of ``args.env``, from the cache or freshly generated; a bad data file or folder stops
+    with one line naming its flag."""
     train_n, train_len, eval_n, _ = DATA_DEFAULTS[args.env]
     if split == "train":
         kw = dict(num_episodes=args.train_episodes or train_n, episode_length=train_len, seed=args.data_seed)
     else:
         kw = dict(num_episodes=args.eval_episodes or eval_n, episode_length=EVAL_LENGTH, seed=args.data_seed + 1)
     kw["data_dir"] = args.data_dir
-    if args.env in ("shapes", "cubes"):
-        return getattr(datasets, args.env)(num_objects=args.num_objects, present_objects=present_objects, **kw)
-    if args.env in ("pong", "spaceinvaders"):
-        return datasets.atari(args.env, **kw)
-    if args.env == "dsprites":
-        return datasets.dsprites(dsprites_path=args.dsprites_path, **kw)
-    if args.env in ("bouncing", "heart", "wall"):
-        return getattr(datasets, args.env)(**kw)
-    data = datasets.movi(args.movi_dir, "train" if split == "train" else "validation", kw["episode_length"],
-                         data_dir=args.data_dir)  # fmt: skip
+    try:
+        if args.env in ("shapes", "cubes"):
+            return getattr(datasets, args.env)(num_objects=args.num_objects, present_objects=present_objects, **kw)
+        if args.env in ("pong", "spaceinvaders"):
+            return datasets.atari(args.env, **kw)
+        if args.env == "dsprites":
+            return datasets.dsprites(dsprites_path=args.dsprites_path, **kw)
+        if args.env in ("bouncing", "heart", "wall"):
+            return getattr(datasets, args.env)(**kw)
+        data = datasets.movi(args.movi_dir, "train" if split == "train" else "validation", kw["episode_length"],
+                             data_dir=args.data_dir)  # fmt: skip
+    except (FileNotFoundError, ValueError) as err:  # datasets.py's messages about a file start with its path
+        fail({"dsprites": f"--dsprites-path {err}", "movi": f"--movi-dir {err}"}.get(args.env, str(err)))
+    except MemoryError as err:  # numpy's "Unable to allocate ..."
+        fail(f"{err} (--train-episodes / --eval-episodes too large for this machine?)")
     n = args.train_episodes if split == "train" else args.eval_episodes
     return datasets.Episodes(data.frames[:n], data.actions[:n], 0, data.stack) if n else data
 
@@ -558,6 +646,41 @@ def build_model(args: Args, obs_shape: tuple, num_actions: int, device: torch.de
     return encoder.to(device), transition.to(device)
 
 
+def check_memory(args: Args, device: torch.device) -> str:
+    """Estimate the run's memory before any data or weights exist: the parameters with their gradients and Adam's two
+    moments (4 x 4 bytes each; 4 bytes with --eval-only) and the datasets in memory (the training set, the eval set,
+    and one more eval set with --eval-objects / --eval-noise). Where it exceeds the machine's memory (or a GPU's, which
+    holds the model and the training set) stop with one line naming the flag to lower; else return the estimate as a
+    line. The model is built on the meta device inside fork_rng, so no draw of the run's RNGs changes."""
+    obs_shape, num_actions, (train_n, train_each), (eval_n, eval_each) = data_shape(args)
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+        params = sum(
+            p.numel() for m in build_model(args, obs_shape, num_actions, torch.device("meta")) for p in m.parameters()
+        )
+    model = params * 4 * (1 if args.eval_only else 4)
+    train = 0 if args.eval_only else train_n * train_each
+    sets = 2 if args.eval_objects or args.eval_noise else 1  # the eval set, and one generalization set at a time
+    evals = eval_n * eval_each * sets
+    gib, host = 2.0**30, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    adam = "" if args.eval_only else " with gradients and Adam"
+    line = (f"{params / 1e6:.2f}M parameters, {model / gib:.2f} GiB{adam}; datasets {(train + evals) / gib:.2f} GiB in "
+            f"memory (train {train / gib:.2f}, eval {evals / gib:.2f})")  # fmt: skip
+    gpu = torch.cuda.get_device_properties(device).total_memory if device.type == "cuda" else math.inf
+    for where, have, need in (("this machine", host, model + train + evals), ("the GPU", gpu, model + train)):
+        if need <= have:
+            continue
+        if model >= max(train, evals):
+            lower = f"lower --hidden-dim (now {args.hidden_dim}) or --latent-dim"
+        elif train >= evals:  # the training set dominates: how many of its episodes fit beside the rest
+            fit = int((have - need + train) // train_each)
+            lower = f"lower --train-episodes (now {train_n}" + (f"; at most {fit} fit)" if fit >= 1 else ")")
+        else:
+            fit = int((have - need + evals) // (eval_each * sets))
+            lower = f"lower --eval-episodes (now {eval_n}" + (f"; at most {fit} fit)" if fit >= 2 else ")")
+        fail(f"the run needs about {need / gib:.1f} GiB ({line}), more than {where} has ({have / gib:.1f} GiB): {lower}")
+    return f"memory: {line}; this machine has {host / gib:.1f} GiB"
+
+
 def make_optimizer(encoder: nn.Module, transition: nn.Module, args: Args) -> torch.optim.Adam:
     """Adam over every parameter; --dynamics-weight-decay applies to the dynamics MLP d alone (App. C)."""
     dynamics = list(transition.dynamics.parameters())
@@ -572,11 +695,11 @@ def args_from_dict(saved: dict) -> Args:
     return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields})
 
 
-def load_model(path: str | Path, device: torch.device):
+def load_model(path: str | Path, device: torch.device, flag: str = "--checkpoint"):
     """Rebuild the model saved by --save-model: (encoder, transition, checkpoint dict)."""
-    ckpt = read_checkpoint(path, ("args", "encoder", "transition", "obs_shape", "num_actions"))
+    ckpt = read_checkpoint(path, flag, MODEL_KEYS)
     encoder, transition = build_model(args_from_dict(ckpt["args"]), tuple(ckpt["obs_shape"]), ckpt["num_actions"], device)
-    load_weights(path, {"encoder": encoder, "transition": transition}, ckpt)
+    load_weights(f"{flag} {path}", {"encoder": encoder, "transition": transition}, ckpt)
     return encoder, transition, ckpt
 
 
@@ -598,7 +721,9 @@ def ranks(target: torch.Tensor, pred: torch.Tensor, chunk: int, progress=None, l
     out, start = [], time.time()
     for i in range(0, len(target), chunk):
         if i and progress is not None and progress.due():
-            print(f"{label}: ranked {i}/{len(target)} rows, ETA {eta(i, len(target), start)} for them", flush=True)
+            left = seconds_left(i, len(target), start)
+            print(f"{label}: ranked {i}/{len(target)} rows, ETA {hms(left)} for them, run ETA {progress.run_eta(left)}",
+                  flush=True)  # fmt: skip
         dist = torch.cdist(target[i : i + chunk], pred, compute_mode="donot_use_mm_for_euclid_dist")
         rows = torch.arange(len(dist), device=dist.device)
         own_dist = dist[rows, rows + i][:, None]
@@ -638,9 +763,12 @@ def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chu
     horizons = sorted(set(horizons))
     preds, targets, start = {h: [] for h in horizons}, {h: [] for h in horizons}, time.time()
     for i in range(0, data.num_episodes, chunk):
-        if i and progress is not None and progress.due():  # the cnn encoder: minutes for 10,000 episodes on a loaded CPU
-            print(f"{name}: rolled out {i}/{data.num_episodes} episodes, ETA {eta(i, data.num_episodes, start)} for them",
-                  flush=True)  # fmt: skip
+        if i and progress is not None:
+            progress.eval_rate = i / (time.time() - start)  # the run's ETA counts the sets to come at this rate
+            if progress.due():  # the cnn encoder: minutes for 10,000 episodes on a loaded CPU
+                left = seconds_left(i, data.num_episodes, start)
+                print(f"{name}: rolled out {i}/{data.num_episodes} episodes, ETA {hms(left)} for them, run ETA "
+                      f"{progress.run_eta(left)}", flush=True)  # fmt: skip
         part = datasets.Episodes(data.frames[i : i + chunk], data.actions[i : i + chunk], data.num_actions, data.stack)
         pred = encoder(torch.from_numpy(part.observations(0)).to(device))
         actions = torch.from_numpy(part.actions).to(device)
@@ -654,38 +782,45 @@ def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chu
             for h in horizons}  # fmt: skip
 
 
-def read_checkpoint(path, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+def read_checkpoint(path, flag: str, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
+    the problem."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # arbitrary bytes fail in many ways (the legacy format: KeyError on a bad magic number)
-        fail(f"cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
-        fail(f"{path} is not a cwm_plsm.py checkpoint (it lacks {', '.join(keys)})")
-    missing = [k for k in SHAPING_ARGS if k not in ckpt["args"]] if isinstance(ckpt["args"], dict) else SHAPING_ARGS
-    if missing:
-        fail(f"{path} does not record the model's arguments (its args lack {', '.join(missing)})")
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        fail(f"{flag} {path}: cannot read it ({err.strerror})")
+    except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
+        fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
+    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
+    if made_by not in (None, "cwm_plsm.py"):
+        fail(f"{flag} {path}: made by {made_by}, not cwm_plsm.py")
+    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of cwm_plsm.py (made by another script or an older version)")
     return ckpt
 
 
-def load_weights(path, modules: dict, ckpt: dict) -> None:
-    """load_state_dict for each named module, with one line if the weights do not fit the model or are not finite."""
+def load_weights(what: str, modules: dict, ckpt: dict) -> None:
+    """load_state_dict for each named module, with one line (starting ``what``: the flag and the path) if the weights do
+    not fit the model or are not finite."""
     for name, module in modules.items():
         try:
             module.load_state_dict(ckpt[name])
         except (RuntimeError, ValueError, KeyError, TypeError) as err:
-            fail(f"{path}: its {name} does not fit the model its args describe ({str(err).splitlines()[0]})")
+            fail(f"{what}: its {name} does not fit the model its args describe ({str(err).splitlines()[0]})")
     bad = [n for n in modules if n != "optimizer" for p in modules[n].parameters() if not torch.isfinite(p).all()]
     if bad:
-        fail(f"{path}: non-finite weights in its {bad[0]}")
+        fail(f"{what}: non-finite weights in its {bad[0]}")
 
 
-def stop_if_nonfinite(means: dict, global_step: int, epoch: int, checkpoint: Path | None) -> None:
+def stop_if_nonfinite(means: dict, global_step: int, epoch: int, checkpoint: Path) -> None:
     """Stop with one line naming the first non-finite loss term; the last good checkpoint stays on disk."""
     bad = [k for k, v in means.items() if not math.isfinite(v)]
     if bad:
         term = next((k for k in bad if k != "total" and not k.endswith("_norm")), bad[0])
-        kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
+        kept = f"{checkpoint} holds the last good state" if checkpoint.is_file() else (
+            "no checkpoint.pt was written yet (see --checkpoint-freq)"
+        )  # fmt: skip
         fail(f"non-finite loss term {term} by global_step {global_step} (epoch {epoch}, checked every --log-freq "
              f"steps); {kept}")  # fmt: skip
 
@@ -697,11 +832,22 @@ def nonfinite_parameter(encoder: nn.Module, transition: nn.Module) -> str | None
     return next((k for k, p in named if not torch.isfinite(p).all()), None)
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+def atomic_write(path: Path, write, flag: str) -> None:
+    """``write(tmp)`` a temporary file, then rename it to ``path``: a kill during the write leaves the previous file
+    intact and no temporary file. A failed write (a full disk) stops the run with one line naming the flag and path."""
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as err:  # torch.save reports a failed write as a RuntimeError
+        fail(f"{flag} {path}: cannot write it ({getattr(err, 'strerror', None) or str(err).splitlines()[0]})")
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_checkpoint(path: Path, state: dict, flag: str = "--checkpoint-freq") -> None:
+    """torch.save a checkpoint.pt or model.pt (tagged with this script's name) atomically (see atomic_write)."""
+    atomic_write(path, lambda tmp: torch.save({"script": "cwm_plsm.py", **state}, tmp), flag)
 
 
 def state_copy(module: nn.Module) -> dict:
@@ -740,10 +886,14 @@ def set_rng_state(state: dict) -> None:
 
 
 class Progress:
-    """Progress lines on the terminal at most every `interval` seconds, each phase with an ETA from its measured rate."""
+    """Progress lines on the terminal at most every `interval` seconds. Each gives its phase's ETA from the phase's
+    measured rate, and the whole run's: the phase's, then the eval episodes not yet rolled out (``eval_left``) at
+    ``eval_rate``, measured once the evaluation runs and until then the training's (an eval episode counted as
+    EVAL_COST transitions). The rankings of the sets to come are not counted: in evaluation the run's ETA is a bit short."""
 
-    def __init__(self, interval: float):
+    def __init__(self, interval: float, eval_left: int = 0):
         self.interval, self.last = interval, time.time()
+        self.eval_left, self.eval_rate = eval_left, None  # eval episodes per second
 
     def due(self, force: bool = False) -> bool:
         now = time.time()
@@ -751,6 +901,12 @@ class Progress:
             self.last = now
             return True
         return False
+
+    def run_eta(self, phase_left: float | None) -> str:
+        """The whole run's ETA, given the current phase's ``phase_left`` seconds (None: not measured yet)."""
+        if phase_left is None or (self.eval_left and not self.eval_rate):
+            return "?"
+        return hms(phase_left + (self.eval_left / self.eval_rate if self.eval_left else 0.0))
 
 
 def machine(device: torch.device) -> dict:
@@ -764,18 +920,39 @@ def machine(device: torch.device) -> dict:
             "torch": torch.__version__, "gpu": gpu}  # fmt: skip
 
 
-def eta(done: float, total: float, since: float) -> str:
-    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
-    if done <= 0:
+def seconds_left(done: float, total: float, since: float) -> float | None:
+    """The time left for `total` at the rate of `done` since `since` (a time.time()), or None before any is done."""
+    return max(total - done, 0) * (time.time() - since) / done if done > 0 else None
+
+
+def hms(seconds: float | None) -> str:
+    """seconds as h:mm:ss; "?" for None (not measured yet)"""
+    if seconds is None:
         return "?"
-    left = int(max(total - done, 0) * (time.time() - since) / done)
+    left = int(seconds)
     return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
 
 
 def write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2)), "--run-dir")
+
+
+def stop_on_signals(run_dir: Path) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
+    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
+    temporary file and renamed, and an interrupted write removes its temporary file."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
+               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
+        print(f"cwm_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
 
 
 def plot_hits(path: Path, evals: dict) -> None:
@@ -792,44 +969,33 @@ def plot_hits(path: Path, evals: dict) -> None:
     ax.set(xlabel="prediction horizon (steps)", ylabel="Hits@1 (%)", ylim=(0, 101))
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"), "--run-dir")
     plt.close(fig)
 
 
 if __name__ == "__main__":
+    check_env_flag(sys.argv[1:])
     args = tyro.cli(Args)
     check_args(args)
     if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
-        ckpt = read_checkpoint(args.checkpoint, ("args", "encoder", "transition", "obs_shape", "num_actions"))
+        ckpt = read_checkpoint(args.checkpoint, "--checkpoint", EVAL_KEYS)
         for k in SHAPING_ARGS:
             setattr(args, k, ckpt["args"][k])
     args = resolve_defaults(args)
     check_args(args)  # again, with the per-arch defaults (and a checkpoint's shape) filled in
     epochs = args.epochs or DATA_DEFAULTS[args.env][3]
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / ".write_test").touch()
-        (run_dir / ".write_test").unlink()
-    except OSError as err:
-        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
+    if args.run_dir is None and (why := run_dir_problem(run_dir)):  # check_args checked a --run-dir given
+        fail(f"--run-dir {run_dir} (the default): {why}")
     resumed = None
     if args.resume:  # the training state, RNGs included, of the epoch the checkpoint closed
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "encoder", "optimizer", "rng", "epoch"))
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS)
         was = resumed["args"]
-        was = {**asdict(Args()), **was}  # a flag newer than the checkpoint: it ran with the flag's default
         changed = [f"--{k.replace('_', '-')} {was.get(k)} -> {getattr(args, k)}" for k in (*SHAPING_ARGS, *RESUME_ARGS)
                    if (list(v) if isinstance(v := getattr(args, k), tuple) else v) != was.get(k)]  # fmt: skip
         if changed:
             fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
-    # a resumed run drops the killed run's events after the checkpoint, not those logged at its step (epoch's end)
-    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    stop_on_signals(run_dir)
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
@@ -842,35 +1008,51 @@ if __name__ == "__main__":
     if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
         print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
               "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
+    print(check_memory(args, device))  # before any data or weights exist
 
-    try:
-        eval_data = load_split(args, "eval")
-        train = None if args.eval_only else load_split(args, "train")
-    except (FileNotFoundError, ValueError, MemoryError) as err:  # MemoryError: numpy's "Unable to allocate ..."
-        fail(f"{err} (--train-episodes / --eval-episodes too large for this machine?)" if isinstance(err, MemoryError)
-             else str(err))  # fmt: skip
+    # nothing is created in the run dir until the data and the model exist: a bad input leaves nothing behind
+    print(f"loading the {'eval set' if args.eval_only else 'training and eval sets'} of {args.env} (generated on first use, "
+          f"then cached in {args.data_dir or datasets.default_data_dir()}), run ETA ?", flush=True)  # fmt: skip
+    eval_data = load_split(args, "eval")
+    train = None if args.eval_only else load_split(args, "train")
     obs_shape, num_actions = eval_data.obs_shape, eval_data.num_actions
     try:
         encoder, transition = build_model(args, obs_shape, num_actions, device)
     except (RuntimeError, MemoryError) as err:  # torch's allocator: a --hidden-dim or --latent-dim too large to fit
         fail(f"cannot build the model: {str(err).splitlines()[0]}")
     model = model_name(args)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        fail(f"--run-dir {run_dir}: cannot create it ({err.strerror or err})")
     print(f"{model} on {args.env}: obs {obs_shape}, {num_actions} actions, device {device}, run dir {run_dir}")
+    if args.track:
+        import wandb
+
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)  # fmt: skip
+    # a resumed run drops the killed run's events after the checkpoint, not those logged at its step (epoch's end)
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    eval_sets = 1 + len(args.eval_objects) + len(args.eval_noise)
+    progress = Progress(args.progress_interval, eval_left=eval_sets * eval_data.num_episodes)
 
     global_step, start_time, best = 0, time.time(), None  # best: the kept model of --keep best
     wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
-    if args.eval_only:
-        if tuple(ckpt["obs_shape"]) != obs_shape or ckpt["num_actions"] != num_actions:
-            fail(f"checkpoint was trained on obs {ckpt['obs_shape']} with {ckpt['num_actions']} actions; this data has obs "
-                 f"{obs_shape} and {num_actions}")  # fmt: skip
-        load_weights(args.checkpoint, {"encoder": encoder, "transition": transition}, ckpt)
+    if args.eval_only:  # a model.pt, or a checkpoint.pt: its model, or with --keep best the model kept so far
+        if "obs_shape" in ckpt and (tuple(ckpt["obs_shape"]) != obs_shape or ckpt["num_actions"] != num_actions):
+            fail(f"--checkpoint {args.checkpoint}: trained on obs {ckpt['obs_shape']} with {ckpt['num_actions']} actions; "
+                 f"this data has obs {list(obs_shape)} and {num_actions}")  # fmt: skip
+        weights = ckpt["best"] if ckpt.get("best") else ckpt
+        load_weights(f"--checkpoint {args.checkpoint}", {"encoder": encoder, "transition": transition}, weights)
         global_step = ckpt.get("global_step", 0)
+        kept_epoch = ckpt["best"]["epoch"] if ckpt.get("best") else ckpt.get("kept_epoch")
     else:
         optimizer = make_optimizer(encoder, transition, args)
         start_epoch, step, skipped = 1, 0, 0
         if resumed:
-            load_weights(run_dir / "checkpoint.pt", {"encoder": encoder, "transition": transition, "optimizer": optimizer},
-                         resumed)  # fmt: skip
+            load_weights(f"--resume {run_dir / 'checkpoint.pt'}",
+                         {"encoder": encoder, "transition": transition, "optimizer": optimizer}, resumed)  # fmt: skip
             set_rng_state(resumed["rng"])
             start_epoch, global_step, step = resumed["epoch"] + 1, resumed["global_step"], resumed["step"]
             skipped, best = resumed["skipped"], resumed.get("best")
@@ -882,7 +1064,7 @@ if __name__ == "__main__":
         E, T = train.actions.shape
         n, stack = E * T, train.stack
         print(f"training on {n} transitions ({E} episodes x {T}) for {epochs} epochs, batch {args.batch_size}")
-        progress, means, batches, done = Progress(args.progress_interval), {}, math.ceil(n / args.batch_size), 0
+        means, batches, done = {}, math.ceil(n / args.batch_size), 0
         for epoch in range(start_epoch, epochs + 1):
             order = torch.randperm(n, device=device)
             sums, count = None, 0
@@ -914,16 +1096,17 @@ if __name__ == "__main__":
                 if step % args.log_freq == 0 or last:
                     means = {k: (v / count).item() for k, v in sums.items()}  # one host sync per log interval
                     sums, count = None, 0
-                    stop_if_nonfinite(means, global_step, epoch, run_dir / "checkpoint.pt" if args.checkpoint_freq else None)
+                    stop_if_nonfinite(means, global_step, epoch, run_dir / "checkpoint.pt")
                     for k, v in means.items():
                         writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
                     writer.add_scalar("charts/SPS", int((global_step - step_base) / (time.time() - start_time)), global_step)
                 if progress.due(force=last):  # every epoch's end, and between log steps too (a cnn batch takes seconds)
-                    sps = int((global_step - step_base) / (time.time() - start_time))
-                    terms_str = " ".join(f"{k}={v:.4f}" for k, v in means.items())  # the last logged interval's means
-                    left = eta(done, batches * (epochs - start_epoch + 1), start_time)
-                    print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={sps} {terms_str} ETA {left} for training",
-                          flush=True)  # fmt: skip
+                    rate = (global_step - step_base) / (time.time() - start_time)
+                    progress.eval_rate = rate / EVAL_COST  # the evaluation's rate, until it is measured
+                    terms_str = "".join(f" {k}={v:.4f}" for k, v in means.items())  # the last logged interval's means
+                    left = seconds_left(done, batches * (epochs - start_epoch + 1), start_time)
+                    print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={int(rate)}{terms_str} ETA {hms(left)} "
+                          f"for training, run ETA {progress.run_eta(left)}", flush=True)  # fmt: skip
             if args.skip_nonfinite and not epoch_batches:
                 writer.close()  # the skip counts logged so far reach the disk before the exit
                 fail(f"--skip-nonfinite skipped every batch of epoch {epoch} (the loss was never finite; {skipped} skipped "
@@ -940,31 +1123,37 @@ if __name__ == "__main__":
                     "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
                     "optimizer": optimizer.state_dict(), "rng": rng_state(), "epoch": epoch, "global_step": global_step,
                     "step": step, "skipped": skipped, "train_time": wall_before + time.time() - start_time, "best": best,
+                    "obs_shape": list(obs_shape), "num_actions": num_actions,
                 })  # fmt: skip
+                writer.flush()  # the logs up to the checkpoint reach the disk: a resumed run's logs then miss nothing
         if best is not None:  # evaluate and save the kept model, as c-swm's eval.py loads its model.pt
             encoder.load_state_dict(best["encoder"])
             transition.load_state_dict(best["transition"])
             print(f"kept the model after epoch {best['epoch']} (mean training loss {best['loss']:.6f})")
+        kept_epoch = best["epoch"] if best else None
         if args.save_model:
-            torch.save({"args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
-                        "obs_shape": list(obs_shape), "num_actions": num_actions, "global_step": global_step,
-                        "kept_epoch": best["epoch"] if best else None},
-                       run_dir / "model.pt")  # fmt: skip
+            save_checkpoint(run_dir / "model.pt", {
+                "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
+                "obs_shape": list(obs_shape), "num_actions": num_actions, "global_step": global_step, "kept_epoch": kept_epoch,
+            }, "--save-model")  # fmt: skip
             print(f"model saved to {run_dir / 'model.pt'}")
     train_time = time.time() - start_time
 
-    print(f"evaluating on {eval_data.num_episodes} eval episodes, horizons {list(args.horizons)}")
-    progress = Progress(args.progress_interval)
+    print(f"evaluating on {eval_data.num_episodes} eval episodes, horizons {list(args.horizons)}, run ETA "
+          f"{progress.run_eta(0.0)}", flush=True)  # fmt: skip
+    progress.eval_left -= eval_data.num_episodes  # from here: the episodes of the sets after the one in progress
     evals = {"eval": evaluate(encoder, transition, eval_data, args.horizons, device, args.eval_chunk, progress)}
     for k in args.eval_objects:
+        print(f"evaluating with {k} of {args.num_objects} objects present, run ETA {progress.run_eta(0.0)}", flush=True)
         data = load_split(args, "eval", present_objects=k)
-        print(f"evaluating with {k} of {args.num_objects} objects present", flush=True)
+        progress.eval_left -= data.num_episodes
         evals[f"eval_objects_{k}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk, progress,
                                               f"eval_objects_{k}")  # fmt: skip
     for sigma in args.eval_noise:
+        print(f"evaluating with pixel noise sigma {sigma}, run ETA {progress.run_eta(0.0)}", flush=True)
         noisy = datasets.add_pixel_noise(eval_data.frames, sigma, seed=args.data_seed + 1)
         data = datasets.Episodes(noisy, eval_data.actions, eval_data.num_actions, eval_data.stack)
-        print(f"evaluating with pixel noise sigma {sigma}", flush=True)
+        progress.eval_left -= data.num_episodes
         evals[f"eval_noise_{sigma}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk, progress,
                                                 f"eval_noise_{sigma}")  # fmt: skip
     for h, res in evals["eval"].items():
@@ -979,7 +1168,7 @@ if __name__ == "__main__":
         "script": "cwm_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
         "model": model, "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
         "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
-        "kept_epoch": best["epoch"] if best else ckpt.get("kept_epoch") if args.eval_only else None,
+        "kept_epoch": kept_epoch,
         "args": asdict(args), "machine": machine_info, **evals,
     }  # fmt: skip
     write_json(run_dir / "summary.json", summary)

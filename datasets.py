@@ -13,6 +13,7 @@ observation at step ``t`` stacks ``stack`` frames newest first, as c-swm does fo
 from __future__ import annotations
 
 import colorsys
+import contextlib
 import hashlib
 import json
 import os
@@ -98,12 +99,18 @@ class Progress:
         if now - self.last > 0.5 or self.done >= self.total:
             self.last = now
             rate = self.done / max(now - self.start, 1e-9)
+            left = int((self.total - self.done) / max(rate, 1e-9))
             end = "\n" if self.done >= self.total else ""
-            print(f"\r{self.desc}: {self.done}/{self.total} ({rate:.0f}/s)", end=end, file=sys.stderr, flush=True)
+            print(f"\r{self.desc}: {self.done}/{self.total} ({rate:.0f}/s, ETA {left // 3600}:{left % 3600 // 60:02d}:"
+                  f"{left % 60:02d})", end=end, file=sys.stderr, flush=True)  # fmt: skip
 
 
 def cached(name: str, params: dict, build: Callable[[], Episodes], data_dir: str | Path | None = None) -> Episodes:
-    """Load ``name`` generated with ``params`` from the cache, or build it and write it there atomically."""
+    """Load ``name`` generated with ``params`` from the cache, or build it and write it there atomically.
+
+    A cache that cannot be written (a read-only or full file system, no permission) is not an error: the data built
+    is returned with one warning line on stderr, and the next run builds it again. An interrupted or failed write
+    leaves no file behind."""
     key = json.dumps({"name": name, "version": CACHE_VERSION, **params}, sort_keys=True, default=str)
     path = Path(data_dir or default_data_dir()) / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
     if path.exists():
@@ -114,14 +121,21 @@ def cached(name: str, params: dict, build: Callable[[], Episodes], data_dir: str
         except (OSError, ValueError, KeyError, zipfile.BadZipFile) as err:  # a cache corrupted outside our atomic writes
             print(f"dataset cache {path} is unreadable ({err}); rebuilding it", file=sys.stderr)
     data = build()
-    path.parent.mkdir(parents=True, exist_ok=True)
     arrays = dict(frames=data.frames, actions=data.actions, num_actions=data.num_actions, stack=data.stack, key=key)
     if data.factors is not None:
         arrays["factors"] = data.factors
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:  # a killed run leaves only the temporary file; rename is atomic
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(tmp, "wb") as f:  # the rename is atomic: no reader ever sees a half-written cache
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except OSError as err:
+        print(f"warning: cannot write the dataset cache {path} ({err.strerror or err}); using the data in memory, which "
+              "the next run generates again (a writable --data-dir or $PLSM_DATA_DIR keeps it)", file=sys.stderr)  # fmt: skip
+    finally:  # a failed or interrupted (KeyboardInterrupt, SystemExit) write removes its temporary file
+        with contextlib.suppress(OSError):
+            tmp.unlink()
     return data
 
 
@@ -521,8 +535,13 @@ def dsprites(num_episodes=1000, episode_length=100, num_sprites=4, seed=1, data_
         color = np.round(color * 255).astype(np.uint8)
         frames = np.zeros((E, T + 1, 64, 64, 3), dtype=np.uint8)
         if dsprites_path is not None:
-            with np.load(dsprites_path, allow_pickle=False) as f:
-                imgs = f["imgs"]  # (737280, 64, 64): index = shape, scale, orientation, posX, posY (row-major)
+            try:
+                with np.load(dsprites_path, allow_pickle=False) as f:
+                    imgs = f["imgs"]  # (737280, 64, 64): index = shape, scale, orientation, posX, posY (row-major)
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
+                raise ValueError(f"{dsprites_path}: not a dSprites .npz with an imgs array ({type(err).__name__})") from err
+            if imgs.shape != (737280, 64, 64):
+                raise ValueError(f"{dsprites_path}: its imgs array has shape {imgs.shape}, not dSprites' (737280, 64, 64)")
         else:
             patches = _dsprites_patches()
             P = patches.shape[-1]
@@ -632,7 +651,7 @@ def movi(movi_dir, split="train", episode_length=20, size=64, data_dir=None) -> 
         )
     videos = sorted(p for p in root.iterdir() if p.is_dir())
     if not videos:
-        raise FileNotFoundError(f"no video folders in {root}")
+        raise FileNotFoundError(f"{root}: no video folders in it")
     stack, L = 4, episode_length + 4
     params = dict(root=str(root.resolve()), videos=len(videos), episode_length=episode_length, size=size)
 
@@ -644,9 +663,12 @@ def movi(movi_dir, split="train", episode_length=20, size=64, data_dir=None) -> 
         for e, video in enumerate(videos):
             files = sorted(f for f in video.iterdir() if f.suffix.lower() in (".png", ".jpg", ".jpeg"))
             if len(files) < L:
-                raise ValueError(f"{video} has {len(files)} frames; need at least {L}")
+                raise ValueError(f"{video}: {len(files)} frames, and a video needs at least {L}")
             for i, f in enumerate(files[:L]):
-                img = Image.open(f).convert("RGB").resize((size, size), Image.Resampling.LANCZOS)
+                try:
+                    img = Image.open(f).convert("RGB").resize((size, size), Image.Resampling.LANCZOS)
+                except (OSError, ValueError) as err:  # PIL's UnidentifiedImageError is an OSError
+                    raise ValueError(f"{f}: not a readable image ({type(err).__name__})") from err
                 frames[e, i] = np.asarray(img).transpose(2, 0, 1)
             bar.update()
         return Episodes(frames, np.zeros((len(videos), episode_length), dtype=np.int64), 0, stack)

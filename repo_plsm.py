@@ -9,11 +9,15 @@ dual gradient steps so that the balanced KL stays at 3 nats. The actor and value
 lambda-returns, dynamics backprop), as in zchuning/repo's Dreamer base.
 """
 
+import difflib
+import importlib.util
 import json
 import math
 import os
-import pickle
 import random
+import shlex
+import signal
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -46,7 +50,8 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be used when available"""
     track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
+    """if toggled, this experiment will be tracked with Weights and Biases (needs wandb: pip install wandb, or
+    pip install -e '.[track]')"""
     wandb_project_name: str = "plsm"
     """the wandb's project name"""
     wandb_entity: str | None = None
@@ -60,13 +65,18 @@ class Args:
     eval_only: bool = False
     """only evaluate the model in --checkpoint (no training)"""
     checkpoint: str | None = None
-    """a model.pt to evaluate with --eval-only"""
-    checkpoint_freq: int = 0
+    """a model.pt (--save-model) or checkpoint.pt (--checkpoint-freq) of this script to evaluate with --eval-only"""
+    checkpoint_freq: int = 1000
     """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at the next episode end,
-    atomically (0: never)"""
-    checkpoint_buffer: bool = True
-    """include the replay buffer in checkpoint.pt (about 6 GB at 500k transitions); without it a resumed run
-    refills the buffer with the current policy before training again, so it no longer matches an unbroken run"""
+    atomically (0: never). Ctrl-C / SIGTERM stop the run and fall back to the last periodic checkpoint (none is
+    written on the spot). The default, every 1000-step episode of the default config, loses at most about 10 minutes
+    on a 2-core CPU (the episode and its training phase of 100 gradient steps, about 6 s each; 4 minutes more when an
+    evaluation was running), far less on a GPU"""
+    checkpoint_buffer: bool = False
+    """also keep the replay buffer in checkpoint.pt, so that a resumed run matches an unbroken one exactly. Off by
+    default: at the default 500k transitions it reaches 5.7 GiB of pixels (10-34 s per write on a 2-core machine);
+    checkpoint.pt then holds the networks, optimisers, RNGs and counters (19 MB), and a resumed run refills the buffer
+    with the current policy for --learning-starts env steps before training again, so it no longer matches"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt"""
     skip_nonfinite: bool = False
@@ -80,7 +90,13 @@ class Args:
 
     # Environment arguments
     env: str = "walker-run"
-    """the DMC task, DOMAIN-TASK (e.g. cartpole-swingup, cup-catch, finger-turn_hard)"""
+    """the DMC task, DOMAIN-TASK (cup-catch is an alias of ball_in_cup-catch, finger-turn-hard of finger-turn_hard).
+    The tasks: acrobot: swingup, swingup_sparse; ball_in_cup: catch; cartpole: balance, balance_sparse, swingup,
+    swingup_sparse, two_poles, three_poles; cheetah: run; dog: stand, walk, trot, run, fetch; finger: spin, turn_easy,
+    turn_hard; fish: upright, swim; hopper: stand, hop; humanoid: stand, walk, run, run_pure_state; humanoid_CMU:
+    stand, walk, run; manipulator: bring_ball, bring_peg, insert_ball, insert_peg; pendulum: swingup; point_mass:
+    easy, hard; quadruped: walk, run, escape, fetch; reacher: easy, hard; stacker: stack_2, stack_4; swimmer:
+    swimmer6, swimmer15; walker: stand, walk, run (lqr's are refused: unbounded actions)"""
     action_repeat: int = 2
     """env steps per agent decision (PLSM App. J.5: 2 on every task)"""
     episode_length: int = 1000
@@ -191,7 +207,7 @@ RESUME_ARGS = ("seed", "episode_length", "background", "background_dir", "backgr
                "horizon", "gamma", "gae_lambda", "model_lr", "actor_lr", "value_lr", "grad_clip", "action_entropy",
                "target_kl", "kl_balance", "init_lagrange", "lagrange_lr", "beta", "eval_freq", "eval_episodes",
                "checkpoint_buffer")  # fmt: skip
-MODEL_KEYS = ("args", "world_model", "actor", "value", "action_dim", "global_step")
+MODEL_KEYS = ("args", "world_model", "actor", "value", "global_step")  # what --eval-only needs, in both files
 STATE_KEYS = ("args", "world_model", "actor", "value", "optimizers", "log_lagrange", "rng", "global_step")
 
 
@@ -204,8 +220,11 @@ def parse_env(name: str) -> tuple[str, str]:
     for candidate in (task, task.replace("-", "_")):
         if (domain, candidate) in suite.ALL_TASKS:
             return domain, candidate
-    valid = ", ".join(f"{d}-{t}" for d, t in suite.ALL_TASKS)
-    raise ValueError(f"unknown --env {name!r}; choose one of: {valid}")
+    names = {f"{d}-{t}".lower(): f"{d}-{t}" for d, t in suite.ALL_TASKS} | {"cup-catch": "cup-catch"}
+    close = [names[n] for n in difflib.get_close_matches(name.lower(), names, n=3, cutoff=0.6)]
+    hint = f"; did you mean {' or '.join(close)}?" if close else ""
+    raise ValueError(f"--env {name} is not a DMC task{hint} (every choice: python repo_plsm.py --help, "
+                     "docs/repo_plsm.md#usage)")  # fmt: skip
 
 
 def fail(message: str):
@@ -231,7 +250,6 @@ def check_args(args: Args) -> None:
     problems = out_of_bounds(args)
     if problems:  # the checks below assume every value is in range
         fail("; ".join(problems))
-    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
     if not args.eval_only:  # --eval-only takes --env and the sizes from its checkpoint
         try:
             if parse_env(args.env)[0] == "lqr":
@@ -239,17 +257,21 @@ def check_args(args: Args) -> None:
                                 "onto them and the rewards overflow; pick another task")  # fmt: skip
         except ValueError as err:
             problems.append(str(err))
-        if args.buffer_size * OBS_BYTES > memory:  # numpy would raise a MemoryError
-            gib = args.buffer_size * OBS_BYTES / 2**30
-            problems.append(f"--buffer-size {args.buffer_size} needs {gib:.1f} GiB for its observations alone, more than "
-                            f"this machine's {memory / 2**30:.1f} GiB of memory")  # fmt: skip
-        if args.learning_starts // args.action_repeat <= args.chunk_length:
-            problems.append(f"--learning-starts must exceed --chunk-length x --action-repeat = "
-                            f"{args.chunk_length * args.action_repeat} env steps, so a batch can be sampled")  # fmt: skip
+        if args.learning_starts // args.action_repeat <= args.chunk_length:  # the prefill must hold one chunk
+            problems.append(f"--learning-starts must be at least {(args.chunk_length + 1) * args.action_repeat} (more than "
+                            f"--chunk-length {args.chunk_length} x --action-repeat {args.action_repeat} env steps, so a "
+                            f"batch can be sampled), got {args.learning_starts}")  # fmt: skip
     if args.eval_backgrounds == "held-out" and args.background == "procedural" and args.num_videos < 2:
-        problems.append("--eval-backgrounds held-out needs at least 2 videos, one held out: got --num-videos 1")
+        problems.append("--eval-backgrounds held-out needs at least 2 videos, one held out: --num-videos must be at "
+                        f"least 2, got {args.num_videos}")  # fmt: skip
     if args.buffer_size <= args.chunk_length:
-        problems.append(f"--buffer-size must exceed --chunk-length, got {args.buffer_size}")
+        problems.append(f"--buffer-size must be at least {args.chunk_length + 1} (more than --chunk-length "
+                        f"{args.chunk_length}), got {args.buffer_size}")  # fmt: skip
+    if args.track and importlib.util.find_spec("wandb") is None:
+        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
+    if args.checkpoint is not None and not args.eval_only:
+        problems.append(f"--checkpoint {args.checkpoint} is read only with --eval-only (to continue a run: --resume "
+                        "--run-dir)")  # fmt: skip
     expected = {"davis": "a DAVIS 2017 JPEGImages/480p folder", "folder": "a folder of videos"}.get(args.background)
     if expected and (args.background_dir is None or not Path(args.background_dir).is_dir()):
         problems.append(f"--background {args.background} needs --background-dir pointing to {expected}, "
@@ -257,7 +279,9 @@ def check_args(args: Args) -> None:
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
-        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
+        what = "a directory" if args.checkpoint and Path(args.checkpoint).is_dir() else "no such file"
+        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt, got {args.checkpoint}"
+                        + (f" ({what})" if args.checkpoint else ""))  # fmt: skip
     if problems:
         fail("; ".join(problems))
 
@@ -682,8 +706,10 @@ def initial_latent(args: Args, action_dim: int, device) -> tuple:
     return tuple(torch.zeros(1, n, device=device) for n in (args.deter_size, args.stoch_size, action_dim))
 
 
-def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_dir: Path | None, global_step: int, progress) -> list:
-    """--eval-episodes episodes with the policy's mode; with a video_dir, the first one's frames as eval_{step}.mp4."""
+def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_dir: Path | None, global_step: int, progress,
+             run_eta=None) -> list:  # fmt: skip
+    """--eval-episodes episodes with the policy's mode; with a video_dir, the first one's frames as eval_{step}.mp4.
+    run_eta() gives the run's ETA for the progress lines; None: the evaluation is the rest of the run."""
     returns, start = [], time.time()
     video_path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
     for episode in range(args.eval_episodes):
@@ -696,8 +722,9 @@ def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_dir: Path
             total += reward
             if progress.due():  # 15 episodes of 500 agent steps take minutes on a CPU
                 done_steps, all_steps = episode * args.episode_length + env.t, args.eval_episodes * args.episode_length
+                left = eta(done_steps, all_steps, start)
                 print(f"  eval episode {episode + 1}/{args.eval_episodes}, env step {env.t}/{args.episode_length}, "
-                      f"eval ETA {eta(done_steps, all_steps, start)}", flush=True)  # fmt: skip
+                      f"eval ETA {left}, run ETA {run_eta() if run_eta else left}", flush=True)  # fmt: skip
         returns.append(total)
         if frames:
             write_video(video_path, frames)
@@ -705,33 +732,149 @@ def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_dir: Path
 
 
 def write_video(path: Path, frames: list) -> None:
-    """An mp4 of the observations (upscaled 4x, nearest), so the distraction can be seen."""
+    """An mp4 of the observations (upscaled 4x, nearest), so the distraction can be seen; written to a temporary
+    file (OpenCV picks the container by its suffix) and renamed, so an interrupt leaves no half-written video."""
     import cv2
 
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 25, (4 * w, 4 * h))
-    for f in frames:
-        out.write(cv2.resize(f[:, :, ::-1], (4 * w, 4 * h), interpolation=cv2.INTER_NEAREST))
-    out.release()
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    try:
+        out = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), 25, (4 * w, 4 * h))
+        for f in frames:
+            out.write(cv2.resize(f[:, :, ::-1], (4 * w, 4 * h), interpolation=cv2.INTER_NEAREST))
+        out.release()
+        if tmp.exists():  # OpenCV writes nothing where the codec is missing, as before
+            os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
-def read_checkpoint(path, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+def read_checkpoint(path, flag: str, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
+    the problem."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError) as err:
-        fail(f"cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
-        fail(f"{path} is not a repo_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        fail(f"{flag} {path}: cannot read it ({err.strerror})")
+    except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
+        fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
+    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
+    if made_by not in (None, "repo_plsm.py"):
+        fail(f"{flag} {path}: made by {made_by}, not repo_plsm.py")
+    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of repo_plsm.py (made by another script or an older version)")
     return ckpt
 
 
-def save_checkpoint(path: Path, state: dict, write=torch.save) -> None:
-    """Write to a temporary file, then rename: a kill during the write leaves the previous file intact."""
+def load_weights(networks: dict, ckpt: dict, flag: str, path) -> None:
+    """load_states for the networks of a file read_checkpoint accepted, one line if its tensors do not fit them."""
+    try:
+        load_states(networks, ckpt)
+    except (RuntimeError, KeyError, TypeError, AttributeError) as err:  # load_state_dict's missing / mis-shaped keys
+        detail = " ".join(line.strip() for line in str(err).splitlines()[:2])  # e.g. "... for Actor: size mismatch ..."
+        fail(f"{flag} {path}: its weights do not fit the networks of its own args ({detail})")
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    """torch.save to a temporary file, then rename: a kill during the write leaves the previous file intact, and an
+    interrupted write (Ctrl-C, SIGTERM) removes its temporary file."""
     tmp = path.with_name(f".{path.name}.tmp")
-    write(state, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(state, tmp)
+        os.replace(tmp, path)
+    except OSError as err:  # e.g. the disk filled up during a run
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror or err})")
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def write_json(path: Path, obj: dict) -> None:
+    """summary.json, atomically as save_checkpoint writes."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        tmp.write_text(json.dumps(obj, indent=2))
+        os.replace(tmp, path)
+    except OSError as err:
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror or err})")
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def stop_on_signals(run_dir: Path) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
+    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
+    temporary file and renamed, and an interrupted write removes its temporary file."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
+               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
+        print(f"repo_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
+def make_run_dir(run_dir: Path) -> None:
+    """Create --run-dir and check that it is writable, or stop with one line, removing the folders it created."""
+    if run_dir.exists() and not run_dir.is_dir():
+        fail(f"--run-dir {run_dir}: is a file, not a directory")
+    created = [d for d in (run_dir, *run_dir.parents) if not d.exists()]  # deepest first
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
+    except OSError as err:
+        for d in created:
+            if d.is_dir():
+                d.rmdir()
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
+
+
+def make_envs(args: Args) -> tuple[DistractingDMC, DistractingDMC, int, int]:
+    """(training env, evaluation env, train videos, eval videos), or one line naming the flag and path that failed:
+    datasets.py's errors (a --background-dir without readable videos, an unwritable video cache) included."""
+    try:
+        train_videos, eval_videos = background_sets(args)
+        kw = dict(action_repeat=args.action_repeat, episode_length=args.episode_length, key=args.background_key)
+        env = DistractingDMC(args.env, args.seed, train_videos, **kw)
+        eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, **kw)
+    except OSError as err:  # FileNotFoundError from datasets.py's checks, PermissionError, a read-only file system
+        if args.background in ("davis", "folder"):  # read in place, never cached
+            flag, path = "--background-dir", args.background_dir
+        else:  # the procedural videos' cache
+            flag, path = "--data-dir", args.data_dir or datasets.default_data_dir()
+        where = f" ({err.filename})" if err.filename and str(err.filename) != str(path) else ""
+        fail(f"{flag} {path}: {err.strerror or err}{where}")
+    except ValueError as err:  # held-out with one video, an --env that check_args has not seen (--eval-only)
+        fail(str(err))
+    return env, eval_env, len(train_videos), len(eval_videos)
+
+
+def check_memory(args: Args, action_dim: int) -> None:
+    """Stop with one line, before the model is built, when its parameters, gradients and Adam's two moments (4 x 4
+    bytes per parameter, fp32) and the replay buffer exceed this machine's memory (activations come on top). The
+    networks are built on the meta device inside fork_rng: no memory, and no RNG draw of the run changes."""
+    feat = args.deter_size + args.stoch_size
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+        nets = (WorldModel(args, action_dim), Actor(feat, args.hidden_size, action_dim), mlp(feat, args.hidden_size, 3, 1))
+    params = sum(p.numel() for net in nets for p in net.parameters())
+    row = OBS_BYTES + 4 * action_dim + 8  # a transition: uint8 pixels, float32 action, reward and done
+    model_bytes, buffer_bytes = 16 * params, args.buffer_size * row
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if model_bytes + buffer_bytes > memory:  # numpy or torch would raise a MemoryError, or the OOM killer strike
+        fits = max(memory - model_bytes, 0) // row
+        lower = (f"lower --buffer-size to at most {fits}" if buffer_bytes > model_bytes
+                 else "lower --deter-size, --hidden-size or --stoch-size")  # fmt: skip
+        fail(f"this run needs {(model_bytes + buffer_bytes) / 2**30:.1f} GiB before activations ({params / 1e6:.2f}M "
+             f"parameters with their gradients and Adam state {model_bytes / 2**30:.1f} GiB, --buffer-size "
+             f"{args.buffer_size} {buffer_bytes / 2**30:.1f} GiB), more than this machine's {memory / 2**30:.1f} GiB of "
+             f"memory: {lower}")  # fmt: skip
 
 
 def rng_state() -> dict:
@@ -766,8 +909,9 @@ def first_nonfinite(networks: dict) -> str | None:
 
 
 def stop_diverged(what: str, global_step: int, checkpoint: Path | None) -> None:
-    """Stop with one line saying what went non-finite; the last good checkpoint stays on disk."""
-    kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
+    """Stop with one line saying what went non-finite; the last good checkpoint (this run's, or the one it resumed
+    from) stays on disk."""
+    kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written yet (see --checkpoint-freq)"
     fail(f"{what} at global_step {global_step}; {kept}")
 
 
@@ -781,11 +925,13 @@ def check_period(period: list, global_step: int, checkpoint: Path | None) -> lis
 
 
 class Progress:
-    """Progress lines at most every `interval` seconds; the run's ETA adds two measured rates, wall time per env step
-    and per gradient step (train_s over grad_steps), since a gradient step costs as much as hundreds of env steps."""
+    """Progress lines at most every --progress-interval seconds; the run's ETA adds two measured rates, wall time per
+    env step since `since` (from global step `step_base`) and per gradient step (train_s over grad_steps), since a
+    gradient step costs as much as hundreds of env steps."""
 
-    def __init__(self, interval: float):
-        self.interval, self.last, self.train_s, self.grad_steps = interval, time.time(), 0.0, 0
+    def __init__(self, args: Args, step_base: int = 0, since: float | None = None):
+        self.args, self.interval, self.step_base, self.since = args, args.progress_interval, step_base, since or time.time()
+        self.last, self.train_s, self.grad_steps = time.time(), 0.0, 0
 
     def due(self, force: bool = False) -> bool:
         if not force and time.time() - self.last < self.interval:
@@ -793,14 +939,18 @@ class Progress:
         self.last = time.time()
         return True
 
-    def run_eta(self, args: Args, global_step: int, step_base: int, since: float, next_train: float) -> str:
-        """ETA of the run: the env steps left at their rate, plus the training phases left at the gradient steps'."""
+    def run_eta(self, global_step: int, next_train: float, grad_left: int = 0, phase_s: float = 0.0, phase_done: int = 0):
+        """ETA of the run: the env steps left at their rate, plus the gradient steps left at theirs: those of the
+        training phases still to come and `grad_left` more, the rest of a phase in progress, which has taken `phase_s`
+        seconds for its first `phase_done` steps."""
+        args = self.args
         phases = (args.total_timesteps - next_train) // args.train_every + 1 if next_train <= args.total_timesteps else 0
-        if global_step <= step_base or (phases and not self.grad_steps):
+        grad_left += phases * args.train_steps
+        train_s, grad_steps = self.train_s + phase_s, self.grad_steps + phase_done
+        if global_step <= self.step_base or (grad_left and not grad_steps):
             return "?"  # no gradient step timed yet
-        env_s = (time.time() - since - self.train_s) / (global_step - step_base)
-        grad_s = self.train_s / self.grad_steps if self.grad_steps else 0.0
-        return hms(env_s * (args.total_timesteps - global_step) + grad_s * phases * args.train_steps)
+        env_s = (time.time() - self.since - train_s) / (global_step - self.step_base)
+        return hms(env_s * (args.total_timesteps - global_step) + (train_s / grad_steps if grad_steps else 0.0) * grad_left)
 
 
 def hms(seconds: float) -> str:
@@ -819,6 +969,12 @@ def machine(device: torch.device) -> dict:
             "torch": torch.__version__, "gpu": gpu}  # fmt: skip
 
 
+def eval_line(global_step: int, returns: list) -> str:
+    """The line an evaluation prints, in training and with --eval-only alike."""
+    mean, std = np.mean(returns), np.std(returns)
+    return f"eval global_step={global_step}: return {mean:.1f} +- {std:.1f} over {len(returns)} episodes"
+
+
 def eta(done: float, total: float, since: float) -> str:
     """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
     return hms((total - done) * (time.time() - since) / done) if done > 0 else "?"
@@ -828,29 +984,31 @@ if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
     if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
-        ckpt = read_checkpoint(args.checkpoint, MODEL_KEYS)
+        ckpt = read_checkpoint(args.checkpoint, "--checkpoint", MODEL_KEYS)
         for k in SHAPING_ARGS:
             setattr(args, k, ckpt["args"][k])
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / ".write_test").touch()
-        (run_dir / ".write_test").unlink()
-    except OSError as err:
-        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
     resumed = None
     if args.resume:  # the whole training state of the episode boundary the checkpoint closed
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", STATE_KEYS)
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS)
         changed = [f"--{k.replace('_', '-')} {resumed['args'].get(k)} -> {getattr(args, k)}"  # None: an older script's
                    for k in (*SHAPING_ARGS, *RESUME_ARGS) if getattr(args, k) != resumed["args"].get(k)]  # fmt: skip
         if changed:
             fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
+    stop_on_signals(run_dir)  # already here: reading DAVIS's videos can take a minute
+    # the videos and envs (their own seeded RNGs) and the memory check before the run dir: a bad path leaves nothing
+    env, eval_env, n_train_videos, n_eval_videos = make_envs(args)
+    action_dim = env.action_dim
+    if not args.eval_only:
+        check_memory(args, action_dim)
+    make_run_dir(run_dir)
     if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] if resumed else None)
+    # a resume drops the events logged after the checkpoint; those of its own step were logged before it was written
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
 
     # TRY NOT TO MODIFY: seeding
@@ -866,33 +1024,25 @@ if __name__ == "__main__":
         print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
               "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
 
-    try:  # with --eval-only, --env comes from the checkpoint, which check_args has not seen
-        train_videos, eval_videos = background_sets(args)
-        kw = dict(action_repeat=args.action_repeat, episode_length=args.episode_length, key=args.background_key)
-        env = DistractingDMC(args.env, args.seed, train_videos, **kw)
-        eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, **kw)
-    except (FileNotFoundError, ValueError) as err:
-        fail(str(err))
-    action_dim = env.action_dim
     wm = WorldModel(args, action_dim).to(device)
     actor = Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)
     value = mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1).to(device)
     networks = {"world_model": wm, "actor": actor, "value": value}  # the keys they are saved under
     name = "RePo + PLSM" if args.plsm else "RePo"
-    print(f"{name} on {args.env} ({args.background} backgrounds, {args.background_key} key: {len(train_videos)} train "
-          f"videos, eval on {len(eval_videos)} {args.eval_backgrounds} ones), device {device}, run dir {run_dir}")  # fmt: skip
+    print(f"{name} on {args.env} ({args.background} backgrounds, {args.background_key} key: {n_train_videos} train "
+          f"videos, eval on {n_eval_videos} {args.eval_backgrounds} ones), device {device}, run dir {run_dir}")  # fmt: skip
 
     global_step, start_time, eval_curve, skipped, last_eval = 0, time.time(), [], 0, (None, None)
-    progress = Progress(args.progress_interval)
     wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
     video_dir = run_dir / "videos" if args.capture_video else None
     if args.eval_only:
-        if ckpt["action_dim"] != action_dim:
-            fail(f"checkpoint has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
-        load_states(networks, ckpt)
+        if ckpt.get("action_dim", action_dim) != action_dim:  # a checkpoint.pt's is its env's
+            fail(f"--checkpoint {args.checkpoint}: has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
+        load_weights(networks, ckpt, "--checkpoint", args.checkpoint)
         if bad := first_nonfinite(networks):
-            fail(f"{args.checkpoint} holds non-finite parameters ({bad})")
+            fail(f"--checkpoint {args.checkpoint}: holds non-finite parameters ({bad})")
         global_step = ckpt["global_step"]
+        progress = Progress(args)
     else:
         model_opt = torch.optim.Adam(wm.parameters(), lr=args.model_lr)
         actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
@@ -906,7 +1056,7 @@ if __name__ == "__main__":
         next_ckpt = args.checkpoint_freq or math.inf
         episode, episode_return, period = 0, None, [0, 0]  # gradient steps tried / taken since the last evaluation
         if resumed:
-            load_states(networks, resumed)
+            load_weights(networks, resumed, "--resume", run_dir / "checkpoint.pt")
             load_states(optimizers, resumed["optimizers"])
             with torch.no_grad():
                 log_lagrange.copy_(resumed["log_lagrange"])
@@ -921,7 +1071,9 @@ if __name__ == "__main__":
             next_ckpt, eval_curve, skipped = resumed["next_ckpt"], resumed["eval_curve"], resumed["skipped"]
             episode, period = resumed["episode"], resumed.get("period", [0, 0])
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
-        step_base, done, checkpoint = global_step, True, run_dir / "checkpoint.pt" if args.checkpoint_freq else None
+        # the checkpoint a divergence falls back to: the one resumed from, then each one written
+        step_base, done, checkpoint = global_step, True, run_dir / "checkpoint.pt" if resumed else None
+        progress = Progress(args, step_base, start_time)
 
         # TRY NOT TO MODIFY: start the game
         while global_step < args.total_timesteps:
@@ -945,11 +1097,11 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/episodic_length", episode_len, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
             if progress.due(force=global_step >= args.total_timesteps):  # the prefill and episodes take minutes
-                last = f" episodic_return={episode_return:.1f}" if episode_return is not None else ""
+                last = f"{episode_return:.1f}" if episode_return is not None else "-"  # - until an episode ends
                 prefill = (f" (prefill ETA {eta(global_step - step_base, args.learning_starts - step_base, start_time)})"
                            if global_step < args.learning_starts else "")  # fmt: skip
-                print(f"global_step={global_step}{prefill} episode={episode}{last} SPS={sps} "
-                      f"ETA {progress.run_eta(args, global_step, step_base, start_time, next_train)}", flush=True)  # fmt: skip
+                print(f"global_step={global_step}{prefill} episode={episode} episodic_return={last} SPS={sps} "
+                      f"run ETA {progress.run_eta(global_step, next_train)}", flush=True)  # fmt: skip
 
             # ALGO LOGIC: training
             if global_step >= next_train:
@@ -958,9 +1110,11 @@ if __name__ == "__main__":
                     sums, count, phase_start = {}, 0, time.time()
                     for i in range(args.train_steps):
                         if i and progress.due():  # a gradient step takes seconds on a CPU: a phase, many minutes
+                            phase_s = time.time() - phase_start
+                            run = progress.run_eta(global_step, next_train, args.train_steps - i, phase_s, i)
                             print(f"  gradient step {i}/{args.train_steps} at global_step={global_step}, "
-                                  f"{(time.time() - phase_start) / i:.1f} s/step, phase ETA "
-                                  f"{eta(i, args.train_steps, phase_start)}", flush=True)  # fmt: skip
+                                  f"{phase_s / i:.1f} s/step, phase ETA {eta(i, args.train_steps, phase_start)}, "
+                                  f"run ETA {run}", flush=True)  # fmt: skip
                         batch = buffer.sample(args.batch_size, args.chunk_length)
                         o, a, r, d = (torch.from_numpy(x).to(device) for x in batch)
                         with autocast(args, device):
@@ -1000,15 +1154,17 @@ if __name__ == "__main__":
             if global_step >= next_eval:
                 next_eval += args.eval_freq
                 period = check_period(period, global_step, checkpoint)
-                returns = evaluate(eval_env, wm, actor, args, device, video_dir, global_step, progress)
+                returns = evaluate(eval_env, wm, actor, args, device, video_dir, global_step, progress,
+                                   lambda g=global_step, n=next_train: progress.run_eta(g, n))  # fmt: skip
                 last_eval = (global_step, returns)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
-                print(f"global_step={global_step} eval/episodic_return={eval_curve[-1][1]:.1f} over {len(returns)} episodes")
+                print(eval_line(global_step, returns), flush=True)
 
             if done and global_step >= next_ckpt and global_step < args.total_timesteps:  # at episode ends only
                 next_ckpt = (global_step // args.checkpoint_freq + 1) * args.checkpoint_freq
-                state = {"args": asdict(args), **{k: net.state_dict() for k, net in networks.items()},
+                state = {"script": "repo_plsm.py", "args": asdict(args), "action_dim": action_dim,
+                         **{k: net.state_dict() for k, net in networks.items()},
                          "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
                          "log_lagrange": log_lagrange.detach().cpu(), "rng": rng_state(), "env_rng": env.rng_state(),
                          "eval_env_rng": eval_env.rng_state(), "global_step": global_step, "next_train": next_train,
@@ -1018,15 +1174,18 @@ if __name__ == "__main__":
                 if args.checkpoint_buffer:  # 10-34 s to write at 500k transitions
                     state["buffer"] = buffer.state_dict()
                     print(f"writing {run_dir / 'checkpoint.pt'} with the replay buffer's {len(buffer)} transitions "
-                          f"({len(buffer) * OBS_BYTES / 2**30:.2f} GiB of observations)", flush=True)  # fmt: skip
+                          f"({len(buffer) * OBS_BYTES / 2**30:.2f} GiB of observations), run ETA "
+                          f"{progress.run_eta(global_step, next_train)}", flush=True)  # fmt: skip
                 save_checkpoint(run_dir / "checkpoint.pt", state)
+                checkpoint = run_dir / "checkpoint.pt"
 
         check_period(period, global_step, checkpoint)  # the steps since the last evaluation, before the final one
         if args.save_model:
-            torch.save({"args": asdict(args), **{k: net.state_dict() for k, net in networks.items()},
-                        "action_dim": action_dim, "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
+            save_checkpoint(run_dir / "model.pt", {"script": "repo_plsm.py", "args": asdict(args), "action_dim": action_dim,
+                                                   **{k: net.state_dict() for k, net in networks.items()},
+                                                   "global_step": global_step})  # fmt: skip
             print(f"model saved to {run_dir / 'model.pt'}")
-            load_states(networks, read_checkpoint(run_dir / "model.pt", MODEL_KEYS))  # evaluate what was saved
+            load_states(networks, read_checkpoint(run_dir / "model.pt", "--save-model", MODEL_KEYS))  # evaluate what was saved
     train_time = time.time() - start_time
 
     if last_eval[0] == global_step:
@@ -1035,6 +1194,7 @@ if __name__ == "__main__":
         eval_returns = evaluate(eval_env, wm, actor, args, device, video_dir, global_step, progress)
         eval_curve.append([global_step, float(np.mean(eval_returns))])
         writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
+        print(eval_line(global_step, eval_returns), flush=True)
     summary = {
         "script": "repo_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
         "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
@@ -1042,11 +1202,11 @@ if __name__ == "__main__":
         "args": asdict(args), "machine": machine_info, "eval_return_mean": float(np.mean(eval_returns)),
         "eval_return_std": float(np.std(eval_returns)),
         "eval_returns": [float(x) for x in eval_returns], "eval_curve": eval_curve, "skipped_batches": skipped,
+        "eval_truncated": 0,  # no step cap below the protocol's: every evaluation episode runs to --episode-length
         "background": args.background, "background_key": args.background_key, "eval_backgrounds": args.eval_backgrounds,
     }  # fmt: skip
-    save_checkpoint(run_dir / "summary.json", summary, lambda obj, tmp: tmp.write_text(json.dumps(obj, indent=2)))
-    print(f"eval/episodic_return={summary['eval_return_mean']:.1f} +- {summary['eval_return_std']:.1f} over "
-          f"{len(eval_returns)} episodes; wrote {run_dir / 'summary.json'}")  # fmt: skip
+    write_json(run_dir / "summary.json", summary)
+    print(f"wrote {run_dir / 'summary.json'}")
     writer.close()
     if args.track:
         wandb.finish()

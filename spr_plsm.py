@@ -9,11 +9,16 @@ Settings follow the reference code mila-iqia/spr (scripts/run.py, src/models.py,
 """
 
 import copy
+import difflib
+import importlib.util
 import json
 import math
 import os
 import pickle
 import random
+import shlex
+import signal
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -40,7 +45,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be used when available"""
     track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
+    """if toggled, this experiment will be tracked with Weights and Biases (needs wandb: pip install -e '.[track]')"""
     wandb_project_name: str = "plsm"
     """the wandb's project name"""
     wandb_entity: str | None = None
@@ -54,13 +59,15 @@ class Args:
     eval_only: bool = False
     """only evaluate the model in --checkpoint (no training)"""
     checkpoint: str | None = None
-    """a model.pt to evaluate with --eval-only"""
-    checkpoint_freq: int = 0
-    """write the whole training state to {run_dir}/checkpoint.pt every N agent steps, atomically (0: never)"""
+    """a model.pt (--save-model) or a run's checkpoint.pt to evaluate with --eval-only"""
+    checkpoint_freq: int = 500
+    """write the whole training state to {run_dir}/checkpoint.pt every N agent steps, atomically (0: never). Ctrl-C and
+    SIGTERM stop the run and fall back to the last one (none is written on the spot): the default loses at most 500
+    agent steps, 4-8 minutes on a 2-core CPU (1-2 agent steps/s once learning starts), much less on a GPU"""
     checkpoint_buffer: bool = True
-    """include the replay buffer in checkpoint.pt (675 of its 766 MiB at 100k steps); without it a resumed run starts with
-    an empty buffer, collects --learning-starts steps with its current policy before updating again, and no longer
-    matches an uninterrupted run"""
+    """include the replay buffer in checkpoint.pt (7081 bytes per agent step: 675 of its 766 MiB at 100k steps); without
+    it a resumed run starts with an empty buffer, collects --learning-starts steps with its current policy before
+    updating again, and no longer matches an uninterrupted run"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt (the same seed then gives the same numbers on CPU)"""
     skip_nonfinite: bool = False
@@ -73,7 +80,9 @@ class Args:
 
     # Algorithm specific arguments
     env: str = "Pong"
-    """the Atari 100k game, e.g. Pong, MsPacman, UpNDown (26 games; see GAMES)"""
+    """the Atari 100k game (any case; ALE/Pong-v5 too): Alien Amidar Assault Asterix BankHeist BattleZone
+    Boxing Breakout ChopperCommand CrazyClimber DemonAttack Freeway Frostbite Gopher Hero Jamesbond Kangaroo
+    Krull KungFuMaster MsPacman Pong PrivateEye Qbert RoadRunner Seaquest UpNDown"""
     plsm: bool = True  # PLSM:
     """PLSM dynamics (query net + residual transition + beta*||h||^2); --no-plsm is the original SPR"""
     beta: float = 5.0  # PLSM:
@@ -136,7 +145,8 @@ class Args:
     eval_envs: int = 25
     """evaluation environments run side by side (one episode each), batched through the network"""
     eval_max_steps: int = 27_000
-    """agent steps at which an evaluation episode is cut (the reference's 27k = 108k frames)"""
+    """agent steps at which an evaluation episode is cut (the reference's 27k = 108k frames); an evaluation with an
+    episode cut below that is marked truncated (summary.json eval_truncated) and gets no human_normalized_score"""
     eval_epsilon: float = 0.001
     """epsilon of evaluation actions (noisy nets off)"""
     bf16: bool = False
@@ -212,32 +222,57 @@ def out_of_bounds(args: Args) -> list[str]:
     return problems
 
 
+def memory_estimate(args: Args) -> tuple[int, int]:
+    """Bytes of the model's training state (weights, gradients and Adam's two moments: 4 x the parameters, plus the Q and
+    SPR target networks) at the most actions a game has (18), and of the replay buffer. The model is built on the meta
+    device: nothing is allocated and no RNG draws."""
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+        model = SPRModel(18, args)
+    weights = sum(p.numel() for p in model.parameters())
+    targets = 2 * sum(t.numel() for t in model.qnet.state_dict().values())
+    return 4 * (4 * weights + targets), min(args.buffer_size, args.total_timesteps) * STEP_BYTES
+
+
 def check_args(args: Args) -> None:
-    """Stop with one clear line on bad input, before any work is done."""
+    """Stop with one clear line on bad input, before any work is done (and before the run dir is created)."""
     problems = out_of_bounds(args)
     if problems:  # the checks below assume every value is in range
         fail("; ".join(problems))
     if not args.eval_only and game_name(args.env) is None:
-        problems.append(f"--env {args.env} is not an Atari 100k game; choose one of {', '.join(GAMES)}")
+        keys = {g.lower(): g for g in GAMES}
+        close = difflib.get_close_matches(args.env.lower().replace("_", ""), keys, n=3, cutoff=0.6)
+        hint = f"; did you mean {' or '.join(keys[k] for k in close)}?" if close else ""
+        every = "every choice: python spr_plsm.py --help, docs/spr_plsm.md#usage"
+        problems.append(f"--env {args.env} is not an Atari 100k game{hint} ({every})")
     if args.n_step_done not in ("reference", "any"):
         problems.append(f"--n-step-done must be reference or any, got {args.n_step_done}")
     if not args.v_min < args.v_max or not math.isfinite(args.v_max - args.v_min):
         problems.append(f"C51 needs --v-min < --v-max, a finite span apart, got {args.v_min}, {args.v_max}")
-    capacity = min(args.buffer_size, args.total_timesteps)
-    least = args.n_step + args.jumps + 6  # ReplayBuffer.valid_mask never samples the 3 oldest nor the n + K + 2 newest
-    if args.buffer_size < least:
-        problems.append(f"--buffer-size must be at least {least} (--n-step + --jumps + 6), got {args.buffer_size}")
-    elif args.learning_starts > capacity:  # the buffer never holds --learning-starts steps: no update would run
-        problems.append(f"--learning-starts {args.learning_starts} exceeds the replay capacity {capacity} (the smaller "
-                        "of --buffer-size and --total-timesteps): the run would never update")  # fmt: skip
-    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    if not args.eval_only and capacity * STEP_BYTES > memory:
-        problems.append(f"the replay buffer of {capacity} steps needs {capacity * STEP_BYTES / 2**30:.1f} GiB, more than "
-                        f"this machine's {memory / 2**30:.1f} GiB; lower --buffer-size")  # fmt: skip
+    if not args.eval_only:  # the first update needs --learning-starts steps in the replay, and one sampleable index
+        least = args.n_step + args.jumps + 6  # ReplayBuffer.valid_mask never samples the 3 oldest nor the n + K + 2 newest
+        need, capacity = max(least, args.learning_starts), min(args.buffer_size, args.total_timesteps)
+        why = "--n-step + --jumps + 6, the replay's first sampleable step"
+        if args.learning_starts >= least:
+            why = f"the replay must hold the --learning-starts {args.learning_starts} steps before the first update"
+            why += f"; or --learning-starts at most {capacity}" if capacity >= least else ""
+        for name in ("total_timesteps", "buffer_size"):
+            if getattr(args, name) < need:
+                problems.append(f"--{name.replace('_', '-')} must be at least {need} ({why}), got {getattr(args, name)}")
+        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        model_bytes, buffer_bytes = memory_estimate(args)
+        if model_bytes + buffer_bytes > memory:
+            problems.append(f"training needs about {(model_bytes + buffer_bytes) / 2**30:.1f} GiB (the replay buffer of "
+                            f"{capacity} steps {buffer_bytes / 2**30:.1f}, the model with Adam and its targets "
+                            f"{model_bytes / 2**30:.1f}), more than this machine's {memory / 2**30:.1f} GiB; lower "
+                            "--buffer-size (or --hidden-size, --query-channels)")  # fmt: skip
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
-        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
+    if args.eval_only and args.checkpoint is None:
+        problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
+    if args.checkpoint is not None and not args.eval_only:
+        problems.append("--checkpoint is read only with --eval-only (to continue a run: --resume --run-dir RUN)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
     if problems:
         fail("; ".join(problems))
 
@@ -633,12 +668,22 @@ def eta(done: float, total: float, since: float) -> str:
     return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
 
 
+def run_eta(args: Args, global_step: int, learn_since: tuple | None) -> str:
+    """The run's time left: its remaining training steps at the rate since this process's first update ('?' before
+    it; intermediate evaluations and checkpoint writes are inside that rate, the final evaluation is not)"""
+    if learn_since is None:
+        return "?"
+    return eta(global_step - learn_since[0], args.total_timesteps - learn_since[0], learn_since[1])
+
+
 @torch.no_grad()
 def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, device, video: Path | None = None,
-             progress: Progress | None = None) -> list:  # fmt: skip
+             progress: Progress | None = None, run_left: str | None = None) -> tuple[list, int]:  # fmt: skip
     """Full games, raw scores, noise off, epsilon 0.001, cut at --eval-max-steps; one episode per environment, seeded
-    by the episode index, so the numbers do not depend on the training state of the RNGs."""
-    returns, began, batches = [], time.time(), -(-episodes // args.eval_envs)
+    by the episode index, so the numbers do not depend on the training state of the RNGs. Returns the scores and the
+    number of episodes cut at --eval-max-steps (ALE ends every game at 27k agent steps). run_left: the run's ETA for
+    the progress lines (None: this evaluation is the rest of the run)."""
+    returns, cut, began, batches = [], 0, time.time(), -(-episodes // args.eval_envs)
     for start in range(0, episodes, args.eval_envs):
         n = min(args.eval_envs, episodes - start)
         envs = [make_env(game, render=video is not None and start + i == 0) for i in range(n)]
@@ -649,8 +694,9 @@ def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, devi
         for t in range(args.eval_max_steps):
             if progress is not None and progress.due():  # 25 games side by side run for minutes on a CPU
                 done = start // args.eval_envs * args.eval_max_steps + t  # as if every game ran to the cut
+                left = eta(done, batches * args.eval_max_steps, began)
                 print(f"  eval episodes {start + 1}-{start + n}/{episodes}, step {t}/{args.eval_max_steps}, "
-                      f"{alive.sum()} playing, eval ETA at most {eta(done, batches * args.eval_max_steps, began)}",
+                      f"{alive.sum()} playing, eval ETA at most {left}, run ETA {run_left or 'at most ' + left}",
                       flush=True)  # fmt: skip
             active = np.flatnonzero(alive)
             obs = torch.from_numpy(np.stack([stacks[i] for i in active])).to(device).float() / 255.0
@@ -676,34 +722,81 @@ def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, devi
         for e in envs:
             e.close()
         returns.extend(score.tolist())
-    return returns
+        cut += int(alive.sum())  # still playing at --eval-max-steps
+    return returns, cut
 
 
-def read_checkpoint(path, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+def eval_line(global_step: int, returns: list, cut: int, args: Args) -> str:
+    """The printed evaluation, marked when episodes were cut short: `eval global_step=N: return M +- SD over E episodes`"""
+    n = len(returns)
+    mark = f" ({cut} of {n} episodes cut at --eval-max-steps {args.eval_max_steps})" if cut else ""
+    return f"eval global_step={global_step}: return {np.mean(returns):.2f} +- {np.std(returns):.2f} over {n} episodes{mark}"
+
+
+def read_checkpoint(path, flag: str, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
+    the problem."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (OSError, RuntimeError, EOFError, pickle.UnpicklingError, ValueError) as err:
-        why = f"corrupt, or not a checkpoint ({type(err).__name__})"
-        fail(f"cannot read {path}: {why}")
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys) or not isinstance(ckpt["args"], dict):
-        fail(f"{path} is not a spr_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        fail(f"{flag} {path}: cannot read it ({err.strerror})")
+    except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
+        fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
+    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
+    if made_by not in (None, "spr_plsm.py"):
+        fail(f"{flag} {path}: made by {made_by}, not spr_plsm.py")
+    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of spr_plsm.py (made by another script or an older version)")
     return ckpt
 
 
-class ProgressFile:
-    """The file torch.save writes to, in 16 MiB pieces with a progress line when one is due (766 MiB at 100k steps)."""
+def eval_checkpoint(args: Args) -> tuple[dict, SPRModel]:
+    """--eval-only: the model in --checkpoint (a model.pt or a run's checkpoint.pt), whose shape and game it sets in
+    args, checked against its game; or one line saying why it cannot be evaluated."""
+    path = args.checkpoint
+    ckpt = read_checkpoint(path, "--checkpoint", ("args", "model", "num_actions", "global_step"))
+    for k in SHAPING_ARGS:
+        setattr(args, k, ckpt["args"][k])
+    if problems := out_of_bounds(args) + ([] if game_name(args.env) else [f"--env {args.env} is not a game here"]):
+        fail(f"--checkpoint {path}: holds arguments that no run of spr_plsm.py accepts: {'; '.join(problems)}")
+    game = game_name(args.env)
+    env = make_env(game)
+    num_actions = int(env.action_space.n)
+    env.close()
+    if ckpt["num_actions"] != num_actions:
+        fail(f"--checkpoint {path}: has {ckpt['num_actions']} actions, {game} {num_actions}")
+    model = SPRModel(num_actions, args)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, TypeError, AttributeError) as err:  # missing, extra or reshaped tensors
+        fail(f"--checkpoint {path}: its weights do not fit the model its args describe ({type(err).__name__})")
+    if not finite_parameters(model):
+        fail(f"--checkpoint {path}: holds non-finite weights")
+    return ckpt, model
 
-    def __init__(self, file, total: int, progress: Progress):
-        self.file, self.total, self.progress, self.written, self.began = file, total, progress, 0, time.time()
+
+class ProgressFile:
+    """The file torch.save writes to, in 16 MiB pieces with a progress line when one is due (766 MiB at 100k steps).
+    Ctrl-C / SIGTERM in a write is kept in `stopped` and the rest is not written (torch.save, interrupted inside its
+    own write, would end in its own error), for save_checkpoint to raise once torch.save has returned."""
+
+    def __init__(self, file, total: int, progress: Progress, run_left: str):
+        self.file, self.total, self.progress, self.run_left = file, total, progress, run_left
+        self.written, self.began, self.stopped = 0, time.time(), None
 
     def write(self, data) -> int:
         view = memoryview(data).cast("B")
-        for i in range(0, len(view), 2**24):
-            before, self.written = self.written, self.written + self.file.write(view[i : i + 2**24])
-            if self.written // 2**24 > before // 2**24 and self.progress.due():  # at most one line per 16 MiB
-                print(f"  writing checkpoint.pt: {self.written / 2**20:.0f} of about {self.total / 2**20:.0f} MiB, "
-                      f"ETA {eta(self.written, self.total, self.began)}", flush=True)  # fmt: skip
+        if self.stopped is not None:  # interrupted: let torch.save run to its end without writing the rest
+            return len(view)
+        try:
+            for i in range(0, len(view), 2**24):
+                before, self.written = self.written, self.written + self.file.write(view[i : i + 2**24])
+                if self.written // 2**24 > before // 2**24 and self.progress.due():  # at most one line per 16 MiB
+                    print(f"  writing checkpoint.pt: {self.written / 2**20:.0f} of about {self.total / 2**20:.0f} MiB, "
+                          f"ETA {eta(self.written, self.total, self.began)}, run ETA {self.run_left}", flush=True)  # fmt: skip
+        except SystemExit as stop:  # raised by stop_on_signals
+            self.stopped = stop
         return len(view)
 
     def flush(self) -> None:
@@ -715,12 +808,32 @@ def tensor_bytes(obj) -> int:
     return obj.nbytes if isinstance(obj, torch.Tensor) else sum(map(tensor_bytes, obj)) if isinstance(obj, list | tuple) else 0
 
 
-def save_checkpoint(path: Path, state: dict, progress: Progress) -> None:
-    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+def write_atomically(path: Path, write, flag: str) -> None:
+    """write(f) into a temporary file, then rename it over path: a kill during the write leaves the previous file
+    intact, and an interrupted or failed write removes its temporary file. (torch.save into a file object raises the
+    OSError of a failed write; into a path, a RuntimeError that does not say why.)"""
     tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        torch.save(state, ProgressFile(f, tensor_bytes(state), progress))
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+        os.replace(tmp, path)
+    except OSError as err:  # a full disk, a run dir made read-only mid-run
+        fail(f"{flag} {path}: cannot write it ({err.strerror or err})")
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_checkpoint(path: Path, state: dict, progress: Progress, run_left: str = "?") -> None:
+    """checkpoint.pt, atomically, with progress lines: a Ctrl-C / SIGTERM in the write stops the run once torch.save has
+    returned, and removes the temporary file."""
+
+    def write(f) -> None:
+        out = ProgressFile(f, tensor_bytes(state), progress, run_left)
+        torch.save({"script": "spr_plsm.py", **state}, out)
+        if out.stopped is not None:
+            raise out.stopped
+
+    write_atomically(path, write, "--checkpoint-freq")
 
 
 def to_bytes_tensor(obj) -> torch.Tensor:
@@ -747,42 +860,70 @@ def set_rng_state(state: dict) -> None:
 
 
 def write_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    write_atomically(path, lambda f: f.write(json.dumps(obj, indent=2).encode()), "--run-dir")
 
 
 def finite_parameters(model: nn.Module) -> bool:
     return bool(torch.stack([torch.isfinite(p).all() for p in model.parameters()]).all())
 
 
-def stop_nonfinite(what: str, checkpoint: Path | None):
-    kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written (--checkpoint-freq 0)"
-    fail(f"{what}; {kept}")
+def stop_nonfinite(what: str, checkpoint: Path, args: Args):
+    kept = f"{checkpoint} holds the last good state" if checkpoint.is_file() else "no checkpoint was written yet"
+    fail(f"{what}; {kept} (--checkpoint-freq {args.checkpoint_freq})")
 
 
-if __name__ == "__main__":
-    args = tyro.cli(Args)
-    check_args(args)
-    if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
-        ckpt = read_checkpoint(args.checkpoint, ("args", "model", "num_actions", "global_step"))
-        if any(k not in ckpt["args"] for k in SHAPING_ARGS):
-            fail(f"{args.checkpoint} lacks the model's shape in its args ({', '.join(SHAPING_ARGS)})")
-        for k in SHAPING_ARGS:
-            setattr(args, k, ckpt["args"][k])
-        if problems := out_of_bounds(args) + ([] if game_name(args.env) else [f"--env {args.env} is not a game here"]):
-            fail(f"{args.checkpoint} holds arguments that no run of spr_plsm.py accepts: {'; '.join(problems)}")
-    game = game_name(args.env)
-    run_dir = Path(args.run_dir or f"runs/{game}__{args.exp_name}__{args.seed}__{int(time.time())}")
+def prepare_run_dir(run_dir: Path, args: Args) -> None:
+    """Create --run-dir and check that this run can write its files there, or stop with one line (leaving nothing)."""
+    if run_dir.exists() and not run_dir.is_dir():
+        fail(f"--run-dir {run_dir}: is a file, not a directory")
+    for name in ["summary.json", "checkpoint.pt", *(["model.pt"] if args.save_model else [])]:
+        if (run_dir / name).is_dir():
+            fail(f"--run-dir {run_dir}: {name} there is a directory, so this run could not write it")
+    if args.capture_video and (run_dir / "videos").exists() and not (run_dir / "videos").is_dir():
+        fail(f"--run-dir {run_dir}: videos there is not a directory, so --capture-video could not write to it")
+    created = [d for d in (run_dir, *run_dir.parents) if not d.exists()]  # deepest first
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
+        for d in created:
+            if d.is_dir():
+                d.rmdir()
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
+
+
+def stop_on_signals(run_dir: Path) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
+    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
+    temporary file and renamed, and an interrupted write removes its temporary file."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
+               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
+        print(f"spr_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
+if __name__ == "__main__":
+    args = tyro.cli(Args)
+    check_args(args)
+    if args.eval_only:  # the model's shape comes from the checkpoint, not the command line; checked before the run dir
+        ckpt, loaded = eval_checkpoint(args)
+    game = game_name(args.env)
+    run_dir = Path(args.run_dir or f"runs/{game}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    prepare_run_dir(run_dir, args)
+    stop_on_signals(run_dir)
     resumed = None
     if args.resume:
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "model", "optimizer", "rng", "env", "global_step"))
+        keys = ("args", "model", "optimizer", "rng", "env", "global_step")
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", keys)
         changed = [f"--{k.replace('_', '-')} {resumed['args'].get(k)} -> {v}" for k, v in asdict(args).items()
                    if k not in FREE_ARGS and resumed["args"].get(k) != v]  # fmt: skip
         if changed:
@@ -809,22 +950,14 @@ if __name__ == "__main__":
 
     env = make_env(game)
     num_actions = int(env.action_space.n)
-    model = SPRModel(num_actions, args).to(device)
+    model = (loaded if args.eval_only else SPRModel(num_actions, args)).to(device)
     support = torch.linspace(args.v_min, args.v_max, args.n_atoms, device=device)
     print(f"{'SPR+PLSM' if args.plsm else 'SPR'} on {game}: {num_actions} actions, device {device}, run dir {run_dir}")
 
     global_step, start_time, wall_before, eval_curve = 0, time.time(), 0.0, []
     progress = Progress(args.progress_interval)
     if args.eval_only:
-        if ckpt["num_actions"] != num_actions:
-            fail(f"{args.checkpoint} has {ckpt['num_actions']} actions, {game} {num_actions}")
-        try:
-            model.load_state_dict(ckpt["model"])
-        except (RuntimeError, TypeError, AttributeError) as err:  # missing, extra or reshaped tensors
-            fail(f"{args.checkpoint}'s weights do not fit the model its args describe ({type(err).__name__})")
         global_step = ckpt["global_step"]
-        if not finite_parameters(model):
-            fail(f"{args.checkpoint} holds non-finite weights")
     else:
         target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
         for p in (*target_q.parameters(), *spr_target.parameters()):
@@ -854,7 +987,7 @@ if __name__ == "__main__":
             global_step, wall_before, eval_curve = resumed["global_step"], resumed["train_time"], resumed["eval_curve"]
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}"
                   + ("" if "buffer" in resumed else " with an empty replay buffer (--no-checkpoint-buffer)"))  # fmt: skip
-        step_base, checkpoint_path = global_step, run_dir / "checkpoint.pt" if args.checkpoint_freq else None
+        step_base, checkpoint_path = global_step, run_dir / "checkpoint.pt"
         learn_since = None  # (agent step, time) of this process's first update: the rate the run's ETA comes from
         period = (global_step, updates, skipped)  # since the last evaluation: a period of nothing but skipped updates
 
@@ -893,10 +1026,10 @@ if __name__ == "__main__":
                     if kl is None:
                         if not finite_parameters(model):  # the previous Adam step: no later batch can be finite
                             helps = " (--skip-nonfinite cannot help)" if args.skip_nonfinite else ""
-                            stop_nonfinite(f"non-finite parameters at global_step {global_step}{helps}", checkpoint_path)
+                            stop_nonfinite(f"non-finite parameters at global_step {global_step}{helps}", checkpoint_path, args)
                         if not args.skip_nonfinite:
                             term = next(k for k, v in values.items() if not math.isfinite(v))
-                            stop_nonfinite(f"non-finite loss term {term} at global_step {global_step}", checkpoint_path)
+                            stop_nonfinite(f"non-finite loss term {term} at global_step {global_step}", checkpoint_path, args)
                         skipped += 1
                         writer.add_scalar("charts/skipped_updates", skipped, global_step)  # rare: logged when it happens
                         continue
@@ -907,14 +1040,14 @@ if __name__ == "__main__":
 
             sps = int((global_step - step_base) / (time.time() - start_time))
             if progress.due(force=global_step == args.total_timesteps):  # checked every step: 100 steps take minutes
+                when = f"run ETA {run_eta(args, global_step, learn_since)}"
                 if learn_since is None:  # the random prefill runs 1000x faster than training: its own ETA
                     left = max(args.learning_starts - global_step, args.learning_starts - buffer.size)
-                    when = f"random prefill, ETA {eta(global_step - step_base, global_step - step_base + left, start_time)}"
-                else:
-                    done, since = global_step - learn_since[0], learn_since[1]
-                    when = f"ETA {eta(done, args.total_timesteps - learn_since[0], since)}"
+                    prefill = eta(global_step - step_base, global_step - step_base + left, start_time)
+                    when = f"ETA {prefill} for the random prefill, {when}"
                 terms_str = "".join(f" {k}={v / count:.4f}" for k, v in sums.items() if "step" not in k)
-                print(f"global_step={global_step} SPS={sps} episodic_return={last_return}{terms_str}, {when}", flush=True)
+                shown = "-" if math.isnan(last_return) else last_return  # no game has ended yet
+                print(f"global_step={global_step} SPS={sps} episodic_return={shown}{terms_str}, {when}", flush=True)
             if global_step % args.log_freq == 0 or global_step == args.total_timesteps:
                 writer.add_scalar("charts/SPS", sps, global_step)
                 for k, v in sums.items():
@@ -923,48 +1056,50 @@ if __name__ == "__main__":
             evaluating = args.eval_freq and global_step % args.eval_freq == 0 or global_step == args.total_timesteps
             checkpointing = args.checkpoint_freq and global_step % args.checkpoint_freq == 0
             if (evaluating or checkpointing) and not finite_parameters(model):  # no later loss checks the last step
-                stop_nonfinite(f"non-finite parameters at global_step {global_step}", checkpoint_path)
+                stop_nonfinite(f"non-finite parameters at global_step {global_step}", checkpoint_path, args)
             if evaluating and updates == period[1] and skipped > period[2]:  # --skip-nonfinite skipped the whole period
                 stop_nonfinite(f"--skip-nonfinite skipped all {skipped - period[2]} updates from global_step {period[0]} "
-                               f"to {global_step}: the loss is not finite on any batch", checkpoint_path)  # fmt: skip
+                               f"to {global_step}: the loss is not finite on any batch", checkpoint_path, args)  # fmt: skip
             period = (global_step, updates, skipped) if evaluating else period
             if evaluating and global_step < args.total_timesteps:
-                returns = evaluate(model.qnet, game, args, args.eval_freq_episodes, support, device, None, progress)
+                left = run_eta(args, global_step, learn_since)
+                returns, cut = evaluate(model.qnet, game, args, args.eval_freq_episodes, support, device, None, progress, left)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
-                print(f"eval at global_step={global_step}: {eval_curve[-1][1]:.2f} over {len(returns)} episodes", flush=True)
+                print(eval_line(global_step, returns, cut, args), flush=True)
             if checkpointing and global_step < args.total_timesteps:
                 values = (stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count)
                 loop = {"env": env_state(env), **dict(zip(LOOP_KEYS, values))}
                 state = {"args": asdict(args), "model": model.state_dict(), "target_q": target_q.state_dict(),
                          "spr_target": spr_target.state_dict(), "optimizer": optimizer.state_dict(), "rng": rng_state(),
                          "env": to_bytes_tensor(loop), "global_step": global_step, "eval_curve": eval_curve,
-                         "train_time": wall_before + time.time() - start_time}  # fmt: skip
+                         "train_time": wall_before + time.time() - start_time, "num_actions": num_actions}  # fmt: skip
                 if args.checkpoint_buffer:
                     state["buffer"] = buffer.state_dict()
-                save_checkpoint(run_dir / "checkpoint.pt", state, progress)
+                save_checkpoint(checkpoint_path, state, progress, run_eta(args, global_step, learn_since))
         if args.save_model:
-            torch.save({"args": asdict(args), "model": model.state_dict(), "num_actions": num_actions,
-                        "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
+            state = {"script": "spr_plsm.py", "args": asdict(args), "model": model.state_dict(), "num_actions": num_actions,
+                     "global_step": global_step}  # fmt: skip
+            write_atomically(run_dir / "model.pt", lambda f: torch.save(state, f), "--save-model")
             print(f"model saved to {run_dir / 'model.pt'}")
     env.close()
     train_time = time.time() - start_time
 
     print(f"evaluating over {args.eval_episodes} episodes (cut at {args.eval_max_steps} steps)", flush=True)
     video = run_dir / "videos" / "eval.mp4" if args.capture_video else None
-    returns = evaluate(model.qnet, game, args, args.eval_episodes, support, device, video, progress)
+    returns, cut = evaluate(model.qnet, game, args, args.eval_episodes, support, device, video, progress)
     mean_return = float(np.mean(returns))
     eval_curve.append([global_step, mean_return])
     writer.add_scalar("eval/episodic_return", mean_return, global_step)
-    hns = human_normalized_score(game, mean_return)
-    print(f"{game}: eval return {mean_return:.2f} +- {np.std(returns):.2f} over {len(returns)} episodes, HNS {hns:.3f}")
+    hns = None if cut else human_normalized_score(game, mean_return)  # an HNS only for the protocol's complete games
+    print(f"{eval_line(global_step, returns, cut, args)}, {game} HNS {'-' if hns is None else f'{hns:.3f}'}", flush=True)
     summary = {
         "script": "spr_plsm.py", "env": game, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
         "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
         "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
         "args": asdict(args), "machine": machine_info, "eval_return_mean": mean_return,
         "eval_return_std": float(np.std(returns)),
-        "eval_returns": returns, "eval_curve": eval_curve, "human_normalized_score": hns,
+        "eval_returns": returns, "eval_curve": eval_curve, "eval_truncated": cut, "human_normalized_score": hns,
     }  # fmt: skip
     write_json(run_dir / "summary.json", summary)
     print(f"wrote {run_dir / 'summary.json'}")

@@ -6,11 +6,16 @@ TD-MPC2:  z = e(s),  z' = d(z, a) (ends in SimNorm)                             
 Both: reward R(z, a) and an ensemble of Qs by two-hot regression, a max-entropy policy prior, MPPI planning over z.
 """
 
+import difflib
 import functools
+import importlib.util
 import json
 import math
 import os
 import random
+import shlex
+import signal
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -35,7 +40,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be used when available"""
     track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases"""
+    """if toggled, this experiment will be tracked with Weights and Biases (needs wandb: pip install -e '.[track]')"""
     wandb_project_name: str = "plsm"
     """the wandb's project name"""
     wandb_entity: str | None = None
@@ -49,11 +54,16 @@ class Args:
     eval_only: bool = False
     """only evaluate --checkpoint's model, planning with its settings (run control flags come from the command line)"""
     checkpoint: str | None = None
-    """a model.pt to evaluate with --eval-only"""
-    checkpoint_freq: int = 0
-    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at an episode's end (0: never)"""
+    """a model.pt (or a run's checkpoint.pt) to evaluate with --eval-only"""
+    checkpoint_freq: int = 1000
+    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at the end of an episode,
+    atomically (0: never). The default, every episode of 1000 env steps, loses at most about 8 minutes of a run on a
+    2-core CPU at --model-size 5 (500 plans and updates of 0.4-0.5 s each), except during seeding's one-off burst of
+    2500 updates (up to 19 minutes) and an evaluation (10 episodes, up to 46 minutes every --eval-freq); Ctrl-C and
+    SIGTERM stop the run and fall back to the last checkpoint"""
     checkpoint_buffer: bool = True
-    """keep the replay buffer in checkpoint.pt (without it a resumed run no longer matches an uninterrupted one)"""
+    """keep the replay buffer in checkpoint.pt (the episodes stored so far: at most 15 MiB for acrobot-swingup and 59
+    MiB for walker-walk at the default 1M env steps); without it a resumed run no longer matches an uninterrupted one"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt (on CPU the same seed then gives the same numbers)"""
     skip_nonfinite: bool = False
@@ -209,7 +219,10 @@ def parse_env(name: str) -> tuple[str, str]:
     domain = {"cup": "ball_in_cup"}.get(domain, domain)
     task = task.replace("-", "_")
     if (domain, task) not in suite.ALL_TASKS:
-        fail(f"unknown --env {name!r}; valid tasks: {', '.join(f'{d}-{t}' for d, t in suite.ALL_TASKS)}")
+        names = {f"{d}-{t}".replace("_", "-"): f"{d}-{t}" for d, t in suite.ALL_TASKS}
+        close = [names[n] for n in difflib.get_close_matches(name.lower().replace("_", "-"), names, n=3, cutoff=0.6)]
+        hint = f"; did you mean {' or '.join(close)}?" if close else ""
+        fail(f"--env {name} is not a DeepMind Control task{hint} (every task: dm_control.suite.ALL_TASKS as DOMAIN-TASK)")
     return domain, task
 
 
@@ -268,23 +281,44 @@ def check_args(args: Args) -> None:
         problems.append(f"--env {args.env}: lqr's actions are unbounded and its episodes end early; pick another task")
     if args.episode_length % args.action_repeat or args.episode_length // args.action_repeat <= args.horizon:
         problems.append(f"--episode-length {args.episode_length} must be a multiple of --action-repeat "
-                        f"{args.action_repeat} and longer than --horizon {args.horizon} decisions")  # fmt: skip
+                        f"{args.action_repeat} and longer than --horizon {args.horizon} decisions (at least "
+                        f"{(args.horizon + 1) * args.action_repeat})")  # fmt: skip
     if not args.eval_only and args.learning_starts < args.episode_length:
-        problems.append(f"--learning-starts {args.learning_starts} must cover one episode (--episode-length "
-                        f"{args.episode_length}): the first update samples from finished episodes")  # fmt: skip
+        problems.append(f"--learning-starts {args.learning_starts} must cover one episode: at least --episode-length "
+                        f"{args.episode_length} (the first update samples from finished episodes)")  # fmt: skip
+    if not args.eval_only and args.total_timesteps <= args.learning_starts:
+        problems.append(
+            f"--total-timesteps {args.total_timesteps} must be at least {args.learning_starts + 1}, above "
+            f"--learning-starts {args.learning_starts} (the random steps before the first update)"
+        )
     if args.buffer_size < args.episode_length:
-        problems.append(f"--buffer-size {args.buffer_size} must hold one episode ({args.episode_length} env steps)")
+        problems.append(f"--buffer-size {args.buffer_size} must hold one episode: at least --episode-length "
+                        f"{args.episode_length}")  # fmt: skip
     if args.latent_dim % args.simnorm_dim:
-        problems.append(f"--latent-dim {args.latent_dim} must be a multiple of --simnorm-dim {args.simnorm_dim}")
-    if args.num_pi_trajs >= args.num_samples or args.num_elites > args.num_samples:
-        problems.append(f"--num-pi-trajs {args.num_pi_trajs} must be below and --num-elites {args.num_elites} at most "
-                        f"--num-samples {args.num_samples}")  # fmt: skip
-    if args.min_std > args.max_std or args.log_std_min >= args.log_std_max or args.vmin >= args.vmax:
-        problems.append("need --min-std <= --max-std, --log-std-min < --log-std-max and --vmin < --vmax")
+        near = [(args.latent_dim // args.simnorm_dim + k) * args.simnorm_dim for k in (0, 1)]
+        problems.append(
+            f"--latent-dim {args.latent_dim} must be a multiple of --simnorm-dim {args.simnorm_dim} (e.g. "
+            f"{' or '.join(str(d) for d in near if d > 0)})"
+        )
+    if args.num_pi_trajs >= args.num_samples:
+        problems.append(f"--num-pi-trajs {args.num_pi_trajs} must be below --num-samples {args.num_samples} (at most "
+                        f"{args.num_samples - 1})")  # fmt: skip
+    if args.num_elites > args.num_samples:
+        problems.append(f"--num-elites {args.num_elites} must be at most --num-samples {args.num_samples}")
+    for low, high, relation in (
+        ("min_std", "max_std", "at most"),
+        ("log_std_min", "log_std_max", "below"),
+        ("vmin", "vmax", "below"),
+    ):
+        a, b = getattr(args, low), getattr(args, high)
+        if a > b or (a == b and relation == "below"):
+            problems.append(f"--{low.replace('_', '-')} {a} must be {relation} --{high.replace('_', '-')} {b}")
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
-        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
+    if args.eval_only and args.checkpoint is None:
+        problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
     if problems:
         fail("; ".join(problems))
 
@@ -305,6 +339,9 @@ class DMCEnv:
         self.action_dim, self.dtype = spec.shape[0], spec.dtype
         self.obs_dim = sum(int(np.prod(s.shape)) for s in self.env.observation_spec().values())
         self.t = 0
+        limit = math.ceil(getattr(self.env, "_step_limit", math.inf) - 1e-6)  # the task's time limit, in env steps
+        if episode_length > limit:  # checked before the run dir exists; the episode loop checks the ends as well
+            fail(f"--episode-length {episode_length} must be at most {limit}, where {domain}-{task}'s episodes end")
 
     def _flat(self, time_step) -> np.ndarray:
         return np.concatenate([np.asarray(v, np.float32).ravel() for v in time_step.observation.values()])
@@ -712,26 +749,39 @@ def episode_means(history: list, n_updates: int, global_step: int, checkpointing
     return {k: v.mean().item() for k, v in stacked.items()}
 
 
-def read_checkpoint(path, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+def read_checkpoint(path, flag: str, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
+    the problem."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch.load raises many types on a corrupt file (UnpicklingError, EOFError, ...)
-        fail(f"cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
-        fail(f"{path} is not a tdmpc2_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        fail(f"{flag} {path}: cannot read it ({err.strerror})")
+    except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
+        fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
+    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
+    if made_by not in (None, "tdmpc2_plsm.py"):
+        fail(f"{flag} {path}: made by {made_by}, not tdmpc2_plsm.py")
+    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of tdmpc2_plsm.py (made by another script or an older version)")
     return ckpt
 
 
-def atomic_write(path: Path, write) -> None:
-    """write(tmp) to a temporary file, then rename it: a kill during the write leaves the previous file intact."""
+def atomic_write(path: Path, write, flag: str) -> None:
+    """write(tmp) to a temporary file, then rename it: a kill during the write leaves the previous file intact, and an
+    interrupted or failed write removes its temporary file. A failure stops the run with one line naming `flag`."""
     tmp = path.with_name(f".{path.name}.tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as err:  # a full disk, a directory in the way
+        fail(f"{flag} {path}: cannot write it ({err.strerror or err})")
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
-def save_checkpoint(path: Path, state: dict) -> None:
-    atomic_write(path, functools.partial(torch.save, state))
+def save_checkpoint(path: Path, state: dict, flag: str = "--checkpoint-freq") -> None:
+    atomic_write(path, functools.partial(torch.save, {"script": "tdmpc2_plsm.py", **state}), flag)
 
 
 def rng_state(envs) -> dict:
@@ -779,16 +829,101 @@ def machine(device: torch.device) -> dict:
             "torch": torch.__version__, "gpu": gpu}  # fmt: skip
 
 
-def eta(done: float, total: float, since: float) -> str:
-    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
-    if done <= 0:
+def hms(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
         return "?"
-    left = int(max(total - done, 0) * (time.time() - since) / done)
+    left = int(max(seconds, 0))
     return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
 
 
-def evaluate(model, env, args, device, plan_fn=plan, video_path: Path | None = None, progress: Progress | None = None):
-    """tdmpc2's OnlineTrainer.eval: --eval-episodes episodes planning in eval mode (no added action noise)."""
+def eta(done: float, total: float, since: float) -> str:
+    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
+    return hms((total - done) * (time.time() - since) / done if done > 0 else None)
+
+
+def run_eta(args: Args, global_step: int, plan_since: tuple | None, update_s: float | None, burst_s: float = 0.0) -> str:
+    """The whole run's time left: at the rate of the planned decisions (a plan and an update each, evaluations
+    included) since they began in this process, or before that from the measured time of an update, a plan costing
+    about as much (1.1-1.6x: docs/tdmpc2_plsm.md#speed)."""
+    if plan_since is not None and global_step > plan_since[0]:
+        return eta(global_step - plan_since[0], args.total_timesteps - plan_since[0], plan_since[1])
+    planned = args.total_timesteps - max(global_step, args.learning_starts)
+    return hms(None if update_s is None else burst_s + planned / args.action_repeat * 2 * update_s)
+
+
+def check_memory(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> None:
+    """Stop before building what will not fit: the parameters with their gradients and Adam's two moments, the target
+    Qs and the replay buffer, against the memory of the machine (of the GPU on a GPU). On a CPU, warn where 10k env
+    steps project to more than an hour: the matmul FLOPs of a decision's plan and update, counted from the networks'
+    weights, at half of this CPU's fp32 matmul rate, measured here (docs/tdmpc2_plsm.md#speed)."""
+    with torch.device("meta"):  # shapes only: no memory, no random draw
+        n = {name: sum(p.numel() for p in m.parameters()) for name, m in WorldModel(obs_dim, act_dim, args).named_children()}
+    floats = 4 * (sum(n.values()) - n["_target_Qs"]) + n["_target_Qs"]
+    buffer = replay_capacity(args) * ((args.episode_length // args.action_repeat + 1) * (obs_dim + act_dim + 1))
+    need = 4 * (floats + buffer)
+    if device.type == "cuda":
+        have = torch.cuda.get_device_properties(device).total_memory
+    else:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > have:
+        lower = "--model-size" if floats > buffer else "--buffer-size"
+        fail(
+            f"the model, its Adam state and the replay buffer need {need / 2**30:.1f} GiB, more than the "
+            f"{have / 2**30:.1f} GiB of this {device.type}; lower {lower}"
+        )
+    if device.type != "cpu":
+        return
+    H, B, q, dyn = args.horizon, args.batch_size, n["_Qs"] / args.num_q, n["_dynamics"] + n.get("_query", 0)  # and PLSM's f
+    plan_macs = args.num_pi_trajs * H * (n["_pi"] + dyn) + args.iterations * args.num_samples * (
+        H * (n["_reward"] + dyn) + n["_pi"] + 2 * q
+    )  # per sample: each network's weights once; the update's backward passes cost about twice their forward
+    update_macs = B * (
+        3 * (n["_encoder"] + H * (dyn + n["_reward"] + n["_Qs"]))
+        + H * (n["_encoder"] + n["_pi"] + 2 * q)
+        + 3 * (H + 1) * (n["_pi"] + 2 * q)
+    )
+    x = torch.ones(512, 512)  # the shape of a size-5 plan's matmuls (512 samples x 512 units)
+    best = min(timed(lambda: x @ x) for _ in range(5))
+    flop_s = 2 * 512**3 / best / 2  # half of it: plan() and update() reach 50-69% of the peak (docs/tdmpc2_plsm.md#speed)
+    hours = 10_000 / args.action_repeat * 2 * (plan_macs + update_macs) / flop_s / 3600
+    if hours > 1:
+        print(
+            f"warning: 10k env steps will take about {hours:.1f} h on this CPU ({2 * (plan_macs + update_macs) / 1e9:.0f} "
+            f"GFLOP of matmuls per decision at {flop_s / 1e9:.0f} GFLOP/s, half its measured fp32 matmul rate); a GPU, "
+            "or a smaller --model-size, --num-samples or --batch-size, is faster",
+            flush=True,
+        )
+
+
+def timed(fn) -> float:
+    start = time.perf_counter()
+    fn()
+    return time.perf_counter() - start
+
+
+def stop_on_signals(run_dir: Path, eval_only: bool = False) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
+    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt, model.pt and summary.json are
+    written to a temporary file and renamed, and an interrupted write removes its temporary file."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
+               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
+        how = "--eval-only writes its summary.json only when the evaluation ends" if eval_only else how
+        print(f"tdmpc2_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
+def evaluate(model, env, args, device, plan_fn=plan, video_path: Path | None = None, progress: Progress | None = None,
+             run_eta: str | None = None):  # fmt: skip
+    """tdmpc2's OnlineTrainer.eval: --eval-episodes episodes planning in eval mode (no added action noise). run_eta is
+    the whole run's time left, printed beside the evaluation's own (None with --eval-only: the evaluation is the run)."""
     returns, start = [], time.time()
     for ep in range(args.eval_episodes):
         obs, done, ret, mean, frames = env.reset(), False, 0.0, None, []
@@ -798,8 +933,9 @@ def evaluate(model, env, args, device, plan_fn=plan, video_path: Path | None = N
             ret += reward
             if progress is not None and progress.due():
                 done_steps, all_steps = ep * args.episode_length + env.t, args.eval_episodes * args.episode_length
+                left = eta(done_steps, all_steps, start)
                 print(f"  eval episode {ep + 1}/{args.eval_episodes}, env step {env.t}/{args.episode_length}, "
-                      f"eval ETA {eta(done_steps, all_steps, start)}", flush=True)  # fmt: skip
+                      f"eval ETA {left}, run ETA {run_eta or left}", flush=True)  # fmt: skip
             if video_path is not None and ep == 0:
                 frames.append(env.render())
         returns.append(ret)
@@ -837,8 +973,8 @@ def plot_curve(path: Path, curve: list, title: str) -> None:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     os.environ.setdefault("MUJOCO_GL", "egl" if args.capture_video else "disable")  # before dm_control is imported
-    if args.eval_only and args.checkpoint and Path(args.checkpoint).is_file():  # the model's shape comes from the file
-        saved = read_checkpoint(args.checkpoint, ("args", "model", "global_step"))
+    if args.eval_only and args.checkpoint:  # the model's shape comes from the file: a model.pt or a checkpoint.pt
+        saved = read_checkpoint(args.checkpoint, "--checkpoint", ("args", "model", "global_step"))
         for k, v in saved["args"].items():
             if k not in EVAL_FROM_CLI:
                 setattr(args, k, v)
@@ -851,25 +987,31 @@ if __name__ == "__main__":
     if args.iterations is None:
         args.iterations = 6 + 2 * int(env.action_dim >= 20)  # tdmpc2's heuristic for large action spaces
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
+    resumed = None
+    if args.resume:  # check_args found run_dir/checkpoint.pt; read it before the estimates below print
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", ("args", "model", "optim", "rng", "global_step"))
+        changed = [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in resumed["args"].items()
+                   if k not in RESUME_MAY_CHANGE and getattr(args, k) != v]  # fmt: skip
+        if changed:
+            fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    if not args.eval_only:  # before the run dir exists, so that a run that will not fit leaves nothing behind
+        check_memory(args, env.obs_dim, env.action_dim, device)
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
-    resumed = None
-    if args.resume:
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "model", "optim", "rng", "global_step"))
-        changed = [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in resumed["args"].items()
-                   if k not in RESUME_MAY_CHANGE and getattr(args, k) != v]  # fmt: skip
-        if changed:
-            fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
+    stop_on_signals(run_dir, args.eval_only)
     if args.track:
         import wandb
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] if resumed else None)
+    # a resume drops what the stopped run logged after its checkpoint: steps above it (the checkpoint's own were logged
+    # before it was written, and are not logged again)
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
 
     # TRY NOT TO MODIFY: seeding
@@ -877,7 +1019,6 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     machine_info = machine(device)
     print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
     if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
@@ -902,6 +1043,11 @@ if __name__ == "__main__":
         video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
         returns = evaluate(model, eval_env, args, device, plan_fn, video, progress)
         eval_curve, skipped = [[global_step, float(np.mean(returns))]], 0
+        print(
+            f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
+            f"over {len(returns)} episodes",
+            flush=True,
+        )
     else:
         optim, pi_optim = make_optimizers(model, args)
         buffer = ReplayBuffer(replay_capacity(args), ep_len, env.obs_dim, env.action_dim, args.horizon, device)
@@ -918,6 +1064,7 @@ if __name__ == "__main__":
             eval_curve, returns, wall_before = resumed["eval_curve"], resumed["eval_returns"], resumed["train_time"]
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
         step_base, seed_steps = global_step, args.learning_starts // AR  # seed_steps in decisions, as tdmpc2 counts
+        plan_since, update_s = None, None  # the rates the run's ETA comes from
         while global_step < args.total_timesteps:
             # ALGO LOGIC: one episode; from decision seed_steps on, one update per decision (tdmpc2's OnlineTrainer)
             obs = torch.as_tensor(env.reset(), device=device)
@@ -926,6 +1073,7 @@ if __name__ == "__main__":
             while not done:
                 i = global_step // AR  # the decision's index in the run
                 if i > seed_steps:
+                    plan_since = plan_since or (global_step, time.time())
                     action, mean, stats = plan_fn(model, obs, mean, args, False)
                     plan_stats.append(stats)
                 else:
@@ -948,15 +1096,22 @@ if __name__ == "__main__":
                         history.append(stats)
                         if len(history) > 50:
                             history = compact(history)
-                        if num_updates > 1 and progress.due(force=k + 1 == num_updates):
-                            print(f"pretraining updates {k + 1}/{num_updates} at global_step={global_step}, "
-                                  f"{(k + 1) / (time.time() - phase_start):.1f} updates/s, "
-                                  f"ETA {eta(k + 1, num_updates, phase_start)} for these updates", flush=True)  # fmt: skip
+                        if num_updates > 1:  # the end of seeding: 2500 updates at the defaults, 19 minutes on 2 cores
+                            update_s = (time.time() - phase_start) / (k + 1)
+                            if progress.due(force=k + 1 == num_updates):
+                                burst_left = (num_updates - k - 1) * update_s
+                                print(
+                                    f"pretraining updates {k + 1}/{num_updates} at global_step={global_step}, "
+                                    f"{1 / update_s:.1f} updates/s, ETA {hms(burst_left)} for these updates, run ETA "
+                                    f"{run_eta(args, global_step, plan_since, update_s, burst_left)}",
+                                    flush=True,
+                                )
                 if progress.due():
                     sps = (global_step - step_base) / (time.time() - start_time)
-                    run_eta = eta(global_step - step_base, args.total_timesteps - step_base, start_time)
-                    print(f"global_step={global_step}, {'seeding, ' if i < seed_steps else ''}SPS={int(sps)}, "
-                          f"ETA {run_eta}", flush=True)  # fmt: skip
+                    seed_eta = eta(global_step - step_base, args.learning_starts - step_base, start_time)
+                    phase = f"seeding ETA {seed_eta}, " if i < seed_steps else ""
+                    print(f"global_step={global_step}, SPS={int(sps)}, {phase}"
+                          f"run ETA {run_eta(args, global_step, plan_since, update_s)}", flush=True)  # fmt: skip
             if len(ep_act) != ep_len:  # an --episode-length past the task's time limit
                 fail(f"an episode of {args.env} ended after {env.t} env steps, before --episode-length "
                      f"{args.episode_length}; the replay needs episodes of one fixed length")  # fmt: skip
@@ -965,24 +1120,25 @@ if __name__ == "__main__":
             writer.add_scalar("charts/episodic_return", episodic_return, global_step)
             writer.add_scalar("charts/episodic_length", args.episode_length, global_step)
             if history:
-                for k, v in episode_means(history, n_updates, global_step, args.checkpoint_freq > 0).items():
+                kept = (run_dir / "checkpoint.pt").is_file()
+                for k, v in episode_means(history, n_updates, global_step, kept).items():
                     writer.add_scalar(f"losses/{k}" if k.endswith("_loss") or k == "plsm_reg" else f"stats/{k}", v,
                                       global_step)  # fmt: skip
             for k in plan_stats[0] if plan_stats else ():
                 writer.add_scalar(f"stats/{k}", torch.stack([s[k] for s in plan_stats]).mean().item(), global_step)
             sps = int((global_step - step_base) / (time.time() - start_time))
             writer.add_scalar("charts/SPS", sps, global_step)
+            left = run_eta(args, global_step, plan_since, update_s)
             if progress.due(force=global_step >= args.total_timesteps):
-                run_eta = eta(global_step - step_base, args.total_timesteps - step_base, start_time)
                 print(f"global_step={global_step}, episodic_return={episodic_return:.1f}, SPS={sps}, updates={n_updates}, "
-                      f"ETA {run_eta}", flush=True)  # fmt: skip
+                      f"run ETA {left}", flush=True)  # fmt: skip
 
             # evaluate every --eval-freq env steps and at the end
             if global_step // args.eval_freq > (global_step - args.episode_length) // args.eval_freq or (
                 global_step >= args.total_timesteps
             ):
                 video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-                returns = evaluate(model, eval_env, args, device, plan_fn, video, progress)
+                returns = evaluate(model, eval_env, args, device, plan_fn, video, progress, left)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
                 print(f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
@@ -1002,8 +1158,11 @@ if __name__ == "__main__":
                 })  # fmt: skip
                 writer.add_scalar("charts/checkpoint_write_s", time.time() - t0, global_step)
         if args.save_model:
-            torch.save({"args": asdict(args), "model": model.state_dict(), "global_step": global_step},
-                       run_dir / "model.pt")  # fmt: skip
+            save_checkpoint(
+                run_dir / "model.pt",
+                {"args": asdict(args), "model": model.state_dict(), "global_step": global_step},
+                "--save-model",
+            )
             print(f"model saved to {run_dir / 'model.pt'}")
 
     train_time = time.time() - start_time
@@ -1015,7 +1174,7 @@ if __name__ == "__main__":
         "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
         "eval_returns": [float(r) for r in returns], "eval_curve": eval_curve, "skipped_updates": skipped,
     }  # fmt: skip
-    atomic_write(run_dir / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)))
+    atomic_write(run_dir / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)), "--run-dir")
     plot_curve(run_dir / "eval_curve.png", eval_curve, f"{args.eval_episodes} episodes, {args.env}")
     print(f"wrote {run_dir / 'summary.json'} and {run_dir / 'eval_curve.png'}")
     writer.close()

@@ -7,11 +7,16 @@ Trained from flattened DeepMind Control states; actions come from MPPI planning 
 """
 
 import copy
+import difflib
 import functools
+import importlib.util
 import json
 import math
 import os
 import random
+import shlex
+import signal
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -51,10 +56,12 @@ class Args:
     flags only run control (seed, --eval-episodes, --episode-length, --run-dir, --capture-video, --cuda, --compile) is
     read"""
     checkpoint: str | None = None
-    """a model.pt to evaluate with --eval-only"""
-    checkpoint_freq: int = 0
+    """a model.pt (or a run's checkpoint.pt) to evaluate with --eval-only"""
+    checkpoint_freq: int = 5000
     """write the whole training state (replay buffer included) to {run_dir}/checkpoint.pt every N env steps, at the
-    end of an episode, atomically (0: never)"""
+    end of an episode, atomically (0: never). The default loses at most about 10 minutes of a run on a 2-core CPU
+    (5 episodes at about 8 env steps/s), except during the end of seeding's one-off burst of updates (25 minutes at the
+    defaults); Ctrl-C and SIGTERM stop the run and fall back to the last checkpoint"""
     checkpoint_buffer: bool = True
     """keep the replay buffer in checkpoint.pt; --no-checkpoint-buffer makes it small, but a resumed run then learns
     only from episodes collected after the resume, so it no longer matches an uninterrupted run"""
@@ -198,8 +205,10 @@ def parse_env(name: str) -> tuple[str, str]:
     domain = {"cup": "ball_in_cup"}.get(domain, domain)
     task = task.replace("-", "_")
     if (domain, task) not in suite.ALL_TASKS:
-        valid = ", ".join(f"{d}-{t}" for d, t in suite.ALL_TASKS)
-        fail(f"unknown --env {name!r}; valid tasks: {valid}")
+        names = {f"{d}-{t}".replace("_", "-"): f"{d}-{t}" for d, t in suite.ALL_TASKS}
+        close = [names[n] for n in difflib.get_close_matches(name.lower().replace("_", "-"), names, n=3, cutoff=0.6)]
+        hint = f"; did you mean {' or '.join(close)}?" if close else ""
+        fail(f"--env {name} is not a DeepMind Control task{hint} (every task: dm_control.suite.ALL_TASKS as DOMAIN-TASK)")
     return domain, task
 
 
@@ -249,19 +258,22 @@ def check_args(args: Args) -> None:
     if args.episode_length % args.action_repeat or args.episode_length // args.action_repeat <= args.horizon:
         problems.append(f"--episode-length {args.episode_length} must be a multiple of --action-repeat "
                         f"{args.action_repeat} and longer than --horizon {args.horizon} agent steps")  # fmt: skip
+    # a full buffer samples without replacement, from the steps that can start a window: enough episodes for a batch
+    episodes = -(-args.batch_size // (args.episode_length // args.action_repeat - args.horizon))
     if args.buffer_size < args.episode_length:
         problems.append(f"--buffer-size {args.buffer_size} must hold one episode ({args.episode_length} env steps)")
-    elif not args.eval_only and replay_capacity(args) * (args.episode_length // args.action_repeat - args.horizon) < (
-        args.batch_size
-    ):  # a full buffer samples without replacement, from the steps that can start a window
-        problems.append(f"--buffer-size {args.buffer_size} (with --total-timesteps {args.total_timesteps}) holds fewer "
-                        f"windows than --batch-size {args.batch_size}")  # fmt: skip
+    elif not args.eval_only and replay_capacity(args) < episodes:
+        problems.append(f"--total-timesteps and --buffer-size must both be at least {episodes * args.episode_length} "
+                        f"({episodes} episodes, for the windows of one --batch-size {args.batch_size}), got "
+                        f"{args.total_timesteps} and {args.buffer_size}")  # fmt: skip
     if args.num_elites > args.num_samples + int(args.mixture_coef * args.num_samples):
         problems.append(f"--num-elites {args.num_elites} exceeds the sequences sampled per iteration")
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
-        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt, got {args.checkpoint}")
+    if args.eval_only and args.checkpoint is None:
+        problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
     if problems:
         fail("; ".join(problems))
 
@@ -632,22 +644,33 @@ def episode_means(history: list, n_updates: int, global_step: int, checkpointing
     return {k: v.mean().item() for k, v in stacked.items()}
 
 
-def read_checkpoint(path, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt, with one clear line if it is not one."""
+def read_checkpoint(path, flag: str, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
+    the problem."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as err:  # torch.load raises many types on a corrupt file (UnpicklingError, IndexError, ...)
-        fail(f"cannot read {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    if not isinstance(ckpt, dict) or any(k not in ckpt for k in keys):
-        fail(f"{path} is not a tdmpc_plsm.py checkpoint (it lacks {', '.join(keys)})")
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        fail(f"{flag} {path}: cannot read it ({err.strerror})")
+    except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
+        fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
+    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
+    if made_by not in (None, "tdmpc_plsm.py"):
+        fail(f"{flag} {path}: made by {made_by}, not tdmpc_plsm.py")
+    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of tdmpc_plsm.py (made by another script or an older version)")
     return ckpt
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact."""
+    """torch.save to a temporary file, then rename: a kill during the write leaves the previous checkpoint intact, and
+    an interrupted write removes its temporary file."""
     tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save({"script": "tdmpc_plsm.py", **state}, tmp)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def np_to_saved(state: tuple) -> list:
@@ -705,22 +728,74 @@ def machine(device: torch.device) -> dict:
             "torch": torch.__version__, "gpu": gpu}  # fmt: skip
 
 
+def hms(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "?"
+    left = int(max(seconds, 0))
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
 def eta(done: float, total: float, since: float) -> str:
     """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
-    if done <= 0:
-        return "?"
-    left = int(max(total - done, 0) * (time.time() - since) / done)
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+    return hms((total - done) * (time.time() - since) / done if done > 0 else None)
 
 
 def write_json(path: Path, obj: dict) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps(obj, indent=2))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def run_eta(args: Args, global_step: int, plan_since: tuple | None, update_s: float | None, burst_s: float = 0.0) -> str:
+    """The whole run's time left: at the rate of planned episodes (their updates included) since they began in this
+    process, or before that from the measured time of an update, a plan costing about as much (docs/tdmpc_plsm.md)."""
+    if plan_since is not None and global_step > plan_since[0]:
+        return eta(global_step - plan_since[0], args.total_timesteps - plan_since[0], plan_since[1])
+    planned = args.total_timesteps - max(global_step, args.learning_starts)
+    return hms(None if update_s is None else burst_s + planned / args.action_repeat * 2 * update_s)
+
+
+def check_memory(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> None:
+    """Stop before building what will not fit: the parameters with their gradients, Adam's two moments and the target
+    copy, and the replay buffer, against the memory of the machine (of the GPU on a GPU)."""
+    with torch.device("meta"):  # shapes only: no memory, no random draw
+        params = sum(p.numel() for p in TOLD(obs_dim, act_dim, args).parameters())
+    episodes = replay_capacity(args)
+    need = 4 * (5 * params + episodes * (args.episode_length // args.action_repeat * (obs_dim + act_dim + 2) + obs_dim))
+    if device.type == "cuda":
+        have = torch.cuda.get_device_properties(device).total_memory
+    else:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if need > have:
+        fail(
+            f"the model and the replay buffer need {need / 2**30:.1f} GiB, more than the {have / 2**30:.1f} GiB of this "
+            f"{device.type}; lower --buffer-size (or the model's size)"
+        )
+
+
+def stop_on_signals(run_dir: Path) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
+    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
+    temporary file and renamed, and an interrupted write removes its temporary file."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
+               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
+        print(f"tdmpc_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
 
 
 def evaluate(model, env, args, agent_step, std_floor, device, plan_fn=plan, video_path: Path | None = None,
-             progress: Progress | None = None):  # fmt: skip
+             progress: Progress | None = None, run_eta: str = "?"):  # fmt: skip
     """tdmpc's evaluate: --eval-episodes episodes planning without exploration noise, at the training horizon."""
     horizon = int(min(args.horizon, linear_schedule(1, args.horizon, args.std_schedule_steps, agent_step)))
     returns, start = [], time.time()
@@ -733,7 +808,7 @@ def evaluate(model, env, args, agent_step, std_floor, device, plan_fn=plan, vide
             if progress is not None and progress.due():
                 done_steps, all_steps = ep * args.episode_length + env.t, args.eval_episodes * args.episode_length
                 print(f"  eval episode {ep + 1}/{args.eval_episodes}, env step {env.t}/{args.episode_length}, "
-                      f"eval ETA {eta(done_steps, all_steps, start)}", flush=True)  # fmt: skip
+                      f"eval ETA {eta(done_steps, all_steps, start)}, run ETA {run_eta}", flush=True)  # fmt: skip
             if video_path is not None and ep == 0:
                 frames.append(env.render())
         returns.append(ret)
@@ -771,23 +846,31 @@ def plot_curve(path: Path, curve: list, title: str) -> None:
 if __name__ == "__main__":
     args = tyro.cli(Args)
     os.environ.setdefault("MUJOCO_GL", "egl" if args.capture_video else "disable")  # before dm_control is imported
-    if args.eval_only and args.checkpoint and Path(args.checkpoint).is_file():  # the model's shape comes from the file
-        saved = read_checkpoint(args.checkpoint, ("args", "model", "plan_std", "global_step"))
+    if args.eval_only and args.checkpoint:  # the model's shape comes from the file: a model.pt or a checkpoint.pt
+        saved = read_checkpoint(args.checkpoint, "--checkpoint", ("args", "model", "global_step"))
         for k, v in saved["args"].items():
             if k not in EVAL_FROM_CLI:
                 setattr(args, k, v)
     args = resolve_defaults(args)
     check_args(args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    domain, task = parse_env(args.env)
+    AR, ep_len = args.action_repeat, args.episode_length // args.action_repeat  # ep_len in agent steps
+    env = DMCEnv(domain, task, args.seed, AR, args.episode_length)
+    eval_env = DMCEnv(domain, task, args.seed + 10_000, AR, args.episode_length)  # a separate env for evaluation
+    if not args.eval_only:
+        check_memory(args, env.obs_dim, env.action_dim, device)
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        fail(f"cannot write to --run-dir {run_dir}: {err.strerror}")
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
+    stop_on_signals(run_dir)
     resumed = None
     if args.resume:
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", ("args", "model", "optim", "rng", "global_step"))
+        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", ("args", "model", "optim", "rng", "global_step"))
         changed = [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in resumed["args"].items()
                    if k not in RESUME_MAY_CHANGE and getattr(args, k) != v]  # fmt: skip
         if changed:
@@ -797,7 +880,7 @@ if __name__ == "__main__":
 
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)  # fmt: skip
-    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] if resumed else None)
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
 
     # TRY NOT TO MODIFY: seeding
@@ -805,17 +888,12 @@ if __name__ == "__main__":
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     machine_info = machine(device)
     print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
     if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
         print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
               "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
 
-    domain, task = parse_env(args.env)
-    AR, ep_len = args.action_repeat, args.episode_length // args.action_repeat  # ep_len in agent steps
-    env = DMCEnv(domain, task, args.seed, AR, args.episode_length)
-    eval_env = DMCEnv(domain, task, args.seed + 10_000, AR, args.episode_length)  # a separate env for evaluation
     model = TOLD(env.obs_dim, env.action_dim, args).to(device)
     target = copy.deepcopy(model).requires_grad_(False)
     plan_fn, loss_fn = plan, model_loss
@@ -829,10 +907,12 @@ if __name__ == "__main__":
     progress = Progress(args.progress_interval)
     if args.eval_only:
         model.load_state_dict(saved["model"])
-        global_step, std_floor = saved["global_step"], saved["plan_std"]
+        global_step, std_floor = saved["global_step"], saved["plan_std" if "plan_std" in saved else "std_floor"]
         video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
         returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video, progress)
         eval_curve, skipped = [[global_step, float(np.mean(returns))]], 0
+        print(f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
+              f"over {len(returns)} episodes", flush=True)  # fmt: skip
     else:
         optim, pi_optim = make_optimizers(model, args)
         buffer = ReplayBuffer(replay_capacity(args), ep_len, env.obs_dim, env.action_dim, args.horizon, args.per_alpha,
@@ -850,12 +930,13 @@ if __name__ == "__main__":
             eval_curve, returns, std_floor = resumed["eval_curve"], resumed["eval_returns"], resumed["std_floor"]
             wall_before = resumed["train_time"]
             print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
-        step_base = global_step
+        step_base, plan_since, update_s = global_step, None, None  # the rates the run's ETA comes from
         while global_step < args.total_timesteps:
             # ALGO LOGIC: collect one episode, planning from the end of seeding on
             start = global_step // AR  # tdmpc's schedules count agent steps, from the episode's start
             horizon = int(min(args.horizon, linear_schedule(1, args.horizon, args.std_schedule_steps, start)))
             seeding = global_step < args.learning_starts
+            plan_since = plan_since or (None if seeding else (global_step, time.time()))
             obs = torch.as_tensor(env.reset(), device=device)
             ep_obs, ep_act, ep_rew, plan_stats = [obs], [], [], []
             mean, done = None, False
@@ -872,9 +953,10 @@ if __name__ == "__main__":
                 ep_rew.append(reward)
                 if progress.due():  # an episode of planning takes minutes on a CPU
                     now = global_step + env.t
-                    print(f"global_step={now}, {'seeding, ' if seeding else ''}SPS="
-                          f"{int((now - step_base) / (time.time() - start_time))}, "
-                          f"ETA {eta(now - step_base, args.total_timesteps - step_base, start_time)}", flush=True)  # fmt: skip
+                    seed_eta = eta(now - step_base, args.learning_starts - step_base, start_time)
+                    phase = f"seeding ETA {seed_eta}, " if seeding else ""
+                    print(f"global_step={now}, SPS={int((now - step_base) / (time.time() - start_time))}, {phase}"
+                          f"run ETA {run_eta(args, global_step, plan_since, update_s)}", flush=True)  # fmt: skip
             if len(ep_act) != ep_len:  # an lqr task, or an --episode-length past the task's time limit
                 fail(f"an episode of {args.env} ended after {env.t} env steps, before --episode-length "
                      f"{args.episode_length}; TD-MPC's replay needs episodes of one fixed length")  # fmt: skip
@@ -902,9 +984,11 @@ if __name__ == "__main__":
                     if len(history) > 50:
                         history = compact(history)
                     if progress.due():  # the end of seeding runs one update per seed step: 25 minutes on 2 cores
+                        update_s = (time.time() - phase_start) / (i + 1)
+                        left = run_eta(args, global_step, plan_since, update_s, (num_updates - i - 1) * update_s)
                         print(f"{'seeding ' if first else ''}updates {i + 1}/{num_updates} at global_step={global_step}, "
-                              f"{(i + 1) / (time.time() - phase_start):.1f} updates/s, "
-                              f"ETA {eta(i + 1, num_updates, phase_start)} for these updates", flush=True)  # fmt: skip
+                              f"{1 / update_s:.1f} updates/s, ETA {hms((num_updates - i - 1) * update_s)} for these "
+                              f"updates, run ETA {left}", flush=True)  # fmt: skip
                 if history:
                     means = episode_means(history, n_updates, global_step, args.checkpoint_freq > 0)
                     for k, v in means.items():
@@ -916,17 +1000,17 @@ if __name__ == "__main__":
                 writer.add_scalar("charts/horizon", horizon, global_step)
             sps = int((global_step - step_base) / (time.time() - start_time))
             writer.add_scalar("charts/SPS", sps, global_step)
+            left = run_eta(args, global_step, plan_since, update_s)
             if progress.due(force=global_step >= args.total_timesteps):
-                run_eta = eta(global_step - step_base, args.total_timesteps - step_base, start_time)
                 print(f"global_step={global_step}, episodic_return={episodic_return:.1f}, SPS={sps}, updates={n_updates}, "
-                      f"ETA {run_eta}", flush=True)  # fmt: skip
+                      f"run ETA {left}", flush=True)  # fmt: skip
 
             # evaluate every --eval-freq env steps and at the end
             if global_step // args.eval_freq > (global_step - args.episode_length) // args.eval_freq or (
                 global_step >= args.total_timesteps
             ):
                 video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-                returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video, progress)
+                returns = evaluate(model, eval_env, args, global_step // AR, std_floor, device, plan_fn, video, progress, left)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
                 print(f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
@@ -946,8 +1030,8 @@ if __name__ == "__main__":
                 })  # fmt: skip
                 writer.add_scalar("charts/checkpoint_write_s", time.time() - t0, global_step)
         if args.save_model:
-            torch.save({"args": asdict(args), "model": model.state_dict(), "plan_std": std_floor,
-                        "global_step": global_step}, run_dir / "model.pt")  # fmt: skip
+            state = {"args": asdict(args), "model": model.state_dict(), "plan_std": std_floor, "global_step": global_step}
+            save_checkpoint(run_dir / "model.pt", state)
             print(f"model saved to {run_dir / 'model.pt'}")
 
     train_time = time.time() - start_time

@@ -366,6 +366,10 @@ def atari_section(runs, paper_all, out: Path, args: Args, curve_source: str) -> 
         if game is None:
             print(f"aggregate.py: warning: {s['env']} is not an Atari 100k game; skipped", file=sys.stderr)
             continue
+        if s.get("eval_truncated"):  # episodes cut below the protocol's 27k steps: no score of the protocol
+            print(f"aggregate.py: warning: {s['_path']}: {s['eval_truncated']} evaluation episodes were cut short; "
+                  "skipped", file=sys.stderr)  # fmt: skip
+            continue
         by[game][bool(s["plsm"])].append(s)
     header = ["game", "random", "human", "SPR (ours)", "SPR+PLSM (ours)", "HNS SPR", "HNS SPR+PLSM", "seeds PLSM / SPR"]
     if paper:
@@ -380,7 +384,7 @@ def atari_section(runs, paper_all, out: Path, args: Args, curve_source: str) -> 
         for v in (True, False):
             for s in by[game][v]:
                 if (
-                    "human_normalized_score" in s
+                    s.get("human_normalized_score") is not None
                     and abs(s["human_normalized_score"] - hns(s["eval_return_mean"], r, h)) > 1e-6
                 ):
                     print(f"aggregate.py: warning: {s['_path']}: human_normalized_score differs from the paper's "

@@ -153,6 +153,14 @@ def test_atari_hns_table_by_hand(tmp_path):
     assert is_png(out / "atari_hns_difference.png") and not (out / "atari_rliable.png").exists()
 
 
+def test_atari_skips_a_run_whose_evaluation_was_cut_short(tmp_path, capsys):
+    atari_runs(tmp_path)  # and a third PLSM seed of Pong, evaluated with --eval-max-steps below 27k: no HNS
+    write_run(tmp_path, "spr_plsm.py", "Pong", 3, True, eval_return_mean=20.0, eval_truncated=4, human_normalized_score=None)
+    out = A.main(A.Args(runs_dir=(str(tmp_path),), output_dir=str(tmp_path / "out"), rliable=False))
+    assert md_row((out / "results.md").read_text(), "Pong")[4:8] == ["2.0 ± 1.0", "0.283 ± 0.000", "0.643 ± 0.028", "2 / 2"]
+    assert "Pong__plsm__3: 4 evaluation episodes were cut short; skipped" in capsys.readouterr().err
+
+
 def test_atari_rliable_aggregates(tmp_path):
     pytest.importorskip("rliable")
     atari_runs(tmp_path)

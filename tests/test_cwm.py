@@ -1,13 +1,23 @@
 import dataclasses
+import errno
+import importlib
+import importlib.util
 import json
 import math
+import os
 import re
+import shlex
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 import tyro
-from conftest import check_machine
+from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 import cwm_plsm as C
@@ -171,11 +181,13 @@ def test_slot_gnn():
         (dict(horizons=()), "--horizons needs at least one horizon"),
         (dict(env="dsprites", eval_objects=(2,)), "--eval-objects needs --env shapes or cubes"),
         (dict(eval_objects=(3, 10)), "--eval-objects must be in [1, --num-objects=9]"),
-        (dict(dsprites_path="/no/such/file.npz"), "--dsprites-path /no/such/file.npz does not exist"),
+        (dict(dsprites_path="/no/such/file.npz"), "--dsprites-path /no/such/file.npz: does not exist"),
+        (dict(dsprites_path="/"), "--dsprites-path /: is a directory; give dsprites_ndarray_*.npz"),
         (dict(env="movi"), "--env movi needs --movi-dir"),
         (dict(eval_only=True), "--eval-only needs --checkpoint"),
         (dict(arch="hybrid", plsm=False), "--arch hybrid is PLSM on half of z"),
-        (dict(arch="hybrid", hybrid_split=0.01), "--hybrid-split must leave both halves"),  # 0.5 of 50 entries
+        # 0.5 of 50 entries: the message states the valid range for this --latent-dim
+        (dict(arch="hybrid", hybrid_split=0.01), "--hybrid-split must be in (0.01, 0.99) with --latent-dim 50"),
         (dict(topk=51), "--topk must be in [1, --query-dim=50]"),
         (dict(z_l1=-0.1), "--z-l1 must be a finite number in [0, inf)"),
         (dict(num_slots=0), "--num-slots must be an integer in [1, inf)"),
@@ -191,6 +203,9 @@ def test_slot_gnn():
         (dict(arch="slots", env="pong", copy_action=False), "the actions of pong name no object; pass --copy-action True"),
         (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
         (dict(checkpoint_freq=-1), "--checkpoint-freq must be an integer in [0, inf)"),
+        # issue 29: a path flag that would be ignored, and flags that exclude each other
+        (dict(checkpoint="model.pt"), "--checkpoint is read only with --eval-only; to continue a run, pass --resume"),
+        (dict(eval_only=True, checkpoint="model.pt", resume=True, run_dir="."), "--eval-only and --resume exclude"),
     ],
 )
 def test_bad_input_gives_one_clear_line(overrides, message):
@@ -200,9 +215,38 @@ def test_bad_input_gives_one_clear_line(overrides, message):
     assert text.startswith("cwm_plsm.py: error: ") and message in text and "\n" not in text
 
 
-def test_bad_env_is_rejected_with_the_choices(run_script):
-    proc = run_script("cwm_plsm.py", "--env", "atlantis", check=False, timeout=60)
-    assert proc.returncode != 0 and "shapes" in proc.stderr and "Traceback" not in proc.stderr
+@pytest.mark.parametrize(
+    "argv,hint",
+    [(["--env", "shape"], "; did you mean shapes?"), (["--env=Space_Invaders"], "; did you mean spaceinvaders?"),
+     (["--seed", "2", "--env", "dsprite"], "; did you mean dsprites?"), (["--env", "atlantis"], "")],
+)  # fmt: skip
+def test_unknown_env_suggests_the_closest_dataset(argv, hint):
+    """tyro refused an unknown --env with a box of usage text; now one line with the closest names (difflib, ignoring
+    case, "_" and "-"), and where to find every choice."""
+    env = argv[-1].split("=")[-1]
+    with pytest.raises(SystemExit) as err:
+        C.check_env_flag(argv)
+    assert str(err.value) == (f"cwm_plsm.py: error: --env {env} is not a dataset of cwm_plsm.py{hint} (every choice: "
+                              "python cwm_plsm.py --help, docs/cwm_plsm.md#usage)")  # fmt: skip
+    C.check_env_flag(["--env", "shapes", "--env=wall"])  # valid names pass
+    docs = (ROOT / "docs" / "cwm_plsm.md").read_text()
+    assert all(f"`{e}`" in docs.split("## Usage")[1].split("## Outputs")[0] for e in C.ENVS)  # the docs list them
+
+
+def test_bad_env_is_rejected_in_one_line(run_script):
+    proc = run_script("cwm_plsm.py", "--env", "shape", check=False, timeout=60)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and "\u2502" not in proc.stderr  # no usage box
+    assert proc.stderr.strip() == proc.stderr.strip().splitlines()[-1] and "did you mean shapes?" in proc.stderr
+
+
+def test_track_without_wandb_fails_before_the_run_dir(monkeypatch, tmp_path):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(SystemExit) as err:
+        C.check_args(C.resolve_defaults(C.Args(track=True, run_dir=str(tmp_path / "run"))))
+    assert str(err.value) == ("cwm_plsm.py: error: --track needs wandb, which is not installed: pip install wandb (or pip "
+                              "install -e '.[track]')")  # fmt: skip
+    assert not (tmp_path / "run").exists()
 
 
 def test_slots_with_one_slot_per_object_or_copied_actions_pass():
@@ -361,32 +405,112 @@ def test_short_training_learns_shapes(run_script, tmp_path):
     assert s["eval"]["1"]["hits_at_1"] > 0.5, s["eval"]
 
 
-def test_resume_after_sigkill_gives_the_same_numbers(data_dir, run_script, tmp_path):
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
+RESUME_FLAGS = ["--env", "shapes", "--encoder", "small", "--train-episodes", "4", "--eval-episodes", "40", "--batch-size",
+                "64", "--hidden-dim", "64", "--epochs", "20"]  # fmt: skip
 
-    from conftest import ROOT
 
-    flags = ["--env", "shapes", "--encoder", "small", "--train-episodes", "4", "--eval-episodes", "40", "--batch-size", "64",
-             "--hidden-dim", "64", "--epochs", "20"]  # fmt: skip
-    run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "whole"))
+@pytest.fixture(scope="module")
+def whole_run(run_script, tmp_path_factory):
+    """The uninterrupted tiny run that the interrupted and resumed runs must match: its run dir."""
+    run_dir = tmp_path_factory.mktemp("whole")
+    run_script("cwm_plsm.py", *RESUME_FLAGS, "--run-dir", str(run_dir))
+    return run_dir
+
+
+def interrupted(data_dir, run_dir, sig, flags=RESUME_FLAGS):
+    """Start a tiny run, send ``sig`` once its first checkpoint.pt exists, and return (exit status, stderr)."""
     env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir)}  # as run_script: the same thread count
-    cut = tmp_path / "cut"
-    cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), *flags, "--checkpoint-freq", "1", "--run-dir", str(cut)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), *flags, "--run-dir", str(run_dir)]
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
-    while not (cut / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+    while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.02)
-    proc.send_signal(signal.SIGKILL)
-    assert proc.wait() == -signal.SIGKILL and not (cut / "summary.json").exists()  # killed mid-run
-    run_script("cwm_plsm.py", *flags, "--checkpoint-freq", "1", "--resume", "--run-dir", str(cut))
-    whole, resumed = (json.loads((d / "summary.json").read_text()) for d in (tmp_path / "whole", cut))
+    proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=60)
+    return proc.returncode, stderr
+
+
+def test_resume_after_sigkill_gives_the_same_numbers(data_dir, run_script, whole_run, tmp_path):
+    """A run killed outright (no handler runs) resumes from the checkpoint.pt that the default --checkpoint-freq 1 wrote."""
+    cut = tmp_path / "cut"
+    status, _ = interrupted(data_dir, cut, signal.SIGKILL)
+    assert status == -signal.SIGKILL and not (cut / "summary.json").exists()  # killed mid-run
+    run_script("cwm_plsm.py", *RESUME_FLAGS, "--resume", "--run-dir", str(cut))
+    whole, resumed = (json.loads((d / "summary.json").read_text()) for d in (whole_run, cut))
     assert resumed["eval"] == whole["eval"] and resumed["global_step"] == whole["global_step"]
-    changed = run_script("cwm_plsm.py", *flags, "--learning-rate", "0.01", "--resume", "--run-dir", str(cut), check=False)
+    changed = run_script(
+        "cwm_plsm.py", *RESUME_FLAGS, "--learning-rate", "0.01", "--resume", "--run-dir", str(cut), check=False
+    )
     assert changed.returncode != 0 and "--learning-rate 0.001 -> 0.01" in changed.stderr
+
+
+@pytest.mark.slow
+def test_sigint_names_the_command_that_resumes_to_the_same_numbers(data_dir, run_script, whole_run, tmp_path):
+    """Ctrl-C: exit status 130 and one line naming the checkpoint and the command; no traceback, no temporary file.
+    The printed command then completes the run to the uninterrupted run's numbers and losses."""
+    cut = tmp_path / "cut"
+    status, stderr = interrupted(data_dir, cut, signal.SIGINT)
+    line = stderr.strip().splitlines()[-1]
+    assert status == 130 and "Traceback" not in stderr and not (cut / "summary.json").exists(), stderr
+    prefix = f"cwm_plsm.py: interrupted by SIGINT; resume from {cut / 'checkpoint.pt'} with: "
+    assert line.startswith(prefix) and not list(cut.glob(".*.tmp")), line
+    command = shlex.split(line[len(prefix) :])
+    assert command[:2] == ["python", str(ROOT / "cwm_plsm.py")] and command[-3:] == ["--run-dir", str(cut), "--resume"]
+    run_script("cwm_plsm.py", *command[2:])
+    whole, resumed = (json.loads((d / "summary.json").read_text()) for d in (whole_run, cut))
+    assert resumed["eval"] == whole["eval"] and resumed["global_step"] == whole["global_step"]
+    losses = [{k: v for k, v in read_scalars(d).items() if k.startswith("losses/")} for d in (whole_run, cut)]
+    assert losses[0] == losses[1] and losses[0]["losses/total"]
+
+
+@pytest.mark.slow
+def test_sigterm_stops_with_the_same_line(data_dir, tmp_path):
+    status, stderr = interrupted(data_dir, tmp_path / "cut", signal.SIGTERM)
+    line = stderr.strip().splitlines()[-1]
+    assert status == 143 and "Traceback" not in stderr and not list((tmp_path / "cut").glob(".*.tmp")), stderr
+    assert line.startswith(f"cwm_plsm.py: interrupted by SIGTERM; resume from {tmp_path / 'cut' / 'checkpoint.pt'} with: ")
+
+
+def test_interrupt_before_the_first_checkpoint(tmp_path, capsys):
+    """In-process: the handler's line when no checkpoint.pt exists yet, and its exit status."""
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        C.stop_on_signals(tmp_path)
+        with pytest.raises(SystemExit) as err:
+            signal.raise_signal(signal.SIGINT)
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    assert err.value.code == 130
+    assert capsys.readouterr().err == ("cwm_plsm.py: interrupted by SIGINT; no checkpoint.pt was written yet (see "
+                                       "--checkpoint-freq), so it cannot be resumed\n")  # fmt: skip
+
+
+def test_writes_are_atomic_and_fail_in_one_line(tmp_path):
+    """checkpoint.pt, model.pt, summary.json, hits_at_1.png: an interrupted write leaves the previous file and no
+    temporary file; a failed one (a full disk) ends in one line naming the flag and the path."""
+    path = tmp_path / "checkpoint.pt"
+    C.save_checkpoint(path, {"epoch": 1})
+    assert torch.load(path, weights_only=True) == {"script": "cwm_plsm.py", "epoch": 1}
+
+    def interrupted_write(tmp):
+        tmp.write_bytes(b"half")
+        raise KeyboardInterrupt
+
+    def full_disk(tmp):
+        tmp.write_bytes(b"half")
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with pytest.raises(KeyboardInterrupt):
+        C.atomic_write(path, interrupted_write, "--checkpoint-freq")
+    with pytest.raises(SystemExit) as err:
+        C.atomic_write(tmp_path / "model.pt", full_disk, "--save-model")
+    assert (
+        str(err.value)
+        == f"cwm_plsm.py: error: --save-model {tmp_path / 'model.pt'}: cannot write it (No space left on device)"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+    assert torch.load(path, weights_only=True)["epoch"] == 1
 
 
 def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
@@ -428,20 +552,82 @@ def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
         torch.save({"weights": torch.zeros(3)}, bad)
     else:  # every key, but no recorded arguments: was a KeyError on ckpt["args"]["env"]
         torch.save({"args": {}, "encoder": {}, "transition": {}, "obs_shape": [3, 50, 50], "num_actions": 36}, bad)
-    proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(bad), check=False, timeout=60)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr and str(bad) in proc.stderr.strip().splitlines()[-1]
+    proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(bad), "--run-dir", str(tmp_path / "e"), check=False,
+                      timeout=60)  # fmt: skip
+    last = proc.stderr.strip().splitlines()[-1]
+    assert (
+        proc.returncode != 0
+        and "Traceback" not in proc.stderr
+        and last.startswith(f"cwm_plsm.py: error: --checkpoint {bad}: ")
+    )
+    assert not (tmp_path / "e").exists()  # nothing left behind
     (tmp_path / "file").write_text("")
     proc = run_script("cwm_plsm.py", "--run-dir", str(tmp_path / "file" / "run"), check=False, timeout=60)
-    assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().endswith(
+        f"--run-dir {tmp_path / 'file' / 'run'}: {tmp_path / 'file'} is a file, not a directory"
+    )
 
 
-@pytest.mark.parametrize("flag, value, message", [("--train-episodes", "1000000000", "Unable to allocate"),
-                                                   ("--hidden-dim", "1000000000", "cannot build the model: ")])  # fmt: skip
-def test_too_large_for_memory_ends_in_one_line(flag, value, message, run_script, tmp_path):
-    flags = ["--env", "shapes", *TINY, flag, value, "--run-dir", str(tmp_path)]  # the last flag wins
+@pytest.mark.parametrize(
+    "overrides, message",
+    [(dict(train_episodes=10**9), r"lower --train-episodes \(now 1000000000; at most \d+ fit\)$"),
+     (dict(eval_episodes=10**9), r"lower --eval-episodes \(now 1000000000; at most \d+ fit\)$"),
+     (dict(hidden_dim=10**9), r"lower --hidden-dim \(now 1000000000\) or --latent-dim$")],
+)  # fmt: skip
+def test_too_large_for_memory_stops_before_building(overrides, message):
+    """The memory estimate (parameters, gradients and Adam; the datasets) stops a run that cannot fit, in one line
+    naming the flag to lower, before any data or weights exist (it was numpy's or torch's allocation error, or a
+    machine swapping). It builds the model on the meta device and draws from no RNG."""
+    args = C.resolve_defaults(C.Args(**overrides))
+    rng = torch.get_rng_state()
+    with pytest.raises(SystemExit) as err:
+        C.check_memory(args, torch.device("cpu"))
+    text = str(err.value)
+    assert text.startswith("cwm_plsm.py: error: the run needs about ") and re.search(message, text) and "\n" not in text, text
+    line = C.check_memory(C.resolve_defaults(C.Args()), torch.device("cpu"))  # the paper's setting fits, and says so
+    # 1000 x 101 and 10,000 x 11 frames of 50 x 50 x 3 bytes; 6.29M parameters of 4 x 4 bytes
+    assert re.fullmatch(r"memory: 6\.29M parameters, 0\.09 GiB with gradients and Adam; datasets 1\.47 GiB in memory "
+                        r"\(train 0\.71, eval 0\.77\); this machine has [\d.]+ GiB", line), line  # fmt: skip
+    assert torch.equal(torch.get_rng_state(), rng)
+
+
+def test_too_large_for_memory_from_the_shell(run_script, tmp_path):
+    flags = ["--env", "shapes", *TINY, "--train-episodes", "1000000000", "--run-dir", str(tmp_path / "r")]  # the last wins
     proc = run_script("cwm_plsm.py", *flags, check=False, timeout=120)
     last = proc.stderr.strip().splitlines()[-1]
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr and last.startswith(f"cwm_plsm.py: error: {message}")
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and "lower --train-episodes" in last
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("env", ["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing", "movi", "heart", "wall"])
+def test_memory_estimate_knows_the_data_shapes(env, data_dir, tmp_path):
+    """DATA_SHAPES (what the estimate assumes before any data exists) against the data datasets.py generates."""
+    kw = dict(num_episodes=2, episode_length=3, data_dir=data_dir)
+    if env == "movi":
+        from PIL import Image
+
+        for v in range(2):
+            (tmp_path / "train" / f"{v}").mkdir(parents=True)
+            for i in range(7):
+                Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(tmp_path / "train" / f"{v}" / f"{i}.png")
+        data = datasets.movi(tmp_path, "train", episode_length=3, data_dir=tmp_path / "cache")
+    elif env in ("pong", "spaceinvaders"):
+        data = datasets.atari(env, num_episodes=3, episode_length=10, data_dir=data_dir)  # test_datasets.py's: cached
+    elif env in ("shapes", "cubes"):
+        data = getattr(datasets, env)(num_objects=3, **kw)
+    else:
+        data = getattr(datasets, env)(**kw)
+    frame, stack, actions = C.DATA_SHAPES[env]
+    assert (data.frames.shape[2:], data.stack, data.num_actions) == (frame, stack, 12 if actions is None else actions)
+    args = C.Args(env=env, num_objects=3, train_episodes=5, eval_episodes=7, movi_dir=str(tmp_path))
+    if env == "movi":
+        (tmp_path / "validation" / "0").mkdir(parents=True)
+    obs_shape, num_actions, (train_n, train_each), (eval_n, eval_each) = C.data_shape(args)
+    assert obs_shape == data.obs_shape and num_actions == data.num_actions
+    length = C.DATA_DEFAULTS[env][1]
+    assert train_each == (length + stack) * data.frames[0, 0].nbytes and eval_each == (10 + stack) * data.frames[0, 0].nbytes
+    assert (train_n, eval_n) == ((2, 1) if env == "movi" else (5, 7))  # movi: one episode per video folder, at most
 
 
 def test_weights_that_do_not_fit_or_are_not_finite(tmp_path):
@@ -456,7 +642,7 @@ def test_weights_that_do_not_fit_or_are_not_finite(tmp_path):
         torch.save({**saved, **change}, tmp_path / f"{name}.pt")
         with pytest.raises(SystemExit) as stop:
             C.load_model(tmp_path / f"{name}.pt", torch.device("cpu"))
-        assert str(stop.value).startswith(f"cwm_plsm.py: error: {tmp_path / name}.pt: {message}"), str(stop.value)
+        assert str(stop.value).startswith(f"cwm_plsm.py: error: --checkpoint {tmp_path / name}.pt: {message}"), str(stop.value)
     torch.save(saved, tmp_path / "good.pt")
     loaded, _, _ = C.load_model(tmp_path / "good.pt", torch.device("cpu"))
     assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in loaded.state_dict().items())
@@ -468,11 +654,17 @@ def test_progress_lines_in_training_and_evaluation(run_script, tmp_path):
     lines = proc.stdout.splitlines()
     training = [line for line in lines if line.startswith("epoch ")]
     assert len(training) == 2 * 7  # every batch of 400 transitions in 64s, 2 epochs: each with the training's ETA
-    assert all(re.search(r" ETA \d+:\d\d:\d\d for training$", line) for line in training), training
+    assert all(re.search(r" ETA \d+:\d\d:\d\d for training, run ETA \d+:\d\d:\d\d$", line) for line in training), training
     assert training[-1].startswith("epoch 2/2 global_step=800 ") and "contrastive_pos=" in training[-1]
     for part in ("eval: rolled out 16/40 episodes, ETA ", "eval: rolled out 32/40 episodes, ETA ",
                  "eval horizon 10: ranked 32/40 rows, ETA "):  # fmt: skip
-        assert any(line.startswith(part) for line in lines), part
+        line = next(line for line in lines if line.startswith(part))
+        assert re.search(r"ETA \d+:\d\d:\d\d for them, run ETA \d+:\d\d:\d\d$", line), line
+    # the first line of every phase carries the whole run's ETA: data ("?": nothing measured yet), training, evaluation
+    assert next(line for line in lines if line.startswith("loading the training and eval sets")).endswith(", run ETA ?")
+    assert re.search(r"^evaluating on 40 eval episodes, horizons \[1, 5, 10\], run ETA \d+:\d\d:\d\d$",
+                     next(line for line in lines if line.startswith("evaluating on"))), lines  # fmt: skip
+    assert "nan" not in proc.stdout.lower()
 
 
 def test_training_defaults_follow_the_arch_and_a_passed_value_wins():
@@ -682,3 +874,193 @@ def test_channels_last_encoders_compute_what_nchw_does(kind, monkeypatch):
     torch.testing.assert_close(out[True][0], out[False][0], rtol=1e-10, atol=1e-12)
     for g_cl, g in zip(out[True][1], out[False][1]):
         torch.testing.assert_close(g_cl, g, rtol=1e-9, atol=1e-12)
+
+
+OTHER_SCRIPTS = ("tdmpc_plsm.py", "tdmpc2_plsm.py", "spr_plsm.py", "repo_plsm.py")
+VERSION = "not a checkpoint of this version of cwm_plsm.py (made by another script or an older version)"
+
+
+def read_only_dir(tmp_path) -> Path:
+    """A folder this process cannot write to: /sys for root (chmod does not stop root), else a chmod 500 folder."""
+    if os.geteuid() == 0:
+        return Path("/sys")
+    (tmp_path / "ro").mkdir(mode=0o500)
+    return tmp_path / "ro"
+
+
+@pytest.fixture(scope="module")
+def checkpoint_files(tmp_path_factory):
+    """name -> (path, the end of the expected message, or None: a good file) for every kind of bad checkpoint file."""
+    d = tmp_path_factory.mktemp("checkpoints")
+    args = C.resolve_defaults(C.Args(hidden_dim=16, encoder="small"))
+    encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
+    model = {"args": dataclasses.asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
+             "obs_shape": [3, 50, 50], "num_actions": 36, "global_step": 0, "kept_epoch": None}  # fmt: skip
+    state = {**model, "optimizer": C.make_optimizer(encoder, transition, args).state_dict(), "rng": C.rng_state(),
+             "epoch": 1, "step": 1, "skipped": 0, "train_time": 1.0, "best": None}  # fmt: skip
+    C.save_checkpoint(d / "model.pt", model, "--save-model")
+    C.save_checkpoint(d / "checkpoint.pt", state)
+    (d / "folder.pt").mkdir()
+    (d / "corrupt.pt").write_bytes(b"not a checkpoint")
+    (d / "empty.pt").write_bytes(b"")
+    (d / "truncated.pt").write_bytes((d / "model.pt").read_bytes()[:1000])
+    torch.save([1, 2], d / "list.pt")
+    torch.save({"weights": torch.zeros(3)}, d / "dict.pt")
+    older = {k: v for k, v in state["args"].items() if k != "skip_nonfinite"}  # an older version lacked a flag
+    torch.save({**state, "args": older}, d / "older.pt")
+    torch.save({**state, "args": [1]}, d / "args-not-a-dict.pt")
+    corrupt = "corrupt, or not a checkpoint ("
+    files = {
+        "model": (d / "model.pt", None), "checkpoint": (d / "checkpoint.pt", None),
+        "missing": (d / "missing.pt", "cannot read it (No such file or directory)"),
+        "folder": (d / "folder.pt", "cannot read it (Is a directory)"),
+        "corrupt": (d / "corrupt.pt", corrupt), "empty": (d / "empty.pt", corrupt), "truncated": (d / "truncated.pt", corrupt),
+        **{name: (d / f"{name}.pt", VERSION) for name in ("list", "dict", "older", "args-not-a-dict")},
+    }  # fmt: skip
+    for script in OTHER_SCRIPTS:  # this script's keys, so that only the script key or the args' names tell
+        other = {**state, "args": dataclasses.asdict(importlib.import_module(script[:-3]).Args())}
+        torch.save({"script": script, **other}, d / f"{script}.pt")
+        torch.save(other, d / f"{script}-unmarked.pt")  # made before the "script" key: caught by its args' names
+        files[script] = (d / f"{script}.pt", f"made by {script}, not cwm_plsm.py")
+        files[f"{script}-unmarked"] = (d / f"{script}-unmarked.pt", VERSION)
+    return files
+
+
+@pytest.mark.parametrize("flag,keys", [("--checkpoint", C.EVAL_KEYS), ("--resume", C.STATE_KEYS)])
+def test_every_bad_checkpoint_ends_in_one_line(checkpoint_files, flag, keys, request):
+    """model.pt / checkpoint.pt files that are missing, folders, corrupt, empty, cut short, not dicts, an older
+    version's, or another script's: one line naming the flag, the path and the problem; and a real checkpoint of
+    another script where conftest.py makes them (the session fixture other_checkpoints). --eval-only takes a model.pt
+    or a checkpoint.pt; --resume only a checkpoint.pt."""
+    cases = dict(checkpoint_files)
+    if flag == "--resume":
+        cases["model"] = (cases["model"][0], VERSION)  # a model.pt holds no training state
+    try:
+        others = request.getfixturevalue("other_checkpoints")
+    except pytest.FixtureLookupError:
+        others = {}
+    for i, path in enumerate(others.values() if isinstance(others, dict) else others):
+        cases[f"real-{i}"] = (Path(path), "real")
+    for name, (path, problem) in cases.items():
+        if problem is None:
+            assert C.read_checkpoint(path, flag, keys)["script"] == "cwm_plsm.py"
+            continue
+        with pytest.raises(SystemExit) as err:
+            C.read_checkpoint(path, flag, keys)
+        text = str(err.value)
+        assert text.startswith(f"cwm_plsm.py: error: {flag} {path}: ") and "\n" not in text, (name, text)
+        if problem == "real":  # a real file of another script
+            assert re.search(r": (made by \w+\.py, not cwm_plsm.py|not a checkpoint of this version)", text), text
+        elif problem.endswith("("):
+            assert problem in text and text.endswith(")"), (name, text)
+        else:
+            assert text.endswith(problem), (name, text)
+
+
+def test_eval_only_of_a_checkpoint_pt_evaluates_its_model(checkpoint_files, run_script, tmp_path):
+    """--eval-only --checkpoint RUN/checkpoint.pt works as with a model.pt, and prints the evaluation table as training
+    does; another script's file ends in one line and creates no run dir."""
+    path = checkpoint_files["checkpoint"][0]
+    proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(path), "--eval-episodes", "40", "--run-dir",
+                      str(tmp_path / "e"))  # fmt: skip
+    s = check_summary(tmp_path / "e", "shapes", plsm=True)
+    assert s["args"]["encoder"] == "small" and s["global_step"] == 0
+    table = [line for line in proc.stdout.splitlines() if re.match(r"eval +(1|5|10) +[\d.]+% +[\d.]+%$", line)]
+    assert len(table) == 3 and "evaluation           horizon   Hits@1      MRR" in proc.stdout
+    other = checkpoint_files["tdmpc_plsm.py"][0]
+    proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(other), "--run-dir", str(tmp_path / "o"), check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and not (tmp_path / "o").exists()
+    assert proc.stderr.strip() == f"cwm_plsm.py: error: --checkpoint {other}: made by tdmpc_plsm.py, not cwm_plsm.py"
+
+
+def test_every_data_path_ends_in_one_line(tmp_path):
+    """--dsprites-path, --movi-dir, --data-dir and --run-dir: missing, a file or a folder where the other is needed,
+    corrupt or foreign contents, read-only: one line naming the flag and the path (checked before any work where the
+    path alone tells; else when the data is read), and nothing left behind."""
+    from PIL import Image
+
+    d = tmp_path
+    (d / "file").write_text("")
+    (d / "corrupt.npz").write_bytes(b"junk junk junk")
+    (d / "empty.npz").write_bytes(b"")
+    np.savez(d / "foreign.npz", other=np.zeros(3))
+    np.savez(d / "small.npz", imgs=np.zeros((3, 64, 64), np.uint8))
+    for name, frames, bad in (("short", 5, False), ("broken", 24, True), ("good", 24, False)):
+        for split in ("train", "validation"):
+            (d / name / split / "0").mkdir(parents=True)
+            for i in range(frames):
+                f = d / name / split / "0" / f"{i:02d}.png"
+                f.write_bytes(b"not a png") if bad and i == 3 else Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(f)
+    (d / "empty" / "train").mkdir(parents=True)
+    (d / "empty" / "validation").mkdir()
+    (d / "half" / "train").mkdir(parents=True)
+    ro = read_only_dir(tmp_path)
+    tiny = dict(train_episodes=2, eval_episodes=2, data_dir=str(d / "cache"))
+    checked = [  # (Args, the message after "cwm_plsm.py: error: ") of check_args
+        (dict(dsprites_path=str(d / "no.npz")), f"--dsprites-path {d / 'no.npz'}: does not exist"),
+        (dict(dsprites_path=str(d)), f"--dsprites-path {d}: is a directory"),
+        (dict(env="movi", movi_dir=str(d / "no")), f"--movi-dir {d / 'no'}: does not exist"),
+        (dict(env="movi", movi_dir=str(d / "file")), f"--movi-dir {d / 'file'}: is a file"),
+        (dict(env="movi", movi_dir=str(d / "half")), f"--movi-dir {d / 'half'}: lacks train/ or validation/"),
+        (dict(data_dir=str(d / "file")), f"--data-dir {d / 'file'}: {d / 'file'} is a file, not a directory"),
+        (dict(data_dir=str(d / "file" / "sub")), f"--data-dir {d / 'file' / 'sub'}: {d / 'file'} is a file, not a directory"),
+        (dict(run_dir=str(d / "file")), f"--run-dir {d / 'file'}: it is a file, not a directory"),
+        (dict(run_dir=str(d / "file" / "run")), f"--run-dir {d / 'file' / 'run'}: {d / 'file'} is a file, not a directory"),
+        (dict(run_dir=str(ro / "run")), f"--run-dir {ro / 'run'}: cannot create files in {ro} ("),
+    ]
+    loaded = [  # (Args, the message) of load_split: the data is read
+        (
+            dict(env="dsprites", dsprites_path=str(d / "corrupt.npz")),
+            f"--dsprites-path {d / 'corrupt.npz'}: not a dSprites .npz",
+        ),
+        (dict(env="dsprites", dsprites_path=str(d / "empty.npz")), f"--dsprites-path {d / 'empty.npz'}: not a dSprites .npz"),
+        (dict(env="dsprites", dsprites_path=str(d / "foreign.npz")), f"--dsprites-path {d / 'foreign.npz'}: not a dSprites"),
+        (dict(env="dsprites", dsprites_path=str(d / "small.npz")), f"--dsprites-path {d / 'small.npz'}: its imgs array has"),
+        (dict(env="movi", movi_dir=str(d / "empty")), f"--movi-dir {d / 'empty' / 'validation'}: no video folders in it"),
+        (dict(env="movi", movi_dir=str(d / "short")), f"--movi-dir {d / 'short' / 'validation' / '0'}: 5 frames, and a video"),
+        (
+            dict(env="movi", movi_dir=str(d / "broken")),
+            f"--movi-dir {d / 'broken' / 'validation' / '0' / '03.png'}: not a readable image (UnidentifiedImageError)",
+        ),  # fmt: skip
+    ]
+    for overrides, message in checked + loaded:
+        args = C.resolve_defaults(C.Args(**{**tiny, **overrides}))
+        with pytest.raises(SystemExit) as err:
+            C.check_args(args)
+            C.load_split(args, "eval")
+        text = str(err.value)
+        assert text.startswith(f"cwm_plsm.py: error: {message}") and "\n" not in text, (overrides, text)
+    assert not (d / "file" / "run").exists() and not (ro / "run").exists()
+    good = C.resolve_defaults(C.Args(env="movi", movi_dir=str(d / "good"), **tiny))
+    C.check_args(good)
+    assert C.load_split(good, "eval").frames.shape == (1, 14, 3, 64, 64)
+
+
+def test_bad_files_from_the_shell_leave_nothing_behind(checkpoint_files, run_script, tmp_path):
+    """As a user sees them: one line, no traceback, the run dir as it was (--resume) or not created at all."""
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    before = sorted(run.iterdir())
+    proc = run_script("cwm_plsm.py", "--resume", "--run-dir", str(run), check=False)
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and sorted(run.iterdir()) == before
+    message = f"cwm_plsm.py: error: --resume {run / 'checkpoint.pt'}: corrupt, or not a checkpoint ("
+    assert proc.stderr.strip().startswith(message) and "\n" not in proc.stderr.strip(), proc.stderr
+    (tmp_path / "corrupt.npz").write_bytes(b"junk")
+    proc = run_script("cwm_plsm.py", "--env", "dsprites", "--dsprites-path", str(tmp_path / "corrupt.npz"), *TINY, "--run-dir",
+                      str(tmp_path / "d"), check=False)  # fmt: skip
+    last = proc.stderr.strip().splitlines()[-1]
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and not (tmp_path / "d").exists()
+    assert last.startswith(f"cwm_plsm.py: error: --dsprites-path {tmp_path / 'corrupt.npz'}: not a dSprites .npz"), last
+
+
+def test_read_only_data_dir_runs_from_memory(run_script, tmp_path):
+    """--data-dir where nothing can be written (was: datasets.py's OSError traceback from the cache write): the run
+    generates its data, says so in one warning line per set, and ends as usual with nothing written there."""
+    ro = read_only_dir(tmp_path)
+    proc = run_script("cwm_plsm.py", "--env", "heart", *TINY, "--data-dir", str(ro / "plsm_cache"), "--run-dir",
+                      str(tmp_path / "run"))  # fmt: skip
+    check_summary(tmp_path / "run", "heart", plsm=True)
+    warnings = [line for line in proc.stderr.splitlines() if line.startswith("warning: cannot write the dataset cache")]
+    assert len(warnings) == 2 and "Traceback" not in proc.stderr and not (ro / "plsm_cache").exists(), proc.stderr
+    assert all("using the data in memory" in w and "--data-dir" in w for w in warnings)

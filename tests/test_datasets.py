@@ -1,3 +1,6 @@
+import errno
+import os
+
 import numpy as np
 import pytest
 
@@ -180,7 +183,64 @@ def test_cache_write_is_atomic(tmp_path, monkeypatch):
     monkeypatch.setattr(np, "savez", killed)
     with pytest.raises(KeyboardInterrupt):
         D.shapes(num_episodes=2, episode_length=2, data_dir=tmp_path)
-    assert not any(p.suffix == ".npz" for p in tmp_path.iterdir())  # no broken cache to be loaded later
+    assert not list(tmp_path.iterdir())  # no broken cache to be loaded later, and no temporary file either
+
+
+@pytest.mark.parametrize("how", ["read-only", "full", "under-a-file"])
+def test_unwritable_cache_keeps_the_data_in_memory(how, tmp_path, monkeypatch, capsys):
+    """A cache that cannot be written (was an OSError traceback from the write): the data built is returned, with one
+    warning line naming the cache, and nothing is left in the folder."""
+    expected = D.shapes(num_episodes=3, episode_length=2, data_dir=tmp_path / "writable")
+    capsys.readouterr()
+    data_dir = tmp_path / "cache"
+    if how == "under-a-file":
+        (tmp_path / "file").write_text("")
+        data_dir = tmp_path / "file" / "cache"
+    else:
+        data_dir.mkdir()
+        code = errno.EROFS if how == "read-only" else errno.ENOSPC
+
+        def refused(f, **arrays):
+            f.write(b"half a cache")  # the temporary file exists: it must go
+            raise OSError(code, os.strerror(code))
+
+        monkeypatch.setattr(np, "savez", refused)
+    data = D.shapes(num_episodes=3, episode_length=2, data_dir=data_dir)
+    np.testing.assert_array_equal(data.frames, expected.frames)
+    np.testing.assert_array_equal(data.actions, expected.actions)
+    (line,) = capsys.readouterr().err.strip().splitlines()[-1:]
+    assert (
+        line.startswith(f"warning: cannot write the dataset cache {data_dir}/shapes-") and "using the data in memory" in line
+    )
+    why = {"read-only": "Read-only file system", "full": "No space left on device", "under-a-file": "Not a directory"}[how]
+    assert f"({why})" in line
+    assert not data_dir.exists() or not list(data_dir.iterdir())
+
+
+def test_bad_dsprites_file_and_movi_frames_name_the_file(tmp_path):
+    """The errors that cwm_plsm.py turns into one line naming the flag start with the offending file's path."""
+    from PIL import Image
+
+    (tmp_path / "junk.npz").write_bytes(b"junk")
+    with pytest.raises(ValueError, match=rf"^{tmp_path / 'junk.npz'}: not a dSprites .npz with an imgs array"):
+        D.dsprites(num_episodes=2, episode_length=2, data_dir=tmp_path, dsprites_path=tmp_path / "junk.npz")
+    video = tmp_path / "movi" / "train" / "v"
+    video.mkdir(parents=True)
+    for i in range(7):
+        Image.fromarray(np.zeros((8, 8, 3), np.uint8)).save(video / f"{i}.png")
+    (video / "3.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match=rf"^{video / '3.png'}: not a readable image \(UnidentifiedImageError\)$"):
+        D.movi(tmp_path / "movi", "train", episode_length=3, data_dir=tmp_path)
+    with pytest.raises(ValueError, match=rf"^{video}: 7 frames, and a video needs at least 24$"):
+        D.movi(tmp_path / "movi", "train", episode_length=20, data_dir=tmp_path)
+    assert not list(tmp_path.glob("*.npz.*"))  # no cache or temporary file of a failed build
+
+
+def test_progress_gives_its_eta(capsys):
+    bar = D.Progress("rendering", 4)
+    bar.update(4)
+    err = capsys.readouterr().err
+    assert err.startswith("\rrendering: 4/4 (") and err.endswith("/s, ETA 0:00:00)\n"), err
 
 
 @pytest.mark.parametrize("game,frameskip", [("pong", 4), ("spaceinvaders", 3)])

@@ -1,10 +1,15 @@
+import importlib.util
 import json
 import math
+import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
 import time
+from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,6 +26,7 @@ TINY = ["--env", "cartpole-swingup", "--total-timesteps", "240", "--learning-sta
         "--eval-freq", "120", "--eval-episodes", "1", "--buffer-size", "1000", "--num-videos", "4", "--video-frames", "30",
         "--deter-size", "32", "--stoch-size", "8", "--hidden-size", "32", "--query-dim", "8"]  # fmt: skip
 EVAL_KEYS = ("eval_return_mean", "eval_return_std", "eval_returns", "eval_curve")
+CHECKPOINTS = ["--checkpoint-freq", "80", "--checkpoint-buffer"]  # at 80 and 160 env steps, the buffer kept: exact resume
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -60,8 +66,37 @@ def test_parse_env():
     assert R.parse_env("finger-turn_hard") == ("finger", "turn_hard")
     assert R.parse_env("finger-turn-hard") == ("finger", "turn_hard")
     assert R.parse_env("point_mass-easy") == ("point_mass", "easy")
-    with pytest.raises(ValueError, match="unknown --env 'walker-fly'; choose one of: .*walker-run"):
+    with pytest.raises(
+        ValueError, match=r"^--env walker-fly is not a DMC task; did you mean walker-walk or walker-run or walker-stand\?"
+    ):
         R.parse_env("walker-fly")
+
+
+@pytest.mark.parametrize("name,close", [("acrobot-swing", "acrobot-swingup or acrobot-swingup_sparse"),
+                                        ("walker_walk", "walker-walk or walker-stand"), ("Walker-Walk", "walker-walk"),
+                                        ("cup-catc", "cup-catch or ball_in_cup-catch")])  # fmt: skip
+def test_unknown_env_suggests_the_closest_names(name, close):
+    """The issue's --env acrobot-swing and --env walker_walk: a did-you-mean, not a 920-character list of every task."""
+    with pytest.raises(ValueError) as err:
+        R.parse_env(name)
+    text = str(err.value)
+    assert text.startswith(f"--env {name} is not a DMC task; did you mean {close}") and len(text) < 250, text
+    assert text.endswith("(every choice: python repo_plsm.py --help, docs/repo_plsm.md#usage)")
+    with pytest.raises(ValueError, match=r"is not a DMC task \(every choice"):  # nothing close: no suggestion
+        R.parse_env("xyz")
+
+
+def test_help_and_docs_list_every_task():
+    """The --env docstring (--help) and docs/repo_plsm.md list the suite's tasks, which the error points to."""
+    from dm_control import suite
+
+    source = (ROOT / "repo_plsm.py").read_text()
+    doc = " ".join(source.split('env: str = "walker-run"')[1].split('"""')[1].split())
+    docs = (ROOT / "docs" / "repo_plsm.md").read_text()
+    for domain in sorted({d for d, _ in suite.ALL_TASKS}):
+        tasks = [t for d, t in suite.ALL_TASKS if d == domain]
+        assert domain == "lqr" or f"{domain}: {', '.join(tasks)}" in doc, domain  # --help names lqr as refused
+        assert f"| {domain} | {', '.join(f'`{t}`' for t in tasks)}" in docs, domain  # its Usage table
 
 
 def test_composite_replaces_exactly_the_background():
@@ -305,7 +340,7 @@ def test_probe_decoder_gets_no_gradient_into_the_model():
 # ---- bad input -------------------------------------------------------------------------------------------------
 
 BAD_ARGS = [
-    (dict(env="walker-fly"), "unknown --env 'walker-fly'; choose one of"),
+    (dict(env="walker-fly"), "--env walker-fly is not a DMC task; did you mean walker-walk or walker-run"),
     (dict(env="lqr-lqr_2_1"), "--env lqr-lqr_2_1: lqr's actions are unbounded (+-1e10)"),  # reward overflow at 40 steps
     (dict(beta=-1.0), r"--beta must be a finite number in [0, inf), got -1.0"),
     (dict(beta=math.inf, skip_nonfinite=True), r"--beta must be a finite number in [0, inf), got inf"),  # ran to exit 0
@@ -313,7 +348,6 @@ BAD_ARGS = [
     (dict(seed=-1), "--seed must be an integer in [0, 4294957295], got -1"),  # was numpy's traceback
     (dict(seed=2**32 - 10_000), "--seed must be an integer in [0, 4294957295]"),  # the eval env's seed adds 10000
     (dict(chunk_length=1), "--chunk-length must be an integer in [2, inf), got 1"),  # was a reshape traceback
-    (dict(buffer_size=10**9), "--buffer-size 1000000000 needs 11444.1 GiB for its observations alone, more than"),
     (dict(episode_length=1001), "--episode-length must be an integer in [1, 1000]"),  # DMC would end it at 1000
     (dict(horizon=2), "--horizon must be an integer in [3, inf), got 2"),
     (dict(batch_size=0), "--batch-size must be an integer in [1, inf), got 0"),
@@ -321,16 +355,31 @@ BAD_ARGS = [
     (dict(total_timesteps=0), "--total-timesteps must be an integer in [1, inf), got 0"),
     (dict(learning_starts=-1), "--learning-starts must be an integer in [0, inf), got -1"),
     (dict(checkpoint_freq=-5), "--checkpoint-freq must be an integer in [0, inf), got -5"),
-    (dict(learning_starts=16), "--learning-starts must exceed --chunk-length x --action-repeat = 16 env steps"),
-    (dict(buffer_size=8), "--buffer-size must exceed --chunk-length, got 8"),
+    # the cross-field checks state the smallest valid value of the flag passed, not a derived quantity
+    (
+        dict(learning_starts=16),
+        "--learning-starts must be at least 18 (more than --chunk-length 8 x --action-repeat 2 "
+        "env steps, so a batch can be sampled), got 16",
+    ),  # fmt: skip
+    (dict(buffer_size=8), "--buffer-size must be at least 9 (more than --chunk-length 8), got 8"),
     (
         dict(background="procedural", eval_backgrounds="held-out", num_videos=1),  # evaluated on the training video
-        "--eval-backgrounds held-out needs at least 2 videos, one held out: got --num-videos 1",
+        "--eval-backgrounds held-out needs at least 2 videos, one held out: --num-videos must be at least 2, got 1",
     ),
     (dict(background="davis", background_dir="/nonexistent/davis"), "needs --background-dir pointing to a DAVIS 2017"),
     (dict(background="folder"), "--background folder needs --background-dir pointing to a folder of videos"),
-    (dict(eval_only=True, checkpoint="/nonexistent/model.pt"), "--eval-only needs --checkpoint"),
-    (dict(resume=True, run_dir="/nonexistent/run"), "--resume needs --run-dir holding a checkpoint.pt"),
+    (dict(background="folder", background_dir=__file__), "pointing to a folder of videos, got " + __file__),  # a file
+    (
+        dict(eval_only=True, checkpoint="/nonexistent/model.pt"),
+        "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt, got /nonexistent/model.pt (no such file)",
+    ),  # fmt: skip
+    (dict(eval_only=True, checkpoint=str(ROOT)), f"got {ROOT} (a directory)"),
+    (dict(checkpoint="/x/model.pt"), "--checkpoint /x/model.pt is read only with --eval-only (to continue a run: --resume"),
+    (
+        dict(resume=True, run_dir="/nonexistent/run"),
+        "--resume needs --run-dir holding a checkpoint.pt (none in /nonexistent/run)",
+    ),
+    (dict(resume=True, run_dir=__file__), f"--resume needs --run-dir holding a checkpoint.pt (none in {__file__})"),
 ]
 
 
@@ -342,26 +391,234 @@ def test_bad_arguments(kw, message):
     assert text.startswith("repo_plsm.py: error: ") and message in text and "\n" not in text
 
 
-def test_corrupt_and_foreign_checkpoints(tmp_path):
-    (tmp_path / "bad.pt").write_bytes(b"garbage")
-    torch.save({"something": 1}, tmp_path / "other.pt")
-    with pytest.raises(SystemExit, match="cannot read .*bad.pt: corrupt, or not a checkpoint"):
-        R.read_checkpoint(tmp_path / "bad.pt", R.MODEL_KEYS)
-    with pytest.raises(SystemExit, match="is not a repo_plsm.py checkpoint"):
-        R.read_checkpoint(tmp_path / "other.pt", R.MODEL_KEYS)
+def test_track_without_wandb(monkeypatch):
+    """--track with wandb missing: one line saying what to install, from check_args, before the run dir exists (CI may
+    have wandb installed, so it is hidden from find_spec)."""
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(SystemExit) as err:
+        R.check_args(tiny_args(track=True))
+    assert str(err.value) == (
+        "repo_plsm.py: error: --track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')"
+    )
+    R.check_args(tiny_args())  # without --track wandb is never looked for
 
 
-@pytest.mark.parametrize("case", ["corrupt-checkpoint", "unwritable-run-dir"])
+def test_memory_estimate_names_the_flag_to_lower():
+    """Parameters + gradients + Adam (16 bytes each) and the replay buffer against the machine's memory, from networks
+    built on the meta device: no RNG draw changes (the before / after tiny run in docs/repo_plsm.md shows the rest)."""
+    rng = torch.get_rng_state()
+    with pytest.raises(SystemExit) as err:
+        R.check_memory(tiny_args(buffer_size=10**9), 1)  # 11.4 TiB of pixels: numpy's MemoryError before the check
+    text = str(err.value)
+    match = re.fullmatch(r"repo_plsm.py: error: this run needs \d+\.\d GiB before activations \(\d+\.\d\dM parameters with "
+                         r"their gradients and Adam state \d+\.\d GiB, --buffer-size 1000000000 \d+\.\d GiB\), more than "
+                         r"this machine's \d+\.\d GiB of memory: lower --buffer-size to at most (\d+)", text)  # fmt: skip
+    assert match, text
+    R.check_memory(tiny_args(buffer_size=int(match[1])), 1)  # the value it names fits
+    with pytest.raises(SystemExit, match=r"\(240\d+\.\d\dM parameters .* lower --deter-size, --hidden-size or --stoch-size$"):
+        R.check_memory(tiny_args(deter_size=200_000, buffer_size=100), 1)  # the GRU's 6 x 200000^2 weights
+    R.check_memory(tiny_args(buffer_size=1000), 6)
+    assert torch.equal(torch.get_rng_state(), rng)
+
+
+# ---- the file walk: every path the script reads or writes fails in one line ---------------------------------
+
+OTHER_FILES = {  # the keys of each other script's model.pt / checkpoint.pt (their read_checkpoint calls)
+    "tdmpc_plsm.py": ("args", "model", "plan_std", "global_step"),
+    "tdmpc2_plsm.py": ("args", "model", "global_step"),
+    "spr_plsm.py": ("args", "model", "num_actions", "global_step"),
+    "cwm_plsm.py": ("args", "encoder", "transition", "obs_shape", "num_actions"),
+}
+
+
+def read_only_dir(tmp_path) -> Path:
+    """A folder this process cannot write to: /sys for root (chmod does not stop root), else a chmod 500 folder."""
+    if os.geteuid() == 0:
+        return Path("/sys")
+    (tmp_path / "ro").mkdir(mode=0o500)
+    return tmp_path / "ro"
+
+
+@pytest.fixture(scope="module")
+def checkpoint_files(tmp_path_factory) -> dict:
+    """name -> (path, the end of the one line read_checkpoint must stop with): broken files, this script's own older
+    version, and the other four scripts' files, shaped as theirs (with and without their "script" key)."""
+    d = tmp_path_factory.mktemp("checkpoints")
+    (d / "corrupt.pt").write_bytes(b"garbage")
+    (d / "empty.pt").write_bytes(b"")
+    (d / "folder.pt").mkdir()
+    torch.save([1, 2], d / "list.pt")
+    torch.save({"something": 1}, d / "dict.pt")
+    older = {k: 0 for k in R.STATE_KEYS} | {"args": {k: v for k, v in asdict(R.Args()).items() if k != "bf16"}}
+    torch.save(older, d / "older.pt")  # an earlier repo_plsm.py's file: its args lack a flag
+    version = "not a checkpoint of this version of repo_plsm.py (made by another script or an older version)"
+    files = {
+        "missing": (d / "missing.pt", "cannot read it (No such file or directory)"),
+        "folder": (d / "folder.pt", "cannot read it (Is a directory)"),
+        "corrupt": (d / "corrupt.pt", "corrupt, or not a checkpoint (UnpicklingError)"),
+        "empty": (d / "empty.pt", "corrupt, or not a checkpoint (EOFError)"),
+        "list": (d / "list.pt", version),
+        "dict": (d / "dict.pt", version),
+        "older": (d / "older.pt", version),
+    }
+    for script, keys in OTHER_FILES.items():
+        state = {k: 0 for k in keys} | {"args": asdict(importlib.import_module(script[:-3]).Args())}
+        torch.save({"script": script, **state}, d / f"{script}.pt")
+        torch.save(state, d / f"{script}-unmarked.pt")  # made before the "script" key: caught by its args' names
+        files[script] = (d / f"{script}.pt", f"made by {script}, not repo_plsm.py")
+        files[f"{script}-unmarked"] = (d / f"{script}-unmarked.pt", version)
+    return files
+
+
+@pytest.mark.parametrize("flag,keys", [("--checkpoint", R.MODEL_KEYS), ("--resume", R.STATE_KEYS)])
+def test_every_bad_checkpoint_ends_in_one_line(checkpoint_files, flag, keys, request):
+    """model.pt / checkpoint.pt files that are missing, folders, corrupt, empty, not dicts, an older version's, or
+    another script's: one line naming the flag, the path and the problem; and a real checkpoint of another script
+    where conftest.py makes them (the session fixture other_checkpoints)."""
+    cases = dict(checkpoint_files)
+    try:
+        others = request.getfixturevalue("other_checkpoints")
+    except pytest.FixtureLookupError:
+        others = {}
+    for i, path in enumerate(others.values() if isinstance(others, dict) else others):
+        cases[f"real-{i}"] = (Path(path), None)
+    for name, (path, problem) in cases.items():
+        with pytest.raises(SystemExit) as err:
+            R.read_checkpoint(path, flag, keys)
+        text = str(err.value)
+        assert text.startswith(f"repo_plsm.py: error: {flag} {path}: ") and "\n" not in text, (name, text)
+        if problem is None:  # a real file of another script
+            assert re.search(r": (made by \w+\.py, not repo_plsm.py|not a checkpoint of this version)", text), text
+        else:
+            assert text.endswith(problem), (name, text)
+
+
+def test_weights_that_do_not_fit_end_in_one_line(tmp_path):
+    """A file with this script's keys and args whose tensors do not fit them: load_state_dict's traceback before."""
+    args = tiny_args(deter_size=16, stoch_size=4, hidden_size=16, query_dim=4)
+    nets = {"world_model": R.WorldModel(args, 1), "actor": R.Actor(20, 16, 1), "value": R.mlp(20, 16, 3, 1)}
+    state = {k: net.state_dict() for k, net in nets.items()}
+    state["actor"] = R.Actor(20, 16, 2).state_dict()  # two actions' head
+    with pytest.raises(SystemExit, match=r"^repo_plsm.py: error: --checkpoint m.pt: its weights do not fit .*size mismatch"):
+        R.load_weights(nets, state, "--checkpoint", "m.pt")
+
+
+def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
+    (tmp_path / "file").write_text("")
+    ro = read_only_dir(tmp_path)
+    under_file, denied = "cannot write to it (Not a directory)", "cannot write to it ("  # (Permission denied), (Operation ...
+    cases = [(tmp_path / "file", "is a file, not a directory"), (tmp_path / "file" / "run", under_file), (ro, denied),
+             (ro / "new" / "run", denied)]  # fmt: skip
+    for run_dir, problem in cases:
+        with pytest.raises(SystemExit) as err:
+            R.make_run_dir(run_dir)
+        assert str(err.value).startswith(f"repo_plsm.py: error: --run-dir {run_dir}: {problem}"), str(err.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["file", *(["ro"] if ro.parent == tmp_path else [])])
+    assert not (ro / "new").exists() and not (ro / ".write_test").exists()
+    R.make_run_dir(tmp_path / "a" / "b")  # a fresh nested one is made
+    assert (tmp_path / "a" / "b").is_dir() and not list((tmp_path / "a" / "b").iterdir())
+
+
+def test_background_and_cache_paths_fail_in_one_line(tmp_path, monkeypatch, capsys):
+    """Errors raised inside datasets.py reach the user as one line naming the flag and path: a --background-dir with
+    no videos or only unreadable ones, one this process may not read, a video cache that cannot be read. A cache that
+    cannot be written (--data-dir under a file, or read-only) is no error: datasets.py warns and the run goes on."""
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "clip.mp4").write_bytes(b"not a video")
+    (tmp_path / "file").write_text("")
+    empty, broken = tmp_path / "empty", tmp_path / "broken"
+    cases = [
+        (empty, f"--background-dir {empty}: background directory {empty} holds no videos; it should hold video files"),
+        (broken, f"--background-dir {broken}: background directory {broken}: none of its 1 videos could be read"),
+    ]
+    for folder, message in cases:
+        with pytest.raises(SystemExit) as err:
+            R.make_envs(tiny_args(background="folder", background_dir=str(folder)))
+        assert str(err.value).startswith(f"repo_plsm.py: error: {message}") and "\n" not in str(err.value)
+    for cache in (tmp_path / "file" / "c", read_only_dir(tmp_path) / "c"):
+        env, eval_env, n_train, n_eval = R.make_envs(tiny_args(background="procedural", num_videos=2, video_frames=3,
+                                                               data_dir=str(cache)))  # fmt: skip
+        assert (n_train, n_eval) == (1, 1) and f"warning: cannot write the dataset cache {cache}" in capsys.readouterr().err
+
+    def denied(path, *a, **kw):
+        raise PermissionError(13, "Permission denied", str(path))
+
+    monkeypatch.setattr(D, "video_folder", denied)
+    with pytest.raises(SystemExit, match=f"^repo_plsm.py: error: --background-dir {tmp_path}: Permission denied$"):
+        R.make_envs(tiny_args(background="folder", background_dir=str(tmp_path)))
+    monkeypatch.setattr(D, "procedural_videos", lambda *a: denied(a[-1]))  # (..., data_dir): e.g. an unreadable cache
+    with pytest.raises(SystemExit, match=f"^repo_plsm.py: error: --data-dir {tmp_path}: Permission denied$"):
+        R.make_envs(tiny_args(background="procedural", data_dir=str(tmp_path)))
+
+
+def test_interrupted_writes_leave_no_temporary_file(tmp_path, monkeypatch):
+    """The signal handler's SystemExit in the middle of an atomic write: the temporary file goes, the old file stays."""
+    (tmp_path / "summary.json").write_text("old")
+
+    def interrupted(src, dst):
+        raise SystemExit(130)
+
+    monkeypatch.setattr(R.os, "replace", interrupted)
+    for write, name in ((R.write_json, "summary.json"), (R.save_checkpoint, "checkpoint.pt")):
+        with pytest.raises(SystemExit):
+            write(tmp_path / name, {"a": 1})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"] and (tmp_path / "summary.json").read_text() == "old"
+
+
+def test_signal_line_names_the_checkpoint_and_the_command(tmp_path, monkeypatch, capsys):
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(sys, "argv", ["repo_plsm.py", "--env", "cartpole-swingup", "--resume"])
+    try:
+        R.stop_on_signals(tmp_path)
+        with pytest.raises(SystemExit) as err:
+            signal.raise_signal(signal.SIGTERM)
+        assert err.value.code == 143 and capsys.readouterr().err == (
+            "repo_plsm.py: interrupted by SIGTERM; no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot "
+            "be resumed\n"
+        )
+        (tmp_path / "checkpoint.pt").write_bytes(b"")
+        with pytest.raises(SystemExit) as err:
+            signal.raise_signal(signal.SIGINT)
+        assert err.value.code == 130 and capsys.readouterr().err == (
+            f"repo_plsm.py: interrupted by SIGINT; resume from {tmp_path / 'checkpoint.pt'} with: python repo_plsm.py "
+            f"--env cartpole-swingup --run-dir {tmp_path} --resume\n"
+        )
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+
+
+@pytest.mark.parametrize("case", ["corrupt-checkpoint", "unwritable-run-dir", "other-script-resume", "empty-background-dir"])
 def test_bad_input_end_to_end(run_script, tmp_path, case):
+    """From the shell: one line, a non-zero exit, no traceback, and no run dir left behind (the videos, envs and the
+    memory check come before it is made)."""
+    run_dir = tmp_path / "r"
     if case == "corrupt-checkpoint":
         (tmp_path / "model.pt").write_bytes(b"\x00" * 64)
-        flags = ["--eval-only", "--checkpoint", str(tmp_path / "model.pt"), "--run-dir", str(tmp_path / "r")]
-    else:
+        flags, message = (
+            ["--eval-only", "--checkpoint", str(tmp_path / "model.pt")],
+            f"--checkpoint {tmp_path / 'model.pt'}: corrupt",
+        )
+    elif case == "unwritable-run-dir":
         (tmp_path / "file").write_text("")
-        flags = [*TINY, "--background", "none", "--run-dir", str(tmp_path / "file" / "run")]
-    proc = run_script("repo_plsm.py", *flags, check=False, timeout=120)
+        run_dir = tmp_path / "file" / "run"
+        flags, message = [*TINY, "--background", "none"], f"--run-dir {run_dir}: cannot write to it (Not a directory)"
+    elif case == "other-script-resume":
+        run_dir.mkdir()
+        torch.save({"script": "spr_plsm.py", "args": {}}, run_dir / "checkpoint.pt")
+        flags, message = [*TINY, "--resume"], f"--resume {run_dir / 'checkpoint.pt'}: made by spr_plsm.py, not repo_plsm.py"
+    else:
+        (tmp_path / "videos").mkdir()
+        flags = [*TINY, "--background", "folder", "--background-dir", str(tmp_path / "videos")]
+        message = f"--background-dir {tmp_path / 'videos'}: background directory {tmp_path / 'videos'} holds no videos"
+    before = sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else None
+    proc = run_script("repo_plsm.py", *flags, "--run-dir", str(run_dir), check=False, timeout=120)
     lines = [ln for ln in proc.stderr.splitlines() if ln.startswith("repo_plsm.py: error:")]
     assert proc.returncode != 0 and len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    assert lines[0].startswith(f"repo_plsm.py: error: {message}"), lines[0]
+    assert (sorted(p.name for p in run_dir.iterdir()) if run_dir.is_dir() else None) == before  # nothing left behind
 
 
 def test_non_finite_parameters_reach_the_losses_not_a_traceback():
@@ -409,11 +666,13 @@ def test_divergence_ends_in_one_line(run_script, tmp_path, skip):
     if skip:
         assert last == (
             "repo_plsm.py: error: --skip-nonfinite skipped all 6 gradient steps (non-finite losses) of the "
-            "evaluation period ending at global_step 120; no checkpoint was written (--checkpoint-freq 0)"
+            "evaluation period ending at global_step 120; no checkpoint was written yet (see --checkpoint-freq)"
         )
     else:
         assert last.startswith("repo_plsm.py: error: non-finite plsm_reg, model_loss, ") and (
-            last.endswith(" in the training phase ending at global_step 40; no checkpoint was written (--checkpoint-freq 0)")
+            last.endswith(
+                " in the training phase ending at global_step 40; no checkpoint was written yet (see --checkpoint-freq)"
+            )
         )
     assert not (tmp_path / "r" / "summary.json").exists()
 
@@ -424,7 +683,7 @@ def test_divergence_ends_in_one_line(run_script, tmp_path, skip):
 @pytest.fixture(scope="module")
 def plsm_run(run_script, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("repo") / "plsm"
-    flags = [*TINY, "--checkpoint-freq", "80", "--capture-video", "--progress-interval", "0"]  # progress: every line
+    flags = [*TINY, *CHECKPOINTS, "--capture-video", "--progress-interval", "0"]  # progress: every line
     proc = run_script("repo_plsm.py", *flags, "--run-dir", str(run_dir))
     (run_dir / "stdout.txt").write_text(proc.stdout)
     return run_dir
@@ -437,7 +696,7 @@ def test_smoke_plsm(plsm_run):
     check_machine(s)
     assert len(s["eval_returns"]) == 1 and s["eval_return_mean"] == s["eval_returns"][0] and s["eval_return_std"] == 0
     assert [step for step, _ in s["eval_curve"]] == [120, 240] and 0 <= s["eval_return_mean"] <= 40
-    assert s["background_key"] == "reference" and s["eval_backgrounds"] == "train"
+    assert s["background_key"] == "reference" and s["eval_backgrounds"] == "train" and s["eval_truncated"] == 0
     assert "3 train videos, eval on 3 train ones" in (plsm_run / "stdout.txt").read_text()  # --num-videos 4: 3 + 1 held out
     tb = scalars(plsm_run)
     for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/reward_loss", "losses/kl_loss",
@@ -449,29 +708,39 @@ def test_smoke_plsm(plsm_run):
     assert tb["charts/episodic_length"][0] == 40 and len(tb["charts/episodic_return"]) == 6
     assert (plsm_run / "checkpoint.pt").is_file() and sorted(p.name for p in (plsm_run / "videos").iterdir()) == [
         "eval_120.mp4", "eval_240.mp4"]  # fmt: skip
+    assert torch.load(plsm_run / "checkpoint.pt", weights_only=True)["script"] == "repo_plsm.py"
+    assert not [p.name for p in plsm_run.rglob(".*")]  # no temporary file of an atomic write (videos included)
 
 
 def test_progress_lines_in_every_long_phase(plsm_run):
     """--progress-interval 0 prints every progress line: each agent step of acting (prefill marked, the whole run's
     ETA once a gradient step is timed), each gradient step of a training phase after the first, each eval step, and
-    one line before each checkpoint write with the buffer."""
+    one line before each checkpoint write with the buffer; every phase's lines carry the run's ETA, none a nan."""
     out = (plsm_run / "stdout.txt").read_text().splitlines()
+    assert not [line for line in out if "nan" in line]
     acting = [line for line in out if line.startswith("global_step=") and " SPS=" in line]
     assert [int(re.match(r"global_step=(\d+)", line)[1]) for line in acting] == list(range(2, 241, 2))  # 120 steps
-    prefill = r"global_step=\d+ \(prefill ETA \d+:\d\d:\d\d\) episode=0 SPS=\d+ ETA \?"
-    assert all(re.fullmatch(prefill, line) for line in acting[:19])
-    assert all(" (prefill" not in line and re.search(r" ETA \d+:\d\d:\d\d$", line) for line in acting[20:])
-    assert re.fullmatch(r"global_step=240 episode=6 episodic_return=\d+\.\d SPS=\d+ ETA \d+:\d\d:\d\d", acting[-1])
+    prefill = r"global_step=\d+ \(prefill ETA \d+:\d\d:\d\d\) episode=0 episodic_return=- SPS=\d+ run ETA \?"
+    assert all(re.fullmatch(prefill, line) for line in acting[:19])  # no episode has ended: "-", not nan
+    assert all(" (prefill" not in line and re.search(r" run ETA \d+:\d\d:\d\d$", line) for line in acting[20:])
+    assert re.fullmatch(r"global_step=240 episode=6 episodic_return=\d+\.\d SPS=\d+ run ETA \d+:\d\d:\d\d", acting[-1])
     training = [line for line in out if line.startswith("  gradient step ")]  # --train-steps 2: one line per phase
     assert [line.split(" s/step")[0].rsplit(", ", 1)[0] for line in training] == [
         f"  gradient step 1/2 at global_step={step}" for step in range(40, 241, 40)]  # fmt: skip
-    assert all(re.search(r", \d+\.\d s/step, phase ETA \d+:\d\d:\d\d$", line) for line in training)
+    assert all(re.search(r", \d+\.\d s/step, phase ETA \d+:\d\d:\d\d, run ETA \d+:\d\d:\d\d$", line) for line in training)
     evals = [line for line in out if line.startswith("  eval episode ")]
     assert [line.split(",")[1] for line in evals] == [f" env step {t}/40" for t in range(2, 41, 2)] * 2  # at 120, 240
-    assert all(re.fullmatch(r"  eval episode 1/1, env step \d+/40, eval ETA \d+:\d\d:\d\d", line) for line in evals)
+    eval_progress = r"  eval episode 1/1, env step \d+/40, eval ETA \d+:\d\d:\d\d, run ETA \d+:\d\d:\d\d"
+    assert all(re.fullmatch(eval_progress, line) for line in evals)
     writes = [line for line in out if line.startswith("writing ")]  # --checkpoint-freq 80: at 80 and 160 env steps
-    assert writes == [f"writing {plsm_run / 'checkpoint.pt'} with the replay buffer's {n} transitions "
-                      f"({n * 12288 / 2**30:.2f} GiB of observations)" for n in (40, 80)]  # fmt: skip
+    assert [line.rsplit(", run ETA ", 1)[0] for line in writes] == [
+        f"writing {plsm_run / 'checkpoint.pt'} with the replay buffer's {n} transitions ({n * 12288 / 2**30:.2f} GiB of "
+        "observations)" for n in (40, 80)]  # fmt: skip
+    assert all(re.search(r", run ETA \d+:\d\d:\d\d$", line) for line in writes)
+    results = [line for line in out if line.startswith("eval ")]
+    assert [re.fullmatch(r"eval global_step=(\d+): return \d+\.\d \+- 0\.0 over 1 episodes", line)[1] for line in results] == [
+        "120", "240"]  # fmt: skip
+    assert out[-1] == f"wrote {plsm_run / 'summary.json'}"
 
 
 def test_same_seed_same_numbers(plsm_run, run_script, tmp_path):
@@ -486,7 +755,7 @@ def test_sigkill_then_resume_matches(plsm_run, tmp_path, data_dir):
 
     run_dir = tmp_path / "killed"
     env = {**os.environ, "PLSM_DATA_DIR": str(data_dir)}
-    cmd = [sys.executable, str(ROOT / "repo_plsm.py"), *TINY, "--checkpoint-freq", "80", "--run-dir", str(run_dir)]
+    cmd = [sys.executable, str(ROOT / "repo_plsm.py"), *TINY, *CHECKPOINTS, "--run-dir", str(run_dir)]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
@@ -517,10 +786,68 @@ def test_smoke_no_plsm_save_model_and_eval_only(run_script, tmp_path):
     assert not any(k.startswith("rssm.query") for k in rssm)
     eval_dir = tmp_path / "eval"
     flags = ["--env", "cartpole-swingup", "--background", "none", "--episode-length", "40", "--eval-episodes", "2"]
-    run_script("repo_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), *flags, "--run-dir", str(eval_dir))
+    out = run_script("repo_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), *flags, "--run-dir",
+                     str(eval_dir)).stdout.splitlines()  # fmt: skip
     e = summary(eval_dir)
     assert e["plsm"] is False and e["global_step"] == 240 and len(e["eval_returns"]) == 2 and e["sps"] == 0.0
     assert all(0 <= r <= 40 for r in e["eval_returns"]) and e["eval_curve"] == [[240, e["eval_return_mean"]]]
+    assert torch.load(run_dir / "model.pt", weights_only=True)["script"] == "repo_plsm.py"
+    mean, std = e["eval_return_mean"], e["eval_return_std"]  # printed as training prints it, then the path
+    assert out[-2:] == [
+        f"eval global_step=240: return {mean:.1f} +- {std:.1f} over 2 episodes",
+        f"wrote {eval_dir / 'summary.json'}",
+    ]
+
+
+def test_eval_only_accepts_its_checkpoint_pt(plsm_run, run_script, tmp_path):
+    """--eval-only --checkpoint takes a checkpoint.pt as well as a model.pt (the last one plsm_run wrote, at 160)."""
+    flags = ["--background", "none", "--episode-length", "40", "--eval-episodes", "1", "--run-dir", str(tmp_path / "e")]
+    out = run_script("repo_plsm.py", "--eval-only", "--checkpoint", str(plsm_run / "checkpoint.pt"), *flags).stdout
+    e = summary(tmp_path / "e")
+    assert e["global_step"] == 160 and e["plsm"] is True and e["args"]["deter_size"] == 32  # the shape from the file
+    assert f"eval global_step=160: return {e['eval_return_mean']:.1f} +- 0.0 over 1 episodes\n" in out
+
+
+def interrupt_after_checkpoint(cmd: list, run_dir, sig: int, env: dict, tmp_path) -> tuple[int, str]:
+    """Start a run, send `sig` once its first checkpoint.pt exists, and return (exit status, stderr)."""
+    with open(tmp_path / "stderr.txt", "w") as err:
+        proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=err)
+        deadline = time.time() + 240
+        while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.05)
+        proc.send_signal(sig)
+        code = proc.wait(timeout=120)
+    assert not (run_dir / "summary.json").exists(), "the run finished before it could be interrupted"
+    return code, (tmp_path / "stderr.txt").read_text()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_interrupt_then_resume_matches(plsm_run, tmp_path, data_dir, sig):
+    """Ctrl-C (SIGINT) or SIGTERM: exit status 130 / 143, one line naming the checkpoint and the command to resume
+    with, no traceback, no temporary file; the printed command (SIGINT's) then ends with the eval numbers and losses
+    of the uninterrupted run."""
+    run_dir = tmp_path / "run"
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir)}
+    cmd = [sys.executable, str(ROOT / "repo_plsm.py"), *TINY, *CHECKPOINTS, "--run-dir", str(run_dir)]
+    code, stderr = interrupt_after_checkpoint(cmd, run_dir, sig, env, tmp_path)
+    command = shlex.join(["python", cmd[1], *cmd[2:], "--resume"])
+    name = signal.Signals(sig).name
+    assert code == 128 + sig and "Traceback" not in stderr, stderr
+    assert stderr.splitlines() == [
+        f"repo_plsm.py: interrupted by {name}; resume from {run_dir / 'checkpoint.pt'} with: {command}"]  # fmt: skip
+    assert not [p.name for p in run_dir.rglob(".*")]  # nothing half-written
+    if sig != signal.SIGINT:
+        return
+    resume = shlex.split(stderr.split(" with: ", 1)[1])
+    out = subprocess.run([sys.executable, *resume[1:]], cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr
+    a, b = summary(plsm_run), summary(run_dir)
+    assert {k: a[k] for k in EVAL_KEYS} == {k: b[k] for k in EVAL_KEYS} and b["global_step"] == 240
+    losses_a, losses_b = (
+        {k: v for k, v in scalars(d).items() if k.startswith(("losses/", "stats/"))} for d in (plsm_run, run_dir)
+    )
+    assert losses_a == losses_b and len(losses_b["losses/reward_loss"]) == 6
 
 
 def test_tanh_normal_entropy_matches_the_sample_estimate():

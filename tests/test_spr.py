@@ -1,13 +1,18 @@
 import copy
 import dataclasses
+import importlib
+import importlib.util
 import json
 import math
 import os
+import random
 import re
+import shlex
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -39,14 +44,18 @@ def check_summary(run_dir, plsm, env="Breakout"):
     """Assert the CONVENTIONS keys and value ranges of a run's summary.json, and return it."""
     s = json.loads((run_dir / "summary.json").read_text())
     for key in ("script", "env", "seed", "plsm", "beta", "global_step", "wall_time_s", "sps", "args", "eval_return_mean",
-                "eval_return_std", "eval_returns", "eval_curve", "human_normalized_score"):  # fmt: skip
+                "eval_return_std", "eval_returns", "eval_curve", "eval_truncated", "human_normalized_score"):  # fmt: skip
         assert key in s, key
     assert s["script"] == "spr_plsm.py" and s["env"] == env and s["plsm"] is plsm
     assert len(s["eval_returns"]) == s["args"]["eval_episodes"] and s["eval_curve"][-1] == [
         s["global_step"],
         s["eval_return_mean"],
     ]
-    assert math.isclose(s["human_normalized_score"], S.human_normalized_score(env, s["eval_return_mean"]))
+    assert 0 <= s["eval_truncated"] <= len(s["eval_returns"])
+    if s["eval_truncated"]:  # episodes cut below the protocol's 27k steps: no HNS
+        assert s["human_normalized_score"] is None
+    else:
+        assert math.isclose(s["human_normalized_score"], S.human_normalized_score(env, s["eval_return_mean"]))
     check_machine(s)
     return s
 
@@ -220,6 +229,26 @@ def test_human_normalized_score_and_game_names():
     assert S.game_name("pong") == S.game_name("ALE/Pong-v5") == "Pong" and S.game_name("Atlantis") is None
 
 
+def test_evaluation_counts_the_episodes_cut_at_eval_max_steps():
+    """An episode still playing at --eval-max-steps is cut (ALE itself ends every game at the protocol's 27k steps):
+    evaluate counts them, the printed line says so, and __main__ gives no HNS unless the count is 0."""
+    torch.manual_seed(0)
+    args = S.Args(hidden_size=32, eval_epsilon=1.0)  # random play: this Breakout game ends after a few hundred steps
+    qnet, support, cpu = S.QNetwork(4, args), torch.linspace(-10, 10, 51), torch.device("cpu")
+    short, threads = dataclasses.replace(args, eval_max_steps=30), torch.get_num_threads()
+    torch.set_num_threads(1)  # batch-1 forward passes: a second thread only waits on the shared cores
+    try:
+        assert S.evaluate(qnet, "Breakout", short, 1, support, cpu)[1] == 1
+        returns, cut = S.evaluate(qnet, "Breakout", dataclasses.replace(args, eval_max_steps=5000), 1, support, cpu)
+    finally:
+        torch.set_num_threads(threads)
+    assert cut == 0 and len(returns) == 1
+    assert S.eval_line(180, [1.0, 3.0], 1, short) == (
+        "eval global_step=180: return 2.00 +- 1.00 over 2 episodes (1 of 2 episodes cut at --eval-max-steps 30)"
+    )
+    assert S.eval_line(180, [1.0, 3.0], 0, args) == "eval global_step=180: return 2.00 +- 1.00 over 2 episodes"
+
+
 def test_replay_n_step_returns_stacks_and_priorities():
     np.random.seed(0)
     buf = S.ReplayBuffer(40, alpha=0.5)
@@ -358,7 +387,10 @@ NAN, INF = float("nan"), float("inf")
 @pytest.mark.parametrize(
     "overrides,message",
     [
-        (dict(env="Atlantis"), "--env Atlantis is not an Atari 100k game; choose one of Alien, Amidar"),
+        (dict(env="Atlantis"), "--env Atlantis is not an Atari 100k game (every choice: python spr_plsm.py --help, docs/"),
+        (dict(env="pongg"), "--env pongg is not an Atari 100k game; did you mean Pong? (every choice: "),  # issue 29
+        (dict(env="ms-pacman"), "--env ms-pacman is not an Atari 100k game; did you mean MsPacman?"),
+        (dict(env="frostbyte"), "did you mean Frostbite?"),
         (dict(beta=-1.0), "--beta must be a finite number in [0, inf), got -1.0"),
         (dict(batch_size=0), "--batch-size must be an integer in [1, inf), got 0"),
         (dict(batch_size=-4), "--batch-size must be an integer in [1, inf), got -4"),
@@ -366,13 +398,18 @@ NAN, INF = float("nan"), float("inf")
         (dict(total_timesteps=-5), "--total-timesteps must be an integer in [1, inf)"),
         (dict(learning_starts=-1), "--learning-starts must be an integer in [0, inf)"),
         (dict(eval_episodes=0), "--eval-episodes must be an integer in [1, inf)"),
-        (dict(buffer_size=8), "--buffer-size must be at least 21 (--n-step + --jumps + 6), got 8"),
+        # issue 29: the smallest valid value of the flag passed, not a derived quantity's
+        (dict(buffer_size=10), "--buffer-size must be at least 2000 (the replay must hold the --learning-starts 2000 steps"),
+        (dict(total_timesteps=1), "--total-timesteps must be at least 2000 (the replay must hold the --learning-starts 2000"),
+        (dict(buffer_size=8, learning_starts=0), "--buffer-size must be at least 21 (--n-step + --jumps + 6, the replay's"),
+        (dict(total_timesteps=15, learning_starts=0), "--total-timesteps must be at least 21 (--n-step + --jumps + 6"),
+        (dict(learning_starts=200_000), "200000 steps before the first update; or --learning-starts at most 100000), got"),
         (dict(v_min=10.0), "C51 needs --v-min < --v-max"),
         (dict(gamma=1.5), "--gamma must be a finite number in (0, 1], got 1.5"),
         (dict(checkpoint_freq=-1), "--checkpoint-freq must be an integer in [0, inf)"),
         (dict(n_step_done="all"), "--n-step-done must be reference or any"),
-        (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt"),
-        (dict(eval_only=True, checkpoint="/no/such/model.pt"), "--eval-only needs --checkpoint pointing to a model.pt"),
+        (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt"),
+        (dict(checkpoint="runs/x/model.pt"), "--checkpoint is read only with --eval-only (to continue a run: --resume"),
         (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
         (dict(resume=True), "--resume needs --run-dir holding a checkpoint.pt"),
         # issue 16's table: each was accepted and stopped only at the first update (step 2000), or a numpy traceback
@@ -386,9 +423,11 @@ NAN, INF = float("nan"), float("inf")
         (dict(noisy_std=NAN), "--noisy-std must be a finite number in [0, inf), got nan"),
         # cross-field checks, and ranges the old checks did not have
         (dict(v_min=-1e308, v_max=1e308), "C51 needs --v-min < --v-max, a finite span apart"),  # delta_z would be inf
-        (dict(buffer_size=1000), "--learning-starts 2000 exceeds the replay capacity 1000"),  # it would never update
-        (dict(total_timesteps=1500), "--learning-starts 2000 exceeds the replay capacity 1500"),
-        (dict(total_timesteps=10**13, buffer_size=10**13), "the replay buffer of 10000000000000 steps needs 6"),
+        (dict(buffer_size=1000), "--buffer-size must be at least 2000 (the replay must hold the --learning-starts 2000"),
+        (dict(total_timesteps=1500), "--total-timesteps must be at least 2000 (the replay must hold the --learning"),
+        (dict(total_timesteps=10**13, buffer_size=10**13), "training needs about 65946951.6 GiB (the replay buffer of 1"),
+        (dict(total_timesteps=10**13, buffer_size=10**13), "steps 65946951.5, the model with Adam and its targets 0.1), more"),
+        (dict(hidden_size=10**6), "GiB (the replay buffer of 100000 steps 0.7, the model with Adam and its targets 59982.4)"),
         (dict(clip_grad_norm=0.0), "--clip-grad-norm must be a finite number in (0, inf), got 0.0"),  # zero gradients
         (dict(pri_alpha=1.5), "--pri-alpha must be a finite number in [0, 1], got 1.5"),
         (dict(n_atoms=1), "--n-atoms must be an integer in [2, inf), got 1"),
@@ -411,44 +450,216 @@ def test_every_range_problem_in_one_line_before_the_other_checks():
 
 
 def test_bad_env_and_run_dir_from_the_command_line(run_script, tmp_path):
-    proc = run_script("spr_plsm.py", "--env", "Atlantis", check=False, timeout=60)
+    proc = run_script("spr_plsm.py", "--env", "pacman", check=False, timeout=60)
     last = proc.stderr.strip().splitlines()[-1]
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr and "MsPacman" in last and "Atlantis" in last
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr and last.endswith("docs/spr_plsm.md#usage)")
+    assert last.startswith("spr_plsm.py: error: --env pacman is not an Atari 100k game; did you mean MsPacman?")
     (tmp_path / "file").write_text("")
     proc = run_script("spr_plsm.py", "--run-dir", str(tmp_path / "file" / "run"), check=False, timeout=60)
-    assert proc.returncode != 0 and "cannot write to --run-dir" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    assert proc.stderr.strip().endswith(f"--run-dir {tmp_path / 'file' / 'run'}: cannot write to it (Not a directory)")
 
 
-def bad_model_file(kind: str) -> dict | bytes:
+# ---------------------------------------------------------------- files (issue 29)
+MODEL_KEYS = ("args", "model", "num_actions", "global_step")  # what --eval-only and --resume read
+STATE_KEYS = ("args", "model", "optimizer", "rng", "env", "global_step")
+OTHER_SCRIPTS = ("cwm_plsm.py", "tdmpc_plsm.py", "tdmpc2_plsm.py", "repo_plsm.py")
+VERSION = "not a checkpoint of this version of spr_plsm.py (made by another script or an older version)"
+
+
+def tiny_model_file(**changes) -> dict:
+    """A model.pt of this script (hidden size 32, Breakout's 4 actions), with some entries changed."""
     args = dataclasses.asdict(S.Args(env="Breakout", hidden_size=32))
+    torch.manual_seed(0)
     weights = S.SPRModel(4, S.Args(**args)).state_dict()
-    return {"garbage": b"not a checkpoint", "not-a-model": {"weights": torch.zeros(3)},
-            "empty-args": {"args": {}, "model": weights, "num_actions": 4, "global_step": 0},
-            "foreign-weights": {"args": args, "model": {"w": torch.zeros(3)}, "num_actions": 4, "global_step": 0},
-            "nan-weights": {"args": args, "model": {k: v.float() * math.nan for k, v in weights.items()},
-                            "num_actions": 4, "global_step": 0}}[kind]  # fmt: skip
+    return {"script": "spr_plsm.py", "args": args, "model": weights, "num_actions": 4, "global_step": 0, **changes}
+
+
+@pytest.fixture(scope="module")
+def checkpoint_files(tmp_path_factory) -> dict:
+    """name -> (path, the end of the one line read_checkpoint must stop with): broken files, this script's older version
+    and the other four scripts' files, shaped as theirs (with and without their "script" key)."""
+    d = tmp_path_factory.mktemp("checkpoints")
+    (d / "corrupt.pt").write_bytes(b"garbage")
+    (d / "empty.pt").write_bytes(b"")
+    (d / "folder.pt").mkdir()
+    torch.save(tiny_model_file(), d / "whole.pt")
+    (d / "truncated.pt").write_bytes((d / "whole.pt").read_bytes()[:100_000])  # copies cut short
+    (d / "cut-short.pt").write_bytes((d / "whole.pt").read_bytes()[:5000])
+    torch.save([1, 2], d / "list.pt")
+    torch.save({"weights": torch.zeros(3)}, d / "dict.pt")
+    ours = {k: 0 for k in (*MODEL_KEYS, *STATE_KEYS)}
+    torch.save({**ours, "args": {k: v for k, v in dataclasses.asdict(S.Args()).items() if k != "bf16"}}, d / "older.pt")
+    torch.save({**ours, "args": "Pong"}, d / "args-not-a-dict.pt")
+    files = {
+        "missing": (d / "missing.pt", "cannot read it (No such file or directory)"),
+        "folder": (d / "folder.pt", "cannot read it (Is a directory)"),
+        "corrupt": (d / "corrupt.pt", "corrupt, or not a checkpoint (UnpicklingError)"),
+        "empty": (d / "empty.pt", "corrupt, or not a checkpoint (EOFError)"),
+        "truncated": (d / "truncated.pt", "corrupt, or not a checkpoint (RuntimeError)"),
+        "cut-short": (d / "cut-short.pt", "corrupt, or not a checkpoint (OSError)"),  # torch raises OSError EINVAL
+        **{name: (d / f"{name}.pt", VERSION) for name in ("list", "dict", "older", "args-not-a-dict")},
+    }
+    for script in OTHER_SCRIPTS:  # every key this script reads, so only the script key or the args' names tell
+        state = {**ours, "args": dataclasses.asdict(importlib.import_module(script[:-3]).Args())}
+        torch.save({"script": script, **state}, d / f"{script}.pt")
+        torch.save(state, d / f"{script}-unmarked.pt")  # made before the "script" key: caught by its args' names
+        files[script] = (d / f"{script}.pt", f"made by {script}, not spr_plsm.py")
+        files[f"{script}-unmarked"] = (d / f"{script}-unmarked.pt", VERSION)
+    return files
+
+
+@pytest.mark.parametrize("flag,keys", [("--checkpoint", MODEL_KEYS), ("--resume", STATE_KEYS)])
+def test_every_bad_checkpoint_ends_in_one_line(checkpoint_files, flag, keys, request):
+    """model.pt / checkpoint.pt files that are missing, folders, corrupt, empty, cut short, not dicts, an older
+    version's, or another script's: one line naming the flag, the path and the problem; and a real checkpoint of
+    another script where conftest.py makes them (the session fixture other_checkpoints)."""
+    cases = dict(checkpoint_files)
+    try:
+        others = request.getfixturevalue("other_checkpoints")
+    except pytest.FixtureLookupError:
+        others = {}
+    for i, path in enumerate(others.values() if isinstance(others, dict) else others):
+        cases[f"real-{i}"] = (Path(path), None)
+    for name, (path, problem) in cases.items():
+        with pytest.raises(SystemExit) as err:
+            S.read_checkpoint(path, flag, keys)
+        text = str(err.value)
+        assert text.startswith(f"spr_plsm.py: error: {flag} {path}: ") and "\n" not in text, (name, text)
+        if problem is None:  # a real file of another script
+            assert re.search(r": (made by \w+\.py, not spr_plsm.py|not a checkpoint of this version)", text), text
+        else:
+            assert text.endswith(problem), (name, text)
+    assert S.read_checkpoint(checkpoint_files["truncated"][0].with_name("whole.pt"), flag, MODEL_KEYS)["num_actions"] == 4
 
 
 @pytest.mark.parametrize(
-    "kind,message",
-    [("garbage", "cannot read "), ("not-a-model", " is not a spr_plsm.py checkpoint (it lacks args, model"),
-     ("empty-args", " lacks the model's shape in its args"), ("foreign-weights", "'s weights do not fit the model"),
-     ("nan-weights", " holds non-finite weights")],
+    "changes,message",
+    [(dict(model={"w": torch.zeros(3)}), "its weights do not fit the model its args describe (RuntimeError)"),
+     (dict(num_actions=6), "has 6 actions, Breakout 4"), ("nan", "holds non-finite weights")],
 )  # fmt: skip
-def test_bad_model_file_gives_one_clear_line(kind, message, run_script, tmp_path):
-    bad, content = tmp_path / "model.pt", bad_model_file(kind)
-    bad.write_bytes(content) if isinstance(content, bytes) else torch.save(content, bad)
-    proc = run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(bad), check=False, timeout=60)
-    last = proc.stderr.strip().splitlines()[-1]
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr and last.startswith("spr_plsm.py: error: ")
-    assert message in last and str(bad) in last, last
+def test_eval_only_weights_that_do_not_fit_end_in_one_line(changes, message, tmp_path):
+    if changes == "nan":
+        changes = dict(model={k: v.float() * math.nan for k, v in tiny_model_file()["model"].items()})
+    torch.save(tiny_model_file(**changes), tmp_path / "model.pt")
+    with pytest.raises(SystemExit) as err:
+        S.eval_checkpoint(S.Args(eval_only=True, checkpoint=str(tmp_path / "model.pt")))
+    assert str(err.value) == f"spr_plsm.py: error: --checkpoint {tmp_path / 'model.pt'}: {message}"
+    torch.save(tiny_model_file(), tmp_path / "good.pt")  # and a good one: its shape and game replace the command line's
+    args = S.Args(eval_only=True, checkpoint=str(tmp_path / "good.pt"), env="Pong", hidden_size=7)
+    ckpt, model = S.eval_checkpoint(args)
+    assert args.env == "Breakout" and args.hidden_size == 32 and model.qnet.head.num_actions == 4
 
 
-def test_corrupt_checkpoint_on_resume_gives_one_clear_line(run_script, tmp_path):
+def read_only_dir(tmp_path) -> Path:
+    """A folder this process cannot write to: /sys for root (chmod does not stop root), else a chmod 500 folder."""
+    if os.geteuid() == 0:
+        return Path("/sys")
+    (tmp_path / "ro").mkdir(mode=0o500)
+    return tmp_path / "ro"
+
+
+def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
+    (tmp_path / "file").write_text("")
+    (tmp_path / "old" / "summary.json").mkdir(parents=True)
+    (tmp_path / "old" / "model.pt").mkdir()
+    (tmp_path / "old" / "videos").write_text("")
+    ro = read_only_dir(tmp_path)
+    cases = [
+        (tmp_path / "file", {}, "is a file, not a directory"),
+        (tmp_path / "file" / "run", {}, "cannot write to it (Not a directory)"),
+        (ro, {}, "cannot write to it ("),  # (Permission denied), (Read-only file system)
+        (ro / "new" / "run", {}, "cannot write to it ("),
+        (tmp_path / "old", {}, "summary.json there is a directory, so this run could not write it"),
+        (tmp_path / "old", dict(save_model=True), "summary.json there is a directory"),
+    ]
+    for run_dir, flags, problem in cases:
+        with pytest.raises(SystemExit) as err:
+            S.prepare_run_dir(run_dir, S.Args(**flags))
+        assert str(err.value).startswith(f"spr_plsm.py: error: --run-dir {run_dir}: {problem}"), str(err.value)
+    (tmp_path / "old" / "summary.json").rmdir()
+    blocked = {"save_model": "model.pt there is a directory", "capture_video": "videos there is not a directory, so --capture"}
+    for flag, problem in blocked.items():
+        with pytest.raises(SystemExit) as err:
+            S.prepare_run_dir(tmp_path / "old", S.Args(**{flag: True}))
+        assert str(err.value).startswith(f"spr_plsm.py: error: --run-dir {tmp_path / 'old'}: {problem}"), str(err.value)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["file", "old", *(["ro"] if ro.parent == tmp_path else [])])
+    assert not (ro / "new").exists() and not (ro / ".write_test").exists()
+    S.prepare_run_dir(tmp_path / "a" / "b", S.Args())  # a fresh nested one is made, empty
+    assert (tmp_path / "a" / "b").is_dir() and not list((tmp_path / "a" / "b").iterdir())
+
+
+def test_a_failed_or_interrupted_write_leaves_the_old_file_and_no_temporary_one(tmp_path):
+    """summary.json, model.pt and checkpoint.pt go to a temporary file renamed over the old one: a full disk is one line
+    naming the flag and the file; a Ctrl-C inside torch.save's own write (which would otherwise end in torch's
+    RuntimeError) stops with the signal's exit status once torch.save has returned; neither leaves a temporary file."""
+    path = tmp_path / "checkpoint.pt"
+    path.write_text("the previous checkpoint")
+
+    def full_disk(f):
+        f.write(b"half")
+        raise OSError(28, "No space left on device")
+
+    class FullDisk:  # torch.save into a file object whose write fails: torch passes the OSError on
+        def write(self, data):
+            raise OSError(28, "No space left on device")
+
+    for write in (full_disk, lambda f: torch.save({"x": torch.zeros(1000)}, FullDisk())):
+        with pytest.raises(SystemExit) as err:
+            S.write_atomically(path, write, "--checkpoint-freq")
+        assert str(err.value) == f"spr_plsm.py: error: --checkpoint-freq {path}: cannot write it (No space left on device)"
+
+    class CtrlC:  # the first progress check, after the first 16 MiB, meets the signal handler's SystemExit
+        def due(self):
+            raise SystemExit(130)
+
+    with pytest.raises(SystemExit) as err:
+        S.save_checkpoint(path, {"buffer": torch.zeros(5 * 2**20)}, CtrlC())
+    assert err.value.code == 130 and path.read_text() == "the previous checkpoint"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+    S.save_checkpoint(path, {"args": {}, "buffer": torch.zeros(5 * 2**20)}, S.Progress(0.0))  # and the write itself works
+    saved = torch.load(path, weights_only=True)
+    assert saved["script"] == "spr_plsm.py" and saved["buffer"].shape == (5 * 2**20,)
+
+
+def test_track_without_wandb_is_one_line_before_the_run_dir(monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(SystemExit) as err:
+        S.check_args(S.Args(track=True))  # __main__ calls check_args before it creates the run dir
+    want = "--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')"
+    assert str(err.value) == f"spr_plsm.py: error: {want}"
+
+
+def test_memory_estimate_counts_the_model_and_buffer_and_draws_no_random_number():
+    before = (random.getstate(), np.random.get_state()[1].copy(), torch.get_rng_state())
+    model_bytes, buffer_bytes = S.memory_estimate(S.Args())
+    S.check_args(S.Args())
+    assert before[0] == random.getstate() and (before[1] == np.random.get_state()[1]).all()
+    assert torch.equal(before[2], torch.get_rng_state())
+    model = S.SPRModel(18, S.Args())
+    weights, qnet = sum(p.numel() for p in model.parameters()), sum(t.numel() for t in model.qnet.state_dict().values())
+    assert model_bytes == 4 * (4 * weights + 2 * qnet) and buffer_bytes == 100_000 * S.STEP_BYTES  # 107 and 675 MiB
+
+
+def test_bad_files_from_the_command_line_leave_nothing(run_script, checkpoint_files, tmp_path):
+    """From the shell: another script's file for --eval-only, a corrupt checkpoint.pt for --resume, and weights that do
+    not fit: one line, no traceback, and no run dir made."""
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "checkpoint.pt").write_bytes(b"\x00" * 64)
-    proc = run_script("spr_plsm.py", *TINY, "--resume", "--run-dir", str(tmp_path / "run"), check=False, timeout=60)
-    assert proc.returncode != 0 and "Traceback" not in proc.stderr and "cannot read" in proc.stderr
+    torch.save(tiny_model_file(num_actions=6), tmp_path / "six.pt")
+    other, resume = checkpoint_files["tdmpc_plsm.py"][0], [*TINY, "--resume", "--run-dir", str(tmp_path / "run")]
+    cases = [
+        (["--eval-only", "--checkpoint", str(other)], f"--checkpoint {other}: made by tdmpc_plsm.py, not spr_plsm.py"),
+        (resume, f"--resume {tmp_path / 'run' / 'checkpoint.pt'}: corrupt, or not a checkpoint (UnpicklingError)"),
+        (["--eval-only", "--checkpoint", str(tmp_path / "six.pt")], f"--checkpoint {tmp_path / 'six.pt'}: has 6 actions"),
+    ]
+    for flags, message in cases:
+        new = tmp_path / "new" / "run"
+        proc = run_script("spr_plsm.py", *flags, *([] if "--run-dir" in flags else ["--run-dir", str(new)]), check=False)
+        last = proc.stderr.strip().splitlines()[-1]
+        assert proc.returncode == 1 and "Traceback" not in proc.stderr and last.startswith(f"spr_plsm.py: error: {message}")
+        assert not (tmp_path / "new").exists() and sorted(p.name for p in (tmp_path / "run").iterdir()) == ["checkpoint.pt"]
 
 
 def test_the_issue_table_from_the_command_line(run_script):
@@ -460,37 +671,120 @@ def test_the_issue_table_from_the_command_line(run_script):
 
 
 # ---------------------------------------------------------------- runs
-def test_smoke_plsm_and_resume_after_sigkill_gives_the_same_numbers(run_script, tmp_path):
-    flags = [*TINY, "--checkpoint-freq", "160", "--eval-freq", "150", "--eval-freq-episodes", "1"]
-    whole = tmp_path / "whole"
-    run_script("spr_plsm.py", *flags, "--run-dir", str(whole))
-    s = check_summary(whole, plsm=True)
+# evaluations at step 150 and the end (180); the uninterrupted run checkpoints at 160, after the updates began at 140
+RESUMABLE = [*TINY, "--eval-freq", "150", "--eval-freq-episodes", "1"]
+
+
+@pytest.fixture(scope="module")
+def whole_run(run_script, tmp_path_factory):
+    """The uninterrupted tiny run that every interrupted and resumed one must match: (run dir, summary, scalars)."""
+    whole = tmp_path_factory.mktemp("whole")
+    run_script("spr_plsm.py", *RESUMABLE, "--checkpoint-freq", "160", "--run-dir", str(whole))
+    return whole, check_summary(whole, plsm=True), read_scalars(whole)
+
+
+def start_run(flags: list, run_dir: Path) -> subprocess.Popen:
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, str(ROOT / "spr_plsm.py"), *flags, "--run-dir", str(run_dir)]
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 300) -> None:
+    deadline = time.time() + timeout
+    while not path.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.01)
+    assert path.exists() and proc.poll() is None, f"{path} never appeared while the run ran"
+
+
+def check_same_run(run_dir: Path, whole_run) -> None:
+    """A resumed run ends with the uninterrupted run's evaluations and the same logged losses."""
+    _, s, scalars = whole_run
+    r = check_summary(run_dir, plsm=True)
+    assert r["eval_returns"] == s["eval_returns"] and r["eval_curve"] == s["eval_curve"] and r["global_step"] == 180
+    resumed = read_scalars(run_dir)
+    for tag in ("losses/td", "losses/spr", "losses/plsm_reg"):  # the same training, not only the same eval numbers
+        assert resumed[tag] == scalars[tag], tag
+
+
+def test_smoke_plsm_and_resume_after_sigkill_gives_the_same_numbers(run_script, whole_run, tmp_path):
+    whole, s, scalars = whole_run
     assert s["global_step"] == 180 and [step for step, _ in s["eval_curve"]] == [150, 180]
-    scalars = read_scalars(whole)
     for tag in ("losses/total", "losses/td", "losses/spr", "losses/plsm_reg", "losses/spr_step1", "losses/spr_step5",
                 "stats/z_norm", "stats/h_norm", "charts/SPS", "charts/episodic_return", "charts/episodic_length",
                 "eval/episodic_return"):  # fmt: skip
         assert tag in scalars and all(math.isfinite(v) for _, v in scalars[tag]), tag
     assert scalars["charts/episodic_length"][0] == (133, 133.0)
-    assert (whole / "checkpoint.pt").is_file()
+    assert (whole / "checkpoint.pt").is_file() and s["eval_truncated"] == 2 and s["human_normalized_score"] is None
 
-    cut = tmp_path / "cut"
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    cmd = [sys.executable, str(ROOT / "spr_plsm.py"), *flags, "--run-dir", str(cut)]
-    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.time() + 120
-    while not (cut / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
-        time.sleep(0.02)
+    cut, flags = tmp_path / "cut", [*RESUMABLE, "--checkpoint-freq", "160"]
+    proc = start_run(flags, cut)
+    wait_for(cut / "checkpoint.pt", proc)
     proc.send_signal(signal.SIGKILL)
     assert proc.wait() == -signal.SIGKILL and not (cut / "summary.json").exists()  # killed after step 160, mid-run
     run_script("spr_plsm.py", *flags, "--resume", "--run-dir", str(cut))
-    r = check_summary(cut, plsm=True)
-    assert r["eval_returns"] == s["eval_returns"] and r["eval_curve"] == s["eval_curve"] and r["global_step"] == 180
-    resumed = read_scalars(cut)
-    for tag in ("losses/td", "losses/spr", "losses/plsm_reg"):  # the same training, not only the same eval numbers
-        assert resumed[tag] == scalars[tag], tag
+    check_same_run(cut, whole_run)
     changed = run_script("spr_plsm.py", *flags, "--beta", "1", "--resume", "--run-dir", str(cut), check=False)
     assert changed.returncode != 0 and "--beta 5.0 -> 1.0" in changed.stderr and "Traceback" not in changed.stderr
+
+
+def test_eval_only_evaluates_a_runs_checkpoint_pt_and_prints_the_line(run_script, whole_run, tmp_path):
+    whole, *_ = whole_run
+    flags = ["--eval-episodes", "2", "--eval-envs", "2", "--eval-max-steps", "60", "--run-dir", str(tmp_path / "e")]
+    proc = run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(whole / "checkpoint.pt"), *flags)
+    e = check_summary(tmp_path / "e", plsm=True)
+    assert e["global_step"] == 160 and e["eval_truncated"] == 2
+    line = f"eval global_step=160: return {np.mean(e['eval_returns']):.2f} +- {np.std(e['eval_returns']):.2f} over 2"
+    assert f"{line} episodes (2 of 2 episodes cut at --eval-max-steps 60), Breakout HNS -" in proc.stdout.splitlines()
+
+
+@pytest.mark.slow
+def test_ctrl_c_names_the_checkpoint_and_its_command_resumes_to_the_same_numbers(run_script, whole_run, tmp_path):
+    """SIGINT after the first checkpoint (step 100, in the random prefill): exit 130 and one line naming checkpoint.pt
+    and the command, which resumes the run to the uninterrupted run's numbers."""
+    cut, flags = tmp_path / "cut", [*RESUMABLE, "--checkpoint-freq", "100"]
+    proc = start_run(flags, cut)
+    wait_for(cut / "checkpoint.pt", proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    prefix = f"spr_plsm.py: interrupted by SIGINT; resume from {cut / 'checkpoint.pt'} with: "
+    assert last.startswith(prefix), last
+    command = shlex.split(last[len(prefix) :])
+    assert command == ["python", str(ROOT / "spr_plsm.py"), *flags, "--run-dir", str(cut), "--resume"]
+    assert not list(cut.glob(".*.tmp")) and not (cut / "summary.json").exists()
+    run_script("spr_plsm.py", *command[2:])
+    check_same_run(cut, whole_run)
+
+
+@pytest.mark.slow
+def test_sigterm_in_a_checkpoint_write_keeps_the_last_one_and_leaves_no_temporary_file(tmp_path):
+    """SIGTERM while checkpoint.pt is being rewritten (every 20 steps of the prefill): exit 143, the same line, the
+    previous checkpoint.pt whole and no temporary file."""
+    cut, flags = tmp_path / "cut", [*RESUMABLE, "--checkpoint-freq", "20"]
+    proc = start_run(flags, cut)
+    wait_for(cut / "checkpoint.pt", proc)
+    wait_for(cut / ".checkpoint.pt.tmp", proc)  # the next write
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"spr_plsm.py: interrupted by SIGTERM; resume from {cut / 'checkpoint.pt'} with: python ")
+    assert last.endswith(f" --run-dir {cut} --resume") and not list(cut.glob(".*.tmp"))
+    ckpt = S.read_checkpoint(cut / "checkpoint.pt", "--resume", STATE_KEYS)
+    assert ckpt["script"] == "spr_plsm.py" and ckpt["global_step"] % 20 == 0 and ckpt["global_step"] >= 20
+
+
+@pytest.mark.slow
+def test_interrupt_before_any_checkpoint_says_so(tmp_path):
+    proc = start_run(TINY, tmp_path / "run")
+    wait_for(tmp_path / "run", proc)  # the run dir exists once the signals are handled ...
+    time.sleep(1.0)  # ... a moment after it is made
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    why = "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
+    assert err.strip().splitlines()[-1] == f"spr_plsm.py: interrupted by SIGINT; {why}"
 
 
 def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
@@ -502,10 +796,14 @@ def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
     assert read_scalars(tmp_path / "a")["losses/td"] == read_scalars(tmp_path / "b")["losses/td"]
     scalars = read_scalars(tmp_path / "a")
     assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/spr" in scalars
-    run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "a" / "model.pt"), "--eval-episodes", "2",
-               "--eval-envs", "2", "--eval-max-steps", "120", "--capture-video", "--run-dir", str(tmp_path / "e"))  # fmt: skip
+    eval_flags = ["--eval-episodes", "2", "--eval-envs", "2", "--eval-max-steps", "120", "--capture-video"]
+    proc = run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "a" / "model.pt"), *eval_flags,
+                      "--run-dir", str(tmp_path / "e"))  # fmt: skip
     e = check_summary(tmp_path / "e", plsm=False)
     assert e["eval_returns"] == a["eval_returns"] and e["global_step"] == 160  # the shape came from the checkpoint
+    assert torch.load(tmp_path / "a" / "model.pt", weights_only=True)["script"] == "spr_plsm.py"
+    line = f"eval global_step=160: return {a['eval_return_mean']:.2f} +- {a['eval_return_std']:.2f} over 2 episodes"
+    assert f"{line} (2 of 2 episodes cut at --eval-max-steps 120), Breakout HNS -" in proc.stdout.splitlines()
     assert (tmp_path / "e" / "videos" / "eval.mp4").stat().st_size > 1000
 
 
@@ -518,7 +816,7 @@ NONFINITE = [*TINY, "--learning-starts", "20", "--total-timesteps", "30", "--eva
 @pytest.mark.parametrize(
     "flags,message",
     [  # 1e39 is inf in float32: the SPR weight makes the loss term inf, the learning rate the parameters after one step
-        (["--spr-weight", "1e39"], "non-finite loss term spr at global_step 21; no checkpoint was written"),
+        (["--spr-weight", "1e39"], "loss term spr at global_step 21; no checkpoint was written yet (--checkpoint-freq 500)"),
         (["--learning-rate", "1e39", "--skip-nonfinite"], "non-finite parameters at global_step 21 (--skip-nonfinite"),
         (["--spr-weight", "1e39", "--skip-nonfinite"], "--skip-nonfinite skipped all 10 updates from global_step 0 to 25"),
         # one good update (parameters near 1e30, finite), then an overflowing loss on every batch: the first period
@@ -532,27 +830,36 @@ def test_nonfinite_values_stop_with_one_line(flags, message, run_script, tmp_pat
     assert proc.returncode == 1 and "Traceback" not in proc.stderr and lines[-1].startswith("spr_plsm.py: error: ")
     assert message in lines[-1] and not (tmp_path / "run" / "summary.json").exists(), lines[-1]
     if "1e30" in flags:
-        assert "eval at global_step=25: " in proc.stdout  # the first period went on
+        assert "eval global_step=25: return " in proc.stdout  # the first period went on
         assert read_scalars(tmp_path / "run")["charts/skipped_updates"][-1] == (30, 19.0)
 
 
 def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     """--progress-interval 0 prints every progress line: each agent step of the random prefill (with its own ETA) and
-    of training (with the run's ETA, from the rate since the updates began), each step of an evaluation, and each
-    16 MiB of checkpoint.pt (90 MiB at this config)."""
+    of training, each step of an evaluation, and each 16 MiB of checkpoint.pt (90 MiB at this config); every one ends
+    with the run's ETA ('?' until the updates have begun, then from the rate since they did; the final evaluation's is
+    its own), and no line shows nan ('-' until a game has ended). The evaluations are marked cut short."""
+    time_left = r"(\d+:\d\d:\d\d|\?)"
     flags = [*NONFINITE, "--checkpoint-freq", "25", "--progress-interval", "0"]
     out = run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "run")).stdout.splitlines()
+    assert not [line for line in out if "nan" in line]
     steps = [line for line in out if line.startswith("global_step=")]
     assert [int(line.split()[0].removeprefix("global_step=")) for line in steps] == list(range(1, 31))
-    assert all(re.search(r" episodic_return=nan, random prefill, ETA (\d+:\d\d:\d\d|\?)$", line) for line in steps[:20])
-    training = r" episodic_return=nan total=\S+ td=\S+ spr=\S+ plsm_reg=\S+ z_norm=\S+ h_norm=\S+, ETA \d+:\d\d:\d\d$"
-    assert all(re.search(training, line) for line in steps[20:]) and steps[-1].endswith(", ETA 0:00:00")
+    prefill = rf" episodic_return=-, ETA {time_left} for the random prefill, run ETA \?$"
+    assert all(re.search(prefill, line) for line in steps[:20]), steps[:20]
+    training = r" episodic_return=- total=\S+ td=\S+ spr=\S+ plsm_reg=\S+ z_norm=\S+ h_norm=\S+, run ETA \d+:\d\d:\d\d$"
+    assert all(re.search(training, line) for line in steps[20:]) and steps[-1].endswith(", run ETA 0:00:00")
     evals = [line for line in out if line.startswith("  eval episodes ")]
     assert [line.split(",")[0:2] for line in evals] == [["  eval episodes 1-1/1", f" step {t}/20"] for t in range(20)] + [
         ["  eval episodes 1-2/2", f" step {t}/20"] for t in range(20)
     ]  # the evaluation at step 25 (1 episode), then the final one (2 side by side), each cut at 20 steps
-    assert all(re.search(r", [12] playing, eval ETA at most (\d+:\d\d:\d\d|\?)$", line) for line in evals)
+    assert all(re.search(rf", 1 playing, eval ETA at most {time_left}, run ETA \d+:\d\d:\d\d$", line) for line in evals[:20])
+    assert all(re.search(r", 2 playing, eval ETA at most (\S+), run ETA at most \1$", line) for line in evals[20:])
+    assert "eval global_step=25: return 0.00 +- 0.00 over 1 episodes (1 of 1 episodes cut at --eval-max-steps 20)" in out
+    final = r"eval global_step=30: return \S+ \+- \S+ over 2 episodes \(2 of 2 episodes cut at --eval-max-steps 20\), "
+    assert any(re.fullmatch(final + "Breakout HNS -", line) for line in out)
     writes = [line for line in out if line.startswith("  writing checkpoint.pt: ")]
     size = (tmp_path / "run" / "checkpoint.pt").stat().st_size
     assert len(writes) == size // 2**24 >= 5
-    assert all(re.fullmatch(r"  writing checkpoint.pt: \d+ of about \d\d MiB, ETA \d+:\d\d:\d\d", line) for line in writes)
+    write = r"  writing checkpoint.pt: \d+ of about \d\d MiB, ETA \d+:\d\d:\d\d, run ETA \d+:\d\d:\d\d"
+    assert all(re.fullmatch(write, line) for line in writes)

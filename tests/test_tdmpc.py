@@ -1,7 +1,9 @@
 import copy
+import importlib.util
 import json
 import os
 import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -215,8 +217,14 @@ def test_env_names():
     assert T.parse_env("cup-catch") == ("ball_in_cup", "catch")
     assert T.parse_env("finger-turn-hard") == T.parse_env("finger-turn_hard") == ("finger", "turn_hard")
     assert T.parse_env("point_mass-easy") == ("point_mass", "easy")
-    with pytest.raises(SystemExit, match="unknown --env 'acrobot-jump'; valid tasks: acrobot-swingup, "):
-        T.parse_env("acrobot-jump")
+    for typo, close in [("acrobot-swing", "acrobot-swingup"), ("walker_walk", "walker-walk"), ("Cheetah-Run", "cheetah-run")]:
+        with pytest.raises(SystemExit) as err:
+            T.parse_env(typo)
+        message = str(err.value)  # up to 3 names, the closest first
+        assert message.startswith(f"tdmpc_plsm.py: error: --env {typo} is not a DeepMind Control task; did you mean {close}")
+        assert message.endswith("? (every task: dm_control.suite.ALL_TASKS as DOMAIN-TASK)") and message.count(" or ") <= 2
+    with pytest.raises(SystemExit, match=r"--env zzz is not a DeepMind Control task \(every task: "):
+        T.parse_env("zzz")  # nothing close: no guess, and no list of every task either
 
 
 def test_task_defaults():
@@ -244,8 +252,9 @@ BAD_ARGS = [
     ({"eval_episodes": 0}, "--eval-episodes must be an integer in"),
     ({"episode_length": 1001}, "must be a multiple of --action-repeat"),
     ({"num_elites": 10_000}, "--num-elites 10000 exceeds"),
-    ({"buffer_size": 1000, "total_timesteps": 100_000}, "holds fewer windows than --batch-size 512"),
-    ({"eval_only": True, "checkpoint": "/nonexistent/model.pt"}, "--eval-only needs --checkpoint"),
+    ({"buffer_size": 1000, "total_timesteps": 100_000}, "--total-timesteps and --buffer-size must both be at least 3000"),
+    ({"total_timesteps": 1}, r"must both be at least 3000 \(3 episodes, for the windows of one --batch-size 512\), got 1 "),
+    ({"eval_only": True}, "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt"),
     ({"resume": True, "run_dir": "/nonexistent/run"}, r"--resume needs --run-dir holding a checkpoint.pt"),
 ]
 
@@ -264,20 +273,24 @@ def bad_run(run_script, tmp_path, *flags):
 
 
 def test_bad_inputs_from_the_command_line(run_script, tmp_path):
-    assert "unknown --env 'walker-fly'; valid tasks:" in bad_run(run_script, tmp_path, "--env", "walker-fly")
+    assert "--env walker-fly is not a DeepMind Control task" in bad_run(run_script, tmp_path, "--env", "walker-fly")
     corrupt = tmp_path / "model.pt"
     corrupt.write_bytes(b"not a checkpoint")
     line = bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(corrupt))
-    assert line == f"tdmpc_plsm.py: error: cannot read {corrupt}: corrupt, or not a checkpoint (UnpicklingError)"
+    assert line == f"tdmpc_plsm.py: error: --checkpoint {corrupt}: corrupt, or not a checkpoint (UnpicklingError)"
+    line = bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(tmp_path / "missing.pt"))
+    assert line == f"tdmpc_plsm.py: error: --checkpoint {tmp_path / 'missing.pt'}: cannot read it (No such file or directory)"
     torch.save({"weights": 1}, corrupt)
-    assert "is not a tdmpc_plsm.py checkpoint" in bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(corrupt))
+    line = bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(corrupt))
+    older = "not a checkpoint of this version of tdmpc_plsm.py (made by another script or an older version)"
+    assert line == f"tdmpc_plsm.py: error: --checkpoint {corrupt}: {older}"
     (tmp_path / "a_file").write_text("")  # a run dir under a file cannot be made, even by root
     line = bad_run(run_script, tmp_path, *TINY, "--run-dir", str(tmp_path / "a_file" / "run"))
-    assert line.startswith("tdmpc_plsm.py: error: cannot write to --run-dir") and "Not a directory" in line
+    assert line.startswith("tdmpc_plsm.py: error: --run-dir ") and "cannot write to it (Not a directory)" in line
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "checkpoint.pt").write_bytes(b"\x80truncated")
     line = bad_run(run_script, tmp_path, *TINY, "--resume", "--run-dir", str(tmp_path / "run"))
-    assert "cannot read" in line and "corrupt, or not a checkpoint" in line
+    assert line.startswith("tdmpc_plsm.py: error: --resume ") and "corrupt, or not a checkpoint" in line
     line = bad_run(run_script, tmp_path, *TINY, "--episode-length", "1200", "--run-dir", str(tmp_path / "long"))
     assert line == (
         "tdmpc_plsm.py: error: an episode of cartpole-swingup ended after 1000 env steps, before "
@@ -350,6 +363,103 @@ def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
     changed = subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags, "--resume", "--latent-dim", "8"],
                              cwd=ROOT, env=env, capture_output=True, text=True)  # fmt: skip
     assert changed.returncode != 0 and "--latent-dim 16 -> 8" in changed.stderr and "Traceback" not in changed.stderr
+    # --eval-only takes a run's checkpoint.pt as well as a model.pt, and prints the evaluation as training does
+    proc = subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), "--eval-only", "--checkpoint",
+                           str(run_dir / "checkpoint.pt"), "--eval-episodes", "1", "--run-dir", str(tmp_path / "e")],
+                          cwd=ROOT, env=env, capture_output=True, text=True, check=True)  # fmt: skip
+    e = json.loads((tmp_path / "e" / "summary.json").read_text())
+    assert e["global_step"] == 2400  # the last checkpoint before the end (every 1200 env steps, none at the end)
+    assert f"eval global_step=2400: return {e['eval_return_mean']:.1f} +- 0.0 over 1 episodes" in proc.stdout.splitlines()
+
+
+def start_tiny(run_dir: Path, *flags: str) -> subprocess.Popen:
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "disable"}
+    return subprocess.Popen([sys.executable, str(ROOT / "tdmpc_plsm.py"), *TINY, "--run-dir", str(run_dir), *flags],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while not path.exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert path.exists(), f"{path} never appeared"
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_with_one_line_and_resumes_to_the_same_numbers(plsm_run, tmp_path):
+    run_dir = tmp_path / "interrupted"
+    proc = start_tiny(run_dir, "--checkpoint-freq", "1200")
+    wait_for(run_dir / "checkpoint.pt", proc)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    line = err.strip().splitlines()[-1]
+    prefix = f"tdmpc_plsm.py: interrupted by SIGINT; resume from {run_dir / 'checkpoint.pt'} with: python "
+    assert line.startswith(prefix) and line.endswith(" --resume"), line
+    assert not (run_dir / "summary.json").exists() and not list(run_dir.glob(".*.tmp"))
+    command = shlex.split(line.split(" with: ", 1)[1])
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "disable"}
+    subprocess.run([sys.executable, *command[1:]], cwd=ROOT, env=env, check=True, capture_output=True)  # as printed
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (plsm_run, run_dir))
+    assert a["eval_curve"] == b["eval_curve"] and a["eval_returns"] == b["eval_returns"] and b["global_step"] == 3200
+
+
+@pytest.mark.slow
+def test_sigterm_before_the_first_checkpoint_says_nothing_can_be_resumed(tmp_path):
+    proc = start_tiny(tmp_path / "run")
+    while proc.poll() is None and not proc.stdout.readline().startswith("TD-MPC + PLSM on "):
+        pass  # the run has started: the handlers are in place
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        "tdmpc_plsm.py: interrupted by SIGTERM; no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot "
+        "be resumed"
+    )
+
+
+def test_track_without_wandb_says_what_to_install(monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(SystemExit) as err:
+        T.check_args(T.resolve_defaults(T.Args(track=True)))
+    assert str(err.value) == (
+        "tdmpc_plsm.py: error: --track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')"
+    )
+
+
+def foreign_checkpoints(tmp_path: Path) -> dict:
+    """Files shaped like the other scripts' checkpoint.pt / model.pt: their "script" key, or (an older version) only
+    their own arguments."""
+    files = {}
+    for script in ("tdmpc2_plsm.py", "spr_plsm.py", "repo_plsm.py", "cwm_plsm.py"):
+        files[script] = tmp_path / f"{script}.pt"
+        torch.save({"script": script, "args": {"env": "x"}, "model": {}, "global_step": 0}, files[script])
+    files["older"] = tmp_path / "older.pt"  # tdmpc2_plsm.py's keys and arguments, from before the "script" key
+    torch.save({"args": {"env": "x", "model_size": 5}, "model": {}, "optim": {}, "rng": {}, "global_step": 0}, files["older"])
+    return files
+
+
+def test_every_file_read_fails_with_one_line(run_script, tmp_path):
+    """--checkpoint and --resume on other scripts' files, a directory and an empty file: one line naming the flag, the
+    path and the problem, no traceback, and no run dir left behind."""
+    empty = tmp_path / "empty.pt"
+    empty.write_bytes(b"")
+    cases = {**foreign_checkpoints(tmp_path), "directory": tmp_path, "empty": empty}
+    problems = {"directory": "cannot read it (Is a directory)", "empty": "corrupt, or not a checkpoint (EOFError)",
+                "older": "not a checkpoint of this version of tdmpc_plsm.py"}  # fmt: skip
+    for name, path in cases.items():
+        problem = problems.get(name, f"made by {name}, not tdmpc_plsm.py")
+        line = bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(path), "--run-dir", str(tmp_path / "e"))
+        assert line.startswith(f"tdmpc_plsm.py: error: --checkpoint {path}: {problem}"), line
+        if path.is_file():
+            run_dir = tmp_path / f"resume_{name}"
+            run_dir.mkdir()
+            (run_dir / "checkpoint.pt").write_bytes(path.read_bytes())
+            line = bad_run(run_script, tmp_path, *TINY, "--resume", "--run-dir", str(run_dir))
+            assert line.startswith(f"tdmpc_plsm.py: error: --resume {run_dir / 'checkpoint.pt'}: {problem}"), line
+            assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoint.pt"]  # no TensorBoard file either
+    assert not (tmp_path / "e").exists()
 
 
 def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
@@ -369,6 +479,8 @@ def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
                           capture_output=True, text=True, timeout=300)  # fmt: skip
     assert proc.returncode == 0, proc.stderr
     e = json.loads((eval_dir / "summary.json").read_text())
+    mean, std = e["eval_return_mean"], e["eval_return_std"]
+    assert f"eval global_step=3200: return {mean:.1f} +- {std:.1f} over 2 episodes" in proc.stdout.splitlines()
     assert e["plsm"] is False and e["global_step"] == 3200 and len(e["eval_returns"]) == 2
     assert e["args"]["latent_dim"] == 16  # the model's shape came from the checkpoint, and so did the planner's settings
     assert (e["args"]["num_samples"], e["args"]["num_elites"], e["args"]["iterations"]) == (32, 8, 2)
@@ -383,12 +495,16 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     out = run_script("tdmpc_plsm.py", *flags, "--run-dir", str(tmp_path / "run")).stdout.splitlines()
     seeding = [line for line in out if line.startswith("seeding updates ")]
     assert len(seeding) == 800 // 8 and seeding[-1].startswith("seeding updates 100/100 at global_step=800, ")
-    assert all(re.search(r"updates/s, ETA \d+:\d\d:\d\d for these updates$", line) for line in seeding)
-    assert any(line.startswith("global_step=") and "seeding, SPS=" in line and "ETA " in line for line in out)
+    # every phase's first line has the whole run's ETA beside its own: from the measured update time while seeding
+    assert all(re.search(r"updates/s, ETA \d+:\d\d:\d\d for these updates, run ETA \d+:\d\d:\d\d$", line) for line in seeding)
+    random = [line for line in out if re.match(r"global_step=\d+, SPS=\d+, seeding ETA ", line)]
+    assert random and all(re.search(r", seeding ETA (\d+:\d\d:\d\d|\?), run ETA \?$", line) for line in random)
     assert any(line.startswith("updates 50/50 at global_step=1200") for line in out)  # one update per agent step
-    assert any(re.match(r"  eval episode 1/1, env step \d+/400, eval ETA \d+:\d\d:\d\d$", line) for line in out)
+    evals = r"  eval episode 1/1, env step \d+/400, eval ETA \d+:\d\d:\d\d, run ETA \d+:\d\d:\d\d$"
+    assert any(re.match(evals, line) for line in out)
     final = [line for line in out if line.startswith("global_step=1200, episodic_return=")]
-    assert len(final) == 1 and re.search(r", ETA 0:00:00$", final[0])
+    assert len(final) == 1 and re.search(r", run ETA 0:00:00$", final[0])
+    assert not any("nan" in line for line in out)
 
 
 def test_bf16_keeps_the_loss_and_fp32_state():
@@ -419,3 +535,17 @@ def test_bf16_keeps_the_loss_and_fp32_state():
         assert all(v.dtype == torch.float32 for state in opt.state.values() for k, v in state.items() if k != "step")
     action, mean, plan_stats = T.plan(model, torch.randn(5), None, 3, 0.5, bf_args, True)
     assert action.dtype == mean.dtype == plan_stats["plan_elite_value"].dtype == torch.float32
+
+
+def test_a_run_that_will_not_fit_stops_before_anything_is_built(monkeypatch):
+    """The parameters (with gradients, Adam and the target) and the replay buffer against the machine's memory (here
+    made 4 GiB), counted on the meta device: no memory, and no random draw."""
+    monkeypatch.setattr(T.os, "sysconf", {"SC_PAGE_SIZE": 4096, "SC_PHYS_PAGES": 2**20}.get)
+    state = torch.get_rng_state()
+    T.check_memory(T.resolve_defaults(T.Args(env="cartpole-swingup")), 5, 1, torch.device("cpu"))  # the defaults fit
+    huge = T.resolve_defaults(T.Args(env="cartpole-swingup", total_timesteps=10**10, buffer_size=10**10))
+    with pytest.raises(
+        SystemExit, match=r"^tdmpc_plsm.py: error: the model and the replay buffer need 37.5 GiB, more than the 4.0"
+    ):
+        T.check_memory(huge, 5, 1, torch.device("cpu"))  # 1.25e9 agent steps of 8 floats
+    assert torch.equal(state, torch.get_rng_state())

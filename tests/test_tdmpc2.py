@@ -1,6 +1,10 @@
 import copy
+import importlib.util
 import json
 import os
+import random
+import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -293,13 +297,17 @@ BAD_ARGS = [
     ({"batch_size": 0}, r"--batch-size must be an integer in \[1, inf\), got 0"),
     ({"learning_rate": float("nan")}, r"--learning-rate must be a finite number in \(0, inf\), got nan"),
     ({"model_size": 7}, "--model-size must be one of 1, 5, 19, 48, 317, got 7"),
-    ({"latent_dim": 100}, "--latent-dim 100 must be a multiple of --simnorm-dim 8"),
-    ({"learning_starts": 500}, "--learning-starts 500 must cover one episode"),
-    ({"episode_length": 999}, "must be a multiple of --action-repeat"),
-    ({"num_pi_trajs": 512}, "--num-pi-trajs 512 must be below"),
-    ({"vmin": 10.0}, "--vmin < --vmax"),
+    ({"latent_dim": 100}, r"--latent-dim 100 must be a multiple of --simnorm-dim 8 \(e.g. 96 or 104\)$"),
+    ({"learning_starts": 500}, "--learning-starts 500 must cover one episode: at least --episode-length 1000 "),
+    ({"episode_length": 999}, r"must be a multiple of --action-repeat 2 and longer than --horizon 3 decisions \(at least 8\)"),
+    ({"buffer_size": 10}, "--buffer-size 10 must hold one episode: at least --episode-length 1000$"),
+    ({"total_timesteps": 1}, r"--total-timesteps 1 must be at least 5001, above --learning-starts 5000 \(the random "),
+    ({"num_pi_trajs": 512}, r"--num-pi-trajs 512 must be below --num-samples 512 \(at most 511\)$"),
+    ({"num_elites": 600}, "--num-elites 600 must be at most --num-samples 512$"),
+    ({"vmin": 10.0}, "--vmin 10.0 must be below --vmax 10.0$"),
+    ({"min_std": 3.0}, "--min-std 3.0 must be at most --max-std 2.0$"),
     ({"env": "lqr-lqr_2_1"}, "lqr's actions are unbounded"),
-    ({"eval_only": True, "checkpoint": "/nonexistent/model.pt"}, "--eval-only needs --checkpoint"),
+    ({"eval_only": True}, "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt$"),
     ({"resume": True, "run_dir": "/nonexistent/run"}, r"--resume needs --run-dir holding a checkpoint.pt"),
 ]
 
@@ -309,8 +317,84 @@ def test_bad_arguments_give_one_clear_line(changes, message):
     with pytest.raises(SystemExit, match=message) as err:
         T.check_args(T.resolve_defaults(T.Args(**changes)))
     assert str(err.value).startswith("tdmpc2_plsm.py: error: ") and "\n" not in str(err.value)
-    with pytest.raises(SystemExit, match="unknown --env 'walker-fly'; valid tasks: acrobot-swingup, "):
-        T.parse_env("walker-fly")
+
+
+def test_env_names_suggest_the_closest():
+    assert T.parse_env("cup-catch") == ("ball_in_cup", "catch") and T.parse_env("finger-turn-hard") == ("finger", "turn_hard")
+    for typo, close in [("acrobot-swing", "acrobot-swingup"), ("walker_walk", "walker-walk"), ("Cheetah-Run", "cheetah-run")]:
+        with pytest.raises(SystemExit) as err:
+            T.parse_env(typo)
+        message = str(err.value)  # up to 3 names, the closest first
+        assert message.startswith(f"tdmpc2_plsm.py: error: --env {typo} is not a DeepMind Control task; did you mean {close}")
+        assert message.endswith("? (every task: dm_control.suite.ALL_TASKS as DOMAIN-TASK)") and message.count(" or ") <= 2
+    with pytest.raises(SystemExit, match=r"--env zzz is not a DeepMind Control task \(every task: "):
+        T.parse_env("zzz")  # nothing close: no guess, and no list of every task either
+
+
+def test_track_without_wandb_says_what_to_install(monkeypatch):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
+    with pytest.raises(SystemExit) as err:
+        T.check_args(T.resolve_defaults(T.Args(track=True)))
+    assert str(err.value) == (
+        "tdmpc2_plsm.py: error: --track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')"
+    )
+
+
+def test_memory_and_time_estimates_draw_no_random_number(monkeypatch, capsys):
+    """check_memory builds the model on the meta device: no random draw, no memory. It stops where the model, Adam and
+    the buffer exceed the machine's memory, naming the larger part's flag, and on a CPU warns where 10k env steps
+    project to more than an hour (here at a fixed 65 GFLOP/s: half of 130, a 2-core AMD EPYC's fp32 matmul peak)."""
+    states = torch.get_rng_state(), random.getstate(), np.random.get_state()[1].copy()
+    monkeypatch.setattr(T, "timed", lambda fn: 512**3 / 65e9)
+    cpu = torch.device("cpu")
+    T.check_memory(tiny_args(), 5, 1, cpu)
+    T.check_memory(T.resolve_defaults(T.Args(model_size=1, iterations=6)), 6, 1, cpu)  # 0.6 h: no warning
+    assert capsys.readouterr().out == ""
+    T.check_memory(T.resolve_defaults(T.Args(iterations=6)), 6, 1, cpu)  # the default, 5M model: 1.9 h
+    T.check_memory(T.resolve_defaults(T.Args(model_size=317, iterations=6)), 6, 1, cpu)  # the 341M model
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == (
+        "warning: 10k env steps will take about 1.9 h on this CPU (87 GFLOP of matmuls per decision at 65 "
+        "GFLOP/s, half its measured fp32 matmul rate); a GPU, or a smaller --model-size, --num-samples or "
+        "--batch-size, is faster"
+    )
+    assert out[1].startswith("warning: 10k env steps will take about 81.0 h on this CPU (3789 GFLOP ") and len(out) == 2
+    assert torch.equal(states[0], torch.get_rng_state()) and states[1] == random.getstate()
+    assert (states[2] == np.random.get_state()[1]).all()
+    monkeypatch.setattr(os, "sysconf", lambda name: {"SC_PAGE_SIZE": 4096, "SC_PHYS_PAGES": 2**20}[name])  # 4 GiB
+    with pytest.raises(SystemExit) as err:  # 341M parameters x 4 (with gradients and Adam) + 183M target Qs, fp32
+        T.check_memory(T.resolve_defaults(T.Args(model_size=317, iterations=6)), 6, 1, cpu)
+    assert str(err.value) == (
+        "tdmpc2_plsm.py: error: the model, its Adam state and the replay buffer need 5.8 GiB, "
+        "more than the 4.0 GiB of this cpu; lower --model-size"
+    )
+    with pytest.raises(SystemExit, match=r"need 5.0 GiB, more than the 4.0 GiB of this cpu; lower --buffer-size$"):
+        T.check_memory(T.resolve_defaults(T.Args(env="dog-run", total_timesteps=10**7, buffer_size=10**7)), 223, 38, cpu)
+
+
+def test_writes_leave_no_temporary_file(tmp_path):
+    def interrupted(tmp):
+        tmp.write_text("half")
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        T.atomic_write(tmp_path / "summary.json", interrupted, "--run-dir")
+    (tmp_path / "model.pt").mkdir()  # a directory in the way
+    with pytest.raises(SystemExit) as err:
+        T.save_checkpoint(tmp_path / "model.pt", {"args": {}}, "--save-model")
+    assert str(err.value) == f"tdmpc2_plsm.py: error: --save-model {tmp_path / 'model.pt'}: cannot write it (Is a directory)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt"]
+
+
+def test_run_eta():
+    args = T.resolve_defaults(T.Args(total_timesteps=105_000))  # learning starts at 5000: 50k planned decisions
+    assert T.hms(None) == T.hms(float("nan")) == "?" and T.hms(3725.9) == "1:02:05" and T.hms(-5) == "0:00:00"
+    assert T.run_eta(args, 2000, None, None) == "?"  # seeding, before any update was timed
+    assert T.run_eta(args, 5000, None, 0.1, burst_s=60) == "2:47:40"  # 60 s of burst, then 50k x (plan + update) 0.2 s
+    since = (5000, time.time() - 100)  # 1000 env steps planned in 100 s: the other 99k take 9900 s
+    assert T.run_eta(args, 6000, since, 0.1) in ("2:45:00", "2:45:01")
+    assert T.run_eta(args, 105_000, since, 0.1) == "0:00:00"
 
 
 def bad_run(run_script, *flags):
@@ -323,13 +407,75 @@ def test_bad_inputs_from_the_command_line(run_script, tmp_path):
     corrupt = tmp_path / "model.pt"
     corrupt.write_bytes(b"not a checkpoint")
     line = bad_run(run_script, "--eval-only", "--checkpoint", str(corrupt))
-    assert line == f"tdmpc2_plsm.py: error: cannot read {corrupt}: corrupt, or not a checkpoint (UnpicklingError)"
+    assert line == f"tdmpc2_plsm.py: error: --checkpoint {corrupt}: corrupt, or not a checkpoint (UnpicklingError)"
     line = bad_run(run_script, "--seed", "-1", "--learning-rate", "nan", "--env", "walker-fly")  # ranges come first
     assert line.startswith("tdmpc2_plsm.py: error: --seed must be") and "--learning-rate" in line
-    line = bad_run(run_script, *TINY, "--episode-length", "1200", "--learning-starts", "1200", "--run-dir",
-                   str(tmp_path / "long"))  # fmt: skip
-    assert line == ("tdmpc2_plsm.py: error: an episode of cartpole-swingup ended after 1000 env steps, before "
-                    "--episode-length 1200; the replay needs episodes of one fixed length")  # fmt: skip
+    line = bad_run(run_script, *TINY, "--episode-length", "1200", "--learning-starts", "1200", "--total-timesteps", "2400",
+                   "--run-dir", str(tmp_path / "long"))  # fmt: skip
+    assert line == "tdmpc2_plsm.py: error: --episode-length 1200 must be at most 1000, where cartpole-swingup's episodes end"
+    (tmp_path / "a_file").write_text("")  # a run dir under a file cannot be made, even by root
+    line = bad_run(run_script, *TINY, "--run-dir", str(tmp_path / "a_file" / "run"))
+    assert line == f"tdmpc2_plsm.py: error: --run-dir {tmp_path / 'a_file' / 'run'}: cannot write to it (Not a directory)"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a_file", "model.pt"]  # no run dir left behind
+
+
+def foreign_checkpoints(tmp_path: Path) -> dict:
+    """Files shaped like the other scripts' checkpoint.pt / model.pt: their "script" key, or (an older version, or
+    tdmpc_plsm.py's files from before the key) only their own arguments."""
+    files = {}
+    for script in ("tdmpc_plsm.py", "spr_plsm.py", "repo_plsm.py", "cwm_plsm.py"):
+        files[script] = tmp_path / f"{script}.pt"
+        torch.save(
+            {"script": script, "args": {"env": "x"}, "model": {}, "optim": {}, "rng": {}, "global_step": 0}, files[script]
+        )
+    files["older"] = tmp_path / "older.pt"  # tdmpc_plsm.py's keys and arguments, from before the "script" key
+    torch.save(
+        {"args": {"env": "x", "mixture_coef": 0.05}, "model": {}, "optim": {}, "rng": {}, "plan_std": 0.05, "global_step": 0},
+        files["older"],
+    )
+    files["weights"] = tmp_path / "weights.pt"  # a dict that is no checkpoint
+    torch.save({"weights": torch.zeros(3)}, files["weights"])
+    return files
+
+
+def test_every_file_read_fails_with_one_line(run_script, tmp_path):
+    """--checkpoint and --resume on other scripts' files, a directory, an empty, a corrupt and a missing file: one line
+    naming the flag, the path and the problem (in-process, as the script reads them), and from the shell (the
+    issue's two cases: a TD-MPC file given to --eval-only, and a TD-MPC run dir resumed) no traceback and nothing left
+    behind."""
+    empty, corrupt = tmp_path / "empty.pt", tmp_path / "corrupt.pt"
+    empty.write_bytes(b"")
+    corrupt.write_bytes(b"not a checkpoint")
+    cases = {
+        **foreign_checkpoints(tmp_path),
+        "directory": tmp_path,
+        "empty": empty,
+        "corrupt": corrupt,
+        "missing": tmp_path / "missing.pt",
+    }
+    older = "not a checkpoint of this version of tdmpc2_plsm.py (made by another script or an older version)"
+    problems = {
+        "directory": "cannot read it (Is a directory)",
+        "empty": "corrupt, or not a checkpoint (EOFError)",
+        "corrupt": "corrupt, or not a checkpoint (UnpicklingError)",
+        "older": older,
+        "weights": older,
+        "missing": "cannot read it (No such file or directory)",
+    }
+    for name, path in cases.items():
+        for flag, keys in (("--checkpoint", ("args", "model", "global_step")), ("--resume", ("args", "model", "optim"))):
+            with pytest.raises(SystemExit) as err:
+                T.read_checkpoint(path, flag, keys)
+            problem = problems.get(name, f"made by {name}, not tdmpc2_plsm.py")
+            assert str(err.value) == f"tdmpc2_plsm.py: error: {flag} {path}: {problem}"
+    line = bad_run(run_script, "--eval-only", "--checkpoint", str(cases["tdmpc_plsm.py"]), "--run-dir", str(tmp_path / "e"))
+    assert line == f"tdmpc2_plsm.py: error: --checkpoint {cases['tdmpc_plsm.py']}: made by tdmpc_plsm.py, not tdmpc2_plsm.py"
+    run_dir = tmp_path / "tdmpc_run"
+    run_dir.mkdir()
+    (run_dir / "checkpoint.pt").write_bytes(cases["older"].read_bytes())
+    line = bad_run(run_script, *TINY, "--resume", "--run-dir", str(run_dir))
+    assert line == f"tdmpc2_plsm.py: error: --resume {run_dir / 'checkpoint.pt'}: {older}"
+    assert sorted(p.name for p in run_dir.iterdir()) == ["checkpoint.pt"] and not (tmp_path / "e").exists()
 
 
 def read_scalars(run_dir: Path) -> dict:
@@ -340,9 +486,33 @@ def read_scalars(run_dir: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def plsm_run(run_script, tmp_path_factory):
+    """The tiny run, every progress line printed (their interval changes no number); its stdout in plsm.out beside it."""
     run_dir = tmp_path_factory.mktemp("tdmpc2") / "plsm"
-    run_script("tdmpc2_plsm.py", *TINY, "--run-dir", str(run_dir))
+    proc = run_script("tdmpc2_plsm.py", *TINY, "--run-dir", str(run_dir), "--progress-interval", "0")
+    run_dir.with_suffix(".out").write_text(proc.stdout)
     return run_dir
+
+
+def test_progress_lines_in_every_phase(plsm_run):
+    """Every phase's first line has the whole run's ETA beside its own ("?" while seeding, before an update was
+    timed), and no line has a nan."""
+    out = plsm_run.with_suffix(".out").read_text().splitlines()
+    assert not any("nan" in line for line in out)
+    seeding = [line for line in out if line.startswith("global_step=") and "seeding ETA" in line]
+    random_steps = r"global_step=\d+, SPS=\d+, seeding ETA (\d+:\d\d:\d\d|\?), run ETA \?"
+    assert seeding and all(re.fullmatch(random_steps, line) for line in seeding)
+    burst = [line for line in out if line.startswith("pretraining updates ")]
+    assert len(burst) == 50 and burst[-1].startswith("pretraining updates 50/50 at global_step=102, ")
+    assert all(re.search(r"updates/s, ETA \d+:\d\d:\d\d for these updates, run ETA \d+:\d\d:\d\d$", x) for x in burst)
+    after = out.index(burst[-1])  # then the burst's decision (from the update's time), the first planned one (its rate)
+    assert all(
+        re.fullmatch(rf"global_step={step}, SPS=\d+, run ETA \d+:\d\d:\d\d", line)
+        for step, line in zip((102, 104), out[after + 1 : after + 3])
+    ), out[after + 1 : after + 3]
+    evals = r"  eval episode 1/1, env step \d+/100, eval ETA \d+:\d\d:\d\d, run ETA \d+:\d\d:\d\d"
+    assert sum(bool(re.fullmatch(evals, line)) for line in out) == 2 * 50  # both evaluations, every decision
+    final = [line for line in out if line.startswith("global_step=400, episodic_return=")]
+    assert len(final) == 1 and final[0].endswith(", run ETA 0:00:00")
 
 
 def test_smoke_plsm(plsm_run):
@@ -402,6 +572,59 @@ def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
     changed = subprocess.run([sys.executable, str(ROOT / "tdmpc2_plsm.py"), *flags, "--resume", "--latent-dim", "8"],
                              cwd=ROOT, env=env, capture_output=True, text=True)  # fmt: skip
     assert changed.returncode != 0 and "--latent-dim 16 -> 8" in changed.stderr and "Traceback" not in changed.stderr
+    # --eval-only takes a run's checkpoint.pt as well as a model.pt, and prints the evaluation as training does
+    assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["script"] == "tdmpc2_plsm.py"
+    evaluate = [sys.executable, str(ROOT / "tdmpc2_plsm.py"), "--eval-only", "--checkpoint", str(run_dir / "checkpoint.pt")]
+    evaluate += ["--eval-episodes", "2", "--episode-length", "100", "--run-dir", str(tmp_path / "e")]
+    proc = subprocess.run(evaluate, cwd=ROOT, env=env, capture_output=True, text=True, check=True)
+    e = json.loads((tmp_path / "e" / "summary.json").read_text())
+    assert e["global_step"] == 200 and len(e["eval_returns"]) == 2  # the checkpoint at 200 (none at the end)
+    line = f"eval global_step=200: return {e['eval_return_mean']:.1f} +- {e['eval_return_std']:.1f} over 2 episodes"
+    assert line in proc.stdout.splitlines()
+
+
+def start_tiny(run_dir: Path, *flags: str) -> subprocess.Popen:
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "disable", "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen([sys.executable, str(ROOT / "tdmpc2_plsm.py"), *TINY, "--run-dir", str(run_dir), *flags],
+                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_with_one_line_and_resumes_to_the_same_numbers(plsm_run, tmp_path):
+    run_dir = tmp_path / "interrupted"
+    proc = start_tiny(run_dir, "--checkpoint-freq", "200")
+    deadline = time.time() + 300
+    while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    assert (run_dir / "checkpoint.pt").exists(), "no checkpoint.pt appeared"
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    line = err.strip().splitlines()[-1]
+    prefix = f"tdmpc2_plsm.py: interrupted by SIGINT; resume from {run_dir / 'checkpoint.pt'} with: python "
+    assert line.startswith(prefix) and line.endswith(" --resume"), line
+    assert not (run_dir / "summary.json").exists() and not list(run_dir.glob(".*.tmp"))
+    command = shlex.split(line.split(" with: ", 1)[1])
+    env = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "disable"}
+    subprocess.run([sys.executable, *command[1:]], cwd=ROOT, env=env, check=True, capture_output=True)  # as printed
+    a, b = (json.loads((d / "summary.json").read_text()) for d in (plsm_run, run_dir))
+    assert a["eval_curve"] == b["eval_curve"] and a["eval_returns"] == b["eval_returns"] and b["global_step"] == 400
+    losses = [{k: v for k, v in read_scalars(d).items() if k.startswith("losses/")} for d in (plsm_run, run_dir)]
+    assert losses[0] == losses[1] and len(losses[0]["losses/total_loss"]) == 3
+
+
+@pytest.mark.slow
+def test_sigterm_before_the_first_checkpoint_says_nothing_can_be_resumed(tmp_path):
+    proc = start_tiny(tmp_path / "run")  # the default --checkpoint-freq 1000: none in this 400-step run
+    while proc.poll() is None and not proc.stdout.readline().startswith("TD-MPC2 + PLSM on "):
+        pass  # the run has started: the handlers are in place
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == (
+        "tdmpc2_plsm.py: interrupted by SIGTERM; no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot "
+        "be resumed"
+    )
 
 
 def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
@@ -414,9 +637,12 @@ def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     assert all(np.isfinite(scalars["losses/value_loss"])) and len(scalars["eval/episodic_return"]) == 2
     ckpt = torch.load(run_dir / "model.pt", weights_only=True)
     assert not any(k.startswith("_query") for k in ckpt["model"])  # TD-MPC2's own dynamics: no PLSM network
+    assert ckpt["script"] == "tdmpc2_plsm.py" and not list(run_dir.glob(".*.tmp"))
     eval_dir = tmp_path / "eval"
-    run_script("tdmpc2_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), "--eval-episodes", "2",
-               "--episode-length", "60", "--run-dir", str(eval_dir))  # fmt: skip
+    proc = run_script("tdmpc2_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), "--eval-episodes", "2",
+                      "--episode-length", "60", "--run-dir", str(eval_dir))  # fmt: skip
     e = json.loads((eval_dir / "summary.json").read_text())
+    mean, std = e["eval_return_mean"], e["eval_return_std"]
+    assert f"eval global_step=400: return {mean:.1f} +- {std:.1f} over 2 episodes" in proc.stdout.splitlines()
     assert e["plsm"] is False and e["global_step"] == 400 and len(e["eval_returns"]) == 2
     assert e["args"]["latent_dim"] == 16 and e["args"]["num_samples"] == 32 and e["args"]["episode_length"] == 60
