@@ -100,9 +100,8 @@ class Progress:
             self.last = now
             rate = self.done / max(now - self.start, 1e-9)
             left = int((self.total - self.done) / max(rate, 1e-9))
-            end = "\n" if self.done >= self.total else ""
-            print(f"\r{self.desc}: {self.done}/{self.total} ({rate:.0f}/s, ETA {left // 3600}:{left % 3600 // 60:02d}:"
-                  f"{left % 60:02d})", end=end, file=sys.stderr, flush=True)  # fmt: skip
+            eta, end = f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}", "\n" if self.done >= self.total else ""
+            print(f"\r{self.desc}: {self.done}/{self.total} ({rate:.0f}/s, ETA {eta})", end=end, file=sys.stderr, flush=True)
 
 
 def cached(name: str, params: dict, build: Callable[[], Episodes], data_dir: str | Path | None = None) -> Episodes:
@@ -131,8 +130,11 @@ def cached(name: str, params: dict, build: Callable[[], Episodes], data_dir: str
             np.savez(f, **arrays)
         os.replace(tmp, path)
     except OSError as err:
-        print(f"warning: cannot write the dataset cache {path} ({err.strerror or err}); using the data in memory, which "
-              "the next run generates again (a writable --data-dir or $PLSM_DATA_DIR keeps it)", file=sys.stderr)  # fmt: skip
+        print(
+            f"warning: cannot write the dataset cache {path} ({err.strerror or err}); using the data in memory, which "
+            "the next run generates again (a writable --data-dir or $PLSM_DATA_DIR keeps it)",
+            file=sys.stderr,
+        )
     finally:  # a failed or interrupted (KeyboardInterrupt, SystemExit) write removes its temporary file
         with contextlib.suppress(OSError):
             tmp.unlink()
@@ -143,9 +145,7 @@ def _hex_rgb(colors: list[str]) -> np.ndarray:
     return np.array([[int(c[i : i + 2], 16) for i in (1, 3, 5)] for c in colors], dtype=np.float32) / 255.0
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Grid worlds: c-swm's BlockPushing (shapes and cubes)
-# ---------------------------------------------------------------------------------------------------------------
+# ---------- Grid worlds: c-swm's BlockPushing (shapes and cubes)
 
 
 def push(pos: np.ndarray, present: np.ndarray, actions: np.ndarray) -> np.ndarray:
@@ -364,8 +364,8 @@ def renderer_version(kind: str) -> str:
 
 def _grid_world(kind: str, num_episodes, episode_length, num_objects, present_objects, seed, data_dir) -> Episodes:
     present_objects = num_objects if present_objects is None else present_objects
-    params = dict(num_episodes=num_episodes, episode_length=episode_length, num_objects=num_objects,
-                  present_objects=present_objects, seed=seed, renderer=renderer_version(kind))  # fmt: skip
+    params = dict(num_episodes=num_episodes, episode_length=episode_length, num_objects=num_objects, seed=seed)
+    params |= dict(present_objects=present_objects, renderer=renderer_version(kind))
 
     def build():
         positions, present, actions = block_pushing(num_episodes, episode_length, num_objects, present_objects, seed)
@@ -403,9 +403,7 @@ def cubes(num_episodes=1000, episode_length=100, num_objects=9, present_objects=
     return _grid_world("cubes", num_episodes, episode_length, num_objects, present_objects, seed, data_dir)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Atari: c-swm's Pong and Space Invaders protocol on ale-py
-# ---------------------------------------------------------------------------------------------------------------
+# ---------- Atari: c-swm's Pong and Space Invaders protocol on ale-py
 
 
 def atari(game: str, num_episodes=1000, episode_length=10, seed=1, data_dir=None) -> Episodes:
@@ -457,19 +455,7 @@ def atari(game: str, num_episodes=1000, episode_length=10, seed=1, data_dir=None
     return cached(f"atari-{game}", params, build, data_dir)
 
 
-def pong(num_episodes=1000, episode_length=10, seed=1, data_dir=None) -> Episodes:
-    """Pong, c-swm protocol (see ``atari``)."""
-    return atari("pong", num_episodes, episode_length, seed, data_dir)
-
-
-def spaceinvaders(num_episodes=1000, episode_length=10, seed=1, data_dir=None) -> Episodes:
-    """Space Invaders, c-swm protocol (see ``atari``)."""
-    return atari("spaceinvaders", num_episodes, episode_length, seed, data_dir)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# dSprites-4: four sprites whose factors follow a random walk driven by the actions
-# ---------------------------------------------------------------------------------------------------------------
+# ---------- dSprites-4: four sprites whose factors follow a random walk driven by the actions
 
 
 def dsprites_action(a: int) -> tuple[int, str, int]:
@@ -508,8 +494,8 @@ def dsprites(num_episodes=1000, episode_length=100, num_sprites=4, seed=1, data_
     The sprites are rendered procedurally. With ``dsprites_path``, the masks come from the real
     ``dsprites_ndarray_co1sh3sc6or40x32y32_64x64.npz`` instead.
     """
-    params = dict(num_episodes=num_episodes, episode_length=episode_length, num_sprites=num_sprites, seed=seed,
-                  source=str(dsprites_path) if dsprites_path else "procedural")  # fmt: skip
+    params = dict(num_episodes=num_episodes, episode_length=episode_length, num_sprites=num_sprites, seed=seed)
+    params["source"] = str(dsprites_path) if dsprites_path else "procedural"
     if dsprites_path is not None and not Path(dsprites_path).is_file():
         raise FileNotFoundError(f"dsprites_path {dsprites_path} is not a file; give dsprites_ndarray_*.npz")
 
@@ -560,13 +546,12 @@ def dsprites(num_episodes=1000, episode_length=100, num_sprites=4, seed=1, data_
                     cx = np.round(64 * (0.2 + 0.6 * fx / 31)).astype(np.int64)  # centres stay well inside the image
                     cy = np.round(64 * (0.2 + 0.6 * fy / 31)).astype(np.int64)
                     e_i, t_i = np.meshgrid(np.arange(n), np.arange(T + 1), indexing="ij")
-                    canvas[e_i[..., None, None], t_i[..., None, None], cy[..., None, None] + k[:, None],
-                           cx[..., None, None] + k[None, :]] = patches[sh, fs, fo]  # fmt: skip
+                    rows, cols = cy[..., None, None] + k[:, None], cx[..., None, None] + k[None, :]
+                    canvas[e_i[..., None, None], t_i[..., None, None], rows, cols] = patches[sh, fs, fo]
                     mask = canvas[:, :, P // 2 : P // 2 + 64, P // 2 : P // 2 + 64]
                 fr[mask] = np.broadcast_to(color[e0 : e0 + n, s, None, None, None], fr.shape)[mask]
             bar.update(n)
-        return Episodes(frames.transpose(0, 1, 4, 2, 3).copy(), actions.astype(np.int64), 8 * S, 1,
-                        factors.astype(np.float32))  # fmt: skip
+        return Episodes(frames.transpose(0, 1, 4, 2, 3).copy(), actions.astype(np.int64), 8 * S, 1, factors.astype(np.float32))
 
     return cached("dsprites", params, build, data_dir)
 
@@ -582,9 +567,7 @@ def add_pixel_noise(frames: np.ndarray, sigma: float, seed: int) -> np.ndarray:
     return np.clip(np.round(noisy), 0, 255).astype(np.uint8)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Action-free data: bouncing balls (a stand-in for MOVi-E) and exported MOVi-E frames
-# ---------------------------------------------------------------------------------------------------------------
+# ---------- Action-free data: bouncing balls (a stand-in for MOVi-E) and exported MOVi-E frames
 
 
 def bouncing(num_episodes=1000, episode_length=20, num_balls=4, size=64, seed=1, data_dir=None) -> Episodes:
@@ -676,9 +659,7 @@ def movi(movi_dir, split="train", episode_length=20, size=64, data_dir=None) -> 
     return cached(f"movi-{split}", params, build, data_dir)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Small worlds for the latent pictures: a heart on an open grid (fig:demo), a dot beside a wall (fig:regularization)
-# ---------------------------------------------------------------------------------------------------------------
+# ---------- Small worlds for the latent pictures: a heart (fig:demo), a dot beside a wall (fig:regularization)
 
 MOVES9 = np.array([(dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1)])  # 8 moves and a stay (action 4)
 
@@ -757,9 +738,7 @@ def wall(num_episodes=1000, episode_length=20, grid=10, cell=4, seed=1, data_dir
     return cached("wall", params, build, data_dir)
 
 
-# ---------------------------------------------------------------------------------------------------------------
-# Background videos for distracting DeepMind Control (repo_plsm.py; docs: docs/repo_plsm.md#backgrounds)
-# ---------------------------------------------------------------------------------------------------------------
+# ---------- Background videos for distracting DeepMind Control (repo_plsm.py; docs: docs/repo_plsm.md#backgrounds)
 # A background source is a list of grayscale uint8 videos, each of shape (T, H, W). repo_plsm.py advances the video
 # one frame per env step (as RePo and the Distracting Control Suite) and pastes the current frame into the pixels
 # that MuJoCo's segmentation rendering marks as skybox or floor. The sources:
@@ -799,10 +778,9 @@ def procedural_video(num_frames: int, size: int, rng: np.random.Generator) -> np
     num_objects = int(rng.integers(3, 6))
     objects = []
     for _ in range(num_objects):
-        tex = _smooth_noise(rng, (size, size), rng.uniform(0.8, 1.6))
-        objects.append(dict(tex=tex, pos=rng.uniform(0, size, 2), vel=rng.normal(0, 1.0, 2) * size / 64,
-                            radii=rng.uniform(0.08, 0.22, 2) * size, angle=rng.uniform(0, np.pi),
-                            spin=rng.normal(0, 0.05), gain=rng.uniform(0.4, 1.0)))  # fmt: skip
+        ob = dict(tex=_smooth_noise(rng, (size, size), rng.uniform(0.8, 1.6)), pos=rng.uniform(0, size, 2))  # draws in order
+        ob |= dict(vel=rng.normal(0, 1.0, 2) * size / 64, radii=rng.uniform(0.08, 0.22, 2) * size, angle=rng.uniform(0, np.pi))
+        objects.append(dict(ob, spin=rng.normal(0, 0.05), gain=rng.uniform(0.4, 1.0)))
     phase = rng.uniform(0, 2 * np.pi, 2)
     frames = np.empty((num_frames, size, size), dtype=np.uint8)
     for t in range(num_frames):
@@ -872,9 +850,8 @@ def video_folder(path: str | Path, size: int = 64, max_frames: int = 1000, image
     """Every video in ``path``: its sub-folders of images (DAVIS's layout) and, unless ``images_only``, its video
     files. Returns ``{name: (T, size, size) uint8}`` in sorted order. A missing or empty folder is a clear error."""
     path = Path(path)
-    what = "sub-folders of JPEG frames (DAVIS 2017 JPEGImages/480p)" if images_only else (
-        f"video files ({', '.join(VIDEO_SUFFIXES)}) or sub-folders of image frames"
-    )  # fmt: skip
+    what = f"video files ({', '.join(VIDEO_SUFFIXES)}) or sub-folders of image frames"
+    what = "sub-folders of JPEG frames (DAVIS 2017 JPEGImages/480p)" if images_only else what
     if not path.is_dir():
         raise FileNotFoundError(f"background directory {path} does not exist; it should hold {what}")
     has_images = lambda p: p.is_dir() and any(q.suffix.lower() in IMAGE_SUFFIXES for q in p.iterdir())

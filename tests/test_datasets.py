@@ -159,8 +159,9 @@ def test_datasets_are_deterministic_and_cached(tmp_path):
     def fail():
         raise AssertionError("the cache was not reused")
 
-    params = dict(num_episodes=5, episode_length=4, num_objects=9, present_objects=9, seed=3,
-                  renderer=D.renderer_version("shapes"))  # fmt: skip
+    params = dict(
+        num_episodes=5, episode_length=4, num_objects=9, present_objects=9, seed=3, renderer=D.renderer_version("shapes")
+    )
     again = D.cached("shapes", params, fail, tmp_path / "a")
     np.testing.assert_array_equal(again.frames, a.frames)
     assert not any(p.name.endswith(".tmp") for p in (tmp_path / "a").iterdir())
