@@ -111,8 +111,11 @@ def load_runs(dirs) -> list[dict]:
             s["_path"] = path.parent
             key = (s["script"], *group_key(s), bool(s["plsm"]), s["seed"])
             if key in seen:
-                print(f"aggregate.py: warning: {path.parent} repeats {seen[key]} (same script, env, variant and seed); "
-                      "using the first; aggregate one sweep at a time", file=sys.stderr)  # fmt: skip
+                print(
+                    f"aggregate.py: warning: {path.parent} repeats {seen[key]} (same script, env, variant and seed); "
+                    "using the first; aggregate one sweep at a time",
+                    file=sys.stderr,
+                )
                 continue
             seen[key] = path.parent
             runs.append(s)
@@ -140,8 +143,11 @@ def canonical_env(script: str, env: str) -> str:
 
 def eval_sets(s: dict) -> dict:
     """The summary's evaluations keyed by name (eval, eval_objects_3, eval_noise_0.1, ...), each {horizon: metrics}."""
-    return {k: v for k, v in s.items() if k.startswith("eval") and isinstance(v, dict)
-            and all(isinstance(m, dict) and "hits_at_1" in m for m in v.values())}  # fmt: skip
+    return {
+        k: v
+        for k, v in s.items()
+        if k.startswith("eval") and isinstance(v, dict) and all(isinstance(m, dict) and "hits_at_1" in m for m in v.values())
+    }
 
 
 def read_curve(s: dict, source: str) -> list[tuple[float, float]]:
@@ -201,14 +207,31 @@ def cwm_section(runs, paper, out: Path) -> str:
     has_paper = slots is not None and any(
         lab == f"{slots['dataset']} {slots['num_objects']}" and fam == "slots" for lab, fam, _ in by
     )
-    header = ["dataset", "model", "eval", "H", "PLSM Hits@1 (%)", "baseline Hits@1 (%)", "PLSM MRR (%)",
-              "baseline MRR (%)", "seeds PLSM / baseline"]  # fmt: skip
+    header = [
+        "dataset",
+        "model",
+        "eval",
+        "H",
+        "PLSM Hits@1 (%)",
+        "baseline Hits@1 (%)",
+        "PLSM MRR (%)",
+        "baseline MRR (%)",
+        "seeds PLSM / baseline",
+    ]
     if has_paper:
         header += ["paper PLSM Hits@1 (%)", "paper baseline Hits@1 (%)"]
-    csv_header = ["dataset", "family", "eval", "horizon"] + [
-        f"{v}_{m}_{s}" for v in ("plsm", "baseline") for m in ("hits_at_1", "mrr") for s in ("mean", "sem")
-    ] + ["plsm_n", "baseline_n", "paper_plsm_hits_at_1_mean", "paper_plsm_hits_at_1_sem", "paper_baseline_hits_at_1_mean",
-         "paper_baseline_hits_at_1_sem"]  # fmt: skip
+    csv_header = (
+        ["dataset", "family", "eval", "horizon"]
+        + [f"{v}_{m}_{s}" for v in ("plsm", "baseline") for m in ("hits_at_1", "mrr") for s in ("mean", "sem")]
+        + [
+            "plsm_n",
+            "baseline_n",
+            "paper_plsm_hits_at_1_mean",
+            "paper_plsm_hits_at_1_sem",
+            "paper_baseline_hits_at_1_mean",
+            "paper_baseline_hits_at_1_sem",
+        ]
+    )
     rows, csv_rows, curves = [], [], {}
     order = sorted(by, key=lambda k: (k[0], k[1], k[2] != "eval", k[2]))
     for label, family, name in order:
@@ -218,12 +241,18 @@ def cwm_section(runs, paper, out: Path) -> str:
             n = [len(sides[v].get(h, [])) for v in (True, False)]
             ref = (
                 slots
-                if has_paper and family == "slots" and label == f"{slots['dataset']} {slots['num_objects']}"
-                and name == "eval" and h == slots["horizon"] else None
-            )  # fmt: skip
-            row = [label, CWM_LABEL.get(family, family), name, h] + [
-                fmt(100 * stat[(v, m)][0], 100 * stat[(v, m)][1]) for m in ("hits_at_1", "mrr") for v in (True, False)
-            ] + [f"{n[0]} / {n[1]}"]  # fmt: skip
+                if has_paper
+                and family == "slots"
+                and label == f"{slots['dataset']} {slots['num_objects']}"
+                and name == "eval"
+                and h == slots["horizon"]
+                else None
+            )
+            row = (
+                [label, CWM_LABEL.get(family, family), name, h]
+                + [fmt(100 * stat[(v, m)][0], 100 * stat[(v, m)][1]) for m in ("hits_at_1", "mrr") for v in (True, False)]
+                + [f"{n[0]} / {n[1]}"]
+            )
             if has_paper:
                 row += [fmt(100 * ref[v]["mean"], 100 * ref[v]["sem"]) if ref else "—" for v in ("plsm", "baseline")]
             rows.append(row)
@@ -231,7 +260,7 @@ def cwm_section(runs, paper, out: Path) -> str:
                 [label, family, name, h]
                 + [x for v in (True, False) for m in ("hits_at_1", "mrr") for x in stat[(v, m)]]
                 + n
-                + (  # fmt: skip
+                + (
                     [ref["plsm"]["mean"], ref["plsm"]["sem"], ref["baseline"]["mean"], ref["baseline"]["sem"]]
                     if ref
                     else [None] * 4
@@ -242,9 +271,11 @@ def cwm_section(runs, paper, out: Path) -> str:
                     if sides[v].get(h):
                         curves.setdefault((label, family), {}).setdefault(v, []).append((h, *stat[(v, "hits_at_1")]))
     write_csv(out / "cwm.csv", csv_header, csv_rows)
-    text = ("## Contrastive world models (cwm_plsm.py)\n\nHits@1 and MRR on the eval set, in %, mean ± SEM over seeds "
-            "(sample std / sqrt(n)); `eval` is the test set, `eval_objects_k` scenes with k objects, `eval_noise_s` "
-            "images with pixel noise s.\n\n") + markdown(header, rows)  # fmt: skip
+    text = (
+        "## Contrastive world models (cwm_plsm.py)\n\nHits@1 and MRR on the eval set, in %, mean ± SEM over seeds "
+        "(sample std / sqrt(n)); `eval` is the test set, `eval_objects_k` scenes with k objects, `eval_noise_s` "
+        "images with pixel noise s.\n\n"
+    ) + markdown(header, rows)
     if has_paper:
         text += f"\nPaper column: {slots['source']}.\n"
     plot_hits(out / "cwm_hits_vs_horizon.png", curves)
@@ -256,8 +287,9 @@ def plot_hits(path: Path, curves: dict) -> None:
     if not keys:
         return
     cols = min(3, len(keys))
-    fig, axes = plt.subplots(math.ceil(len(keys) / cols), cols, figsize=(4 * cols, 3.2 * math.ceil(len(keys) / cols)),
-                             squeeze=False)  # fmt: skip
+    fig, axes = plt.subplots(
+        math.ceil(len(keys) / cols), cols, figsize=(4 * cols, 3.2 * math.ceil(len(keys) / cols)), squeeze=False
+    )
     for ax, key in zip(axes.flat, keys):
         for v, color in ((True, "tab:blue"), (False, "tab:orange")):
             pts = sorted(curves[key].get(v, []))
@@ -291,8 +323,11 @@ def dmc_section(script, runs, paper, out: Path, curve_source: str) -> str:
     for s in runs:
         by[group_key(s)[0]][bool(s["plsm"])].append(s)
     refs = paper.get("tdmpc_reference", {}) if paper and script == "tdmpc_plsm.py" else {}
-    ref_cols = [("tdmpc_1M", "TD-MPC @1M, tdmpc2 CSVs (± SEM)"), ("tdmpc_v1_500k", "TD-MPC v1 @500k (± SEM)"),
-                ("tdmpc_v1_1M", "TD-MPC v1 @1M (± SEM)")]  # fmt: skip
+    ref_cols = [
+        ("tdmpc_1M", "TD-MPC @1M, tdmpc2 CSVs (± SEM)"),
+        ("tdmpc_v1_500k", "TD-MPC v1 @500k (± SEM)"),
+        ("tdmpc_v1_1M", "TD-MPC v1 @1M (± SEM)"),
+    ]
     ref_cols = [(k, t) for k, t in ref_cols if any(k in refs.get("tasks", {}).get(env, {}) for env in by)]
     header = ["task", "env steps", f"{plsm_name} (ours)", f"{base_name} (ours)", "seeds PLSM / baseline"] + [
         t for _, t in ref_cols
@@ -306,14 +341,25 @@ def dmc_section(script, runs, paper, out: Path, curve_source: str) -> str:
         n = [len(by[env][v]) for v in (True, False)]
         task_refs = refs.get("tasks", {}).get(env, {})
         step_text = f"{steps[0]:,}" if len(steps) == 1 else f"{steps[0]:,}–{steps[-1]:,}"
-        rows.append([env, step_text, fmt(*stat[True], 1), fmt(*stat[False], 1), f"{n[0]} / {n[1]}"] + [
-            fmt(task_refs[k]["mean"], task_refs[k]["sem"], 0) + f" (n={task_refs[k]['seeds']})" if k in task_refs else "—"
-            for k, _ in ref_cols
-        ])  # fmt: skip
-        csv_rows.append([env, steps[-1], *stat[True], n[0], *stat[False], n[1]] + [
-            x for k, _ in ref_cols for x in ((task_refs[k]["mean"], task_refs[k]["sem"], task_refs[k]["seeds"])
-                                             if k in task_refs else (None, None, None))
-        ])  # fmt: skip
+        rows.append(
+            [env, step_text, fmt(*stat[True], 1), fmt(*stat[False], 1), f"{n[0]} / {n[1]}"]
+            + [
+                fmt(task_refs[k]["mean"], task_refs[k]["sem"], 0) + f" (n={task_refs[k]['seeds']})" if k in task_refs else "—"
+                for k, _ in ref_cols
+            ]
+        )
+        csv_rows.append(
+            [env, steps[-1], *stat[True], n[0], *stat[False], n[1]]
+            + [
+                x
+                for k, _ in ref_cols
+                for x in (
+                    (task_refs[k]["mean"], task_refs[k]["sem"], task_refs[k]["seeds"])
+                    if k in task_refs
+                    else (None, None, None)
+                )
+            ]
+        )
         curves[env] = {v: band([read_curve(s, curve_source) for s in by[env][v]]) for v in (True, False) if by[env][v]}
     stem = Path(script).stem
     write_csv(out / f"{stem}.csv", csv_header, csv_rows)
@@ -367,16 +413,34 @@ def atari_section(runs, paper_all, out: Path, args: Args, curve_source: str) -> 
             print(f"aggregate.py: warning: {s['env']} is not an Atari 100k game; skipped", file=sys.stderr)
             continue
         if s.get("eval_truncated"):  # episodes cut below the protocol's 27k steps: no score of the protocol
-            print(f"aggregate.py: warning: {s['_path']}: {s['eval_truncated']} evaluation episodes were cut short; "
-                  "skipped", file=sys.stderr)  # fmt: skip
+            print(
+                f"aggregate.py: warning: {s['_path']}: {s['eval_truncated']} evaluation episodes were cut short; skipped",
+                file=sys.stderr,
+            )
             continue
         by[game][bool(s["plsm"])].append(s)
     header = ["game", "random", "human", "SPR (ours)", "SPR+PLSM (ours)", "HNS SPR", "HNS SPR+PLSM", "seeds PLSM / SPR"]
     if paper:
         header += ["paper SPR", "paper SPR+PLSM", "paper HNS SPR", "paper HNS SPR+PLSM"]
-    csv_header = ["game", "random", "human", "spr_mean", "spr_sem", "spr_plsm_mean", "spr_plsm_sem", "hns_spr_mean",
-                  "hns_spr_sem", "hns_spr_plsm_mean", "hns_spr_plsm_sem", "spr_n", "spr_plsm_n", "paper_spr",
-                  "paper_spr_plsm", "paper_hns_spr", "paper_hns_spr_plsm"]  # fmt: skip
+    csv_header = [
+        "game",
+        "random",
+        "human",
+        "spr_mean",
+        "spr_sem",
+        "spr_plsm_mean",
+        "spr_plsm_sem",
+        "hns_spr_mean",
+        "hns_spr_sem",
+        "hns_spr_plsm_mean",
+        "hns_spr_plsm_sem",
+        "spr_n",
+        "spr_plsm_n",
+        "paper_spr",
+        "paper_spr_plsm",
+        "paper_hns_spr",
+        "paper_hns_spr_plsm",
+    ]
     rows, csv_rows, game_means, curves = [], [], {True: {}, False: {}}, {}
     for game in [g for g in table if g in by]:
         r, h = table[game]["random"], table[game]["human"]
@@ -387,31 +451,59 @@ def atari_section(runs, paper_all, out: Path, args: Args, curve_source: str) -> 
                     s.get("human_normalized_score") is not None
                     and abs(s["human_normalized_score"] - hns(s["eval_return_mean"], r, h)) > 1e-6
                 ):
-                    print(f"aggregate.py: warning: {s['_path']}: human_normalized_score differs from the paper's "
-                          "random/human scores", file=sys.stderr)  # fmt: skip
+                    print(
+                        f"aggregate.py: warning: {s['_path']}: human_normalized_score differs from the paper's "
+                        "random/human scores",
+                        file=sys.stderr,
+                    )
         raw_stat = {v: mean_sem(raw[v]) for v in (True, False)}
         hns_stat = {v: mean_sem([hns(x, r, h) for x in raw[v]]) for v in (True, False)}
         for v in (True, False):
             if raw[v]:
                 game_means[v][game] = hns_stat[v][0]
         p = table[game] if paper else None
-        rows.append([game, fmt(r, digits=1), fmt(h, digits=1), fmt(*raw_stat[False], 1), fmt(*raw_stat[True], 1),
-                     fmt(*hns_stat[False], 3), fmt(*hns_stat[True], 3), f"{len(raw[True])} / {len(raw[False])}"] + (
-            [fmt(p["spr"], digits=1), fmt(p["spr_plsm"], digits=1), fmt(hns(p["spr"], r, h), digits=3),
-             fmt(hns(p["spr_plsm"], r, h), digits=3)] if p else []))  # fmt: skip
-        csv_rows.append([game, r, h, *raw_stat[False], *raw_stat[True], *hns_stat[False], *hns_stat[True], len(raw[False]),
-                         len(raw[True])] + ([p["spr"], p["spr_plsm"], hns(p["spr"], r, h), hns(p["spr_plsm"], r, h)]
-                                            if p else [None] * 4))  # fmt: skip
+        rows.append(
+            [
+                game,
+                fmt(r, digits=1),
+                fmt(h, digits=1),
+                fmt(*raw_stat[False], 1),
+                fmt(*raw_stat[True], 1),
+                fmt(*hns_stat[False], 3),
+                fmt(*hns_stat[True], 3),
+                f"{len(raw[True])} / {len(raw[False])}",
+            ]
+            + (
+                [
+                    fmt(p["spr"], digits=1),
+                    fmt(p["spr_plsm"], digits=1),
+                    fmt(hns(p["spr"], r, h), digits=3),
+                    fmt(hns(p["spr_plsm"], r, h), digits=3),
+                ]
+                if p
+                else []
+            )
+        )
+        csv_rows.append(
+            [game, r, h, *raw_stat[False], *raw_stat[True], *hns_stat[False], *hns_stat[True], len(raw[False]), len(raw[True])]
+            + ([p["spr"], p["spr_plsm"], hns(p["spr"], r, h), hns(p["spr_plsm"], r, h)] if p else [None] * 4)
+        )
         curves[game] = {v: band([read_curve(s, curve_source) for s in by[game][v]]) for v in (True, False) if by[game][v]}
     # summary rows over the per-game means, as the paper's table
     paper_hns = {k: {g: hns(table[g][k], table[g]["random"], table[g]["human"]) for g in table} for k in ("spr", "spr_plsm")}
-    for label, func in (("mean HNS", statistics.fmean), ("median HNS", statistics.median),
-                        ("#superhuman", lambda xs: sum(x > 1 for x in xs))):  # fmt: skip
+    for label, func in (
+        ("mean HNS", statistics.fmean),
+        ("median HNS", statistics.median),
+        ("#superhuman", lambda xs: sum(x > 1 for x in xs)),
+    ):
         ours = [func(list(game_means[v].values())) if game_means[v] else math.nan for v in (False, True)]
         cells = [f"**{label}**", "", "", "", "", *(fmt(x, digits=0 if label[0] == "#" else 3) for x in ours), ""]
         if paper:
-            cells += ["", "", *(fmt(func(list(paper_hns[k].values())), digits=0 if label[0] == "#" else 3)
-                                for k in ("spr", "spr_plsm"))]  # fmt: skip
+            cells += [
+                "",
+                "",
+                *(fmt(func(list(paper_hns[k].values())), digits=0 if label[0] == "#" else 3) for k in ("spr", "spr_plsm")),
+            ]
         rows.append(cells)
     write_csv(out / "atari_per_game.csv", csv_header, csv_rows)
     text = (
@@ -423,8 +515,13 @@ def atari_section(runs, paper_all, out: Path, args: Args, curve_source: str) -> 
     if paper:
         text += f"\nPaper columns: {paper['source']}; SPR: {paper['columns']['spr']}.\n"
     plot_hns_difference(out / "atari_hns_difference.png", game_means, paper_hns if paper else None)
-    plot_curves(out / "atari_curves.png", {g: c for g, c in curves.items() if any(len(b[0]) > 1 for b in c.values() if b)},
-                ("SPR+PLSM", "SPR"), "eval score", "agent steps")  # fmt: skip
+    plot_curves(
+        out / "atari_curves.png",
+        {g: c for g, c in curves.items() if any(len(b[0]) > 1 for b in c.values() if b)},
+        ("SPR+PLSM", "SPR"),
+        "eval score",
+        "agent steps",
+    )
     if args.rliable:
         text += "\n" + rliable_section(by, table, paper, out, args)
     return text
@@ -449,8 +546,15 @@ def plot_hns_difference(path: Path, game_means: dict, paper_hns: dict | None) ->
             label="ours: mean HNS(SPR+PLSM) - mean HNS(SPR)",
         )
     if paper_hns:
-        ax.scatter(x, [paper_hns["spr_plsm"][g] - paper_hns["spr"][g] for g in order], marker="D", color="black", zorder=3,
-                   s=18, label="paper (App. I table)")  # fmt: skip
+        ax.scatter(
+            x,
+            [paper_hns["spr_plsm"][g] - paper_hns["spr"][g] for g in order],
+            marker="D",
+            color="black",
+            zorder=3,
+            s=18,
+            label="paper (App. I table)",
+        )
     ax.axhline(0, color="gray", lw=0.8)
     ax.set_xticks(x, order, rotation=70, ha="right")
     ax.set(ylabel="HNS difference", title="SPR+PLSM minus SPR, human-normalized score per game")
@@ -492,8 +596,14 @@ def rliable_section(by, table, paper, out: Path, args: Args) -> str:
     metric_names = ["Median", "IQM", "Mean", "Optimality Gap"]
 
     def aggregate(x):
-        return np.array([metrics.aggregate_median(x), metrics.aggregate_iqm(x), metrics.aggregate_mean(x),
-                         metrics.aggregate_optimality_gap(x)])  # fmt: skip
+        return np.array(
+            [
+                metrics.aggregate_median(x),
+                metrics.aggregate_iqm(x),
+                metrics.aggregate_mean(x),
+                metrics.aggregate_optimality_gap(x),
+            ]
+        )
 
     def estimates(*a, **kw):  # rliable 1.2 seeds arch's bootstrap with a RandomState, which arch 7 calls deprecated
         with warnings.catch_warnings():
@@ -511,22 +621,32 @@ def rliable_section(by, table, paper, out: Path, args: Args) -> str:
         paper_cells["Median"] = [f"{statistics.median(paper_hns[k]):.3f}†" for k in ("spr", "spr_plsm")]
     rows, csv_rows = [], []
     for i, m in enumerate(metric_names):
-        rows.append([m, *(f"{point[k][i]:.3f} [{ci[k][0][i]:.3f}, {ci[k][1][i]:.3f}]" for k in scores)]
-                    + (paper_cells.get(m, ["—", "—"]) if paper else []))  # fmt: skip
+        rows.append(
+            [m, *(f"{point[k][i]:.3f} [{ci[k][0][i]:.3f}, {ci[k][1][i]:.3f}]" for k in scores)]
+            + (paper_cells.get(m, ["—", "—"]) if paper else [])
+        )
         csv_rows += [[m, k, point[k][i], ci[k][0][i], ci[k][1][i], n_runs, len(games)] for k in scores]
     if len(scores) == 2:
         poi_point, poi_ci = estimates(
-            {"SPR+PLSM,SPR": (scores["SPR+PLSM"], scores["SPR"])}, metrics.probability_of_improvement, reps=args.reps,
+            {"SPR+PLSM,SPR": (scores["SPR+PLSM"], scores["SPR"])},
+            metrics.probability_of_improvement,
+            reps=args.reps,
             random_state=np.random.RandomState(args.seed),
-        )  # fmt: skip
+        )
         p, (lo, hi) = float(np.squeeze(poi_point["SPR+PLSM,SPR"])), np.squeeze(poi_ci["SPR+PLSM,SPR"])
         rows.append(["P(SPR+PLSM > SPR)", f"{p:.3f} [{lo:.3f}, {hi:.3f}]", ""] + (["—", "—"] if paper else []))
         csv_rows.append(["Probability of improvement", "SPR+PLSM,SPR", p, lo, hi, n_runs, len(games)])
     write_csv(out / "atari_aggregate.csv", ["metric", "algorithm", "point", "ci_low", "ci_high", "runs", "games"], csv_rows)
     fig, _ = plot_utils.plot_interval_estimates(
-        point, ci, metric_names=metric_names, algorithms=list(scores), xlabel="Human Normalized Score", max_ticks=3,
-        row_height=0.6, xlabel_y_coordinate=-0.4,
-    )  # fmt: skip
+        point,
+        ci,
+        metric_names=metric_names,
+        algorithms=list(scores),
+        xlabel="Human Normalized Score",
+        max_ticks=3,
+        row_height=0.6,
+        xlabel_y_coordinate=-0.4,
+    )
     fig.savefig(out / "atari_rliable.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
     text = (

@@ -146,8 +146,21 @@ eval "$$CMD"
 
 @dataclass
 class Args:
-    preset: (Literal["atari100k", "dmc-tdmpc", "distracting", "cwm", "cwm-slots", "tiny", "tiny-tdmpc", "dmc-tdmpc2",
-                     "walker-tdmpc2", "tiny-tdmpc2"] | None) = None  # fmt: skip
+    preset: (
+        Literal[
+            "atari100k",
+            "dmc-tdmpc",
+            "distracting",
+            "cwm",
+            "cwm-slots",
+            "tiny",
+            "tiny-tdmpc",
+            "dmc-tdmpc2",
+            "walker-tdmpc2",
+            "tiny-tdmpc2",
+        ]
+        | None
+    ) = None
     """a named grid (see PRESETS); --script, --env-ids, --num-seeds and --extra-flags override its parts"""
     script: str | None = None
     """the script to run: cwm_plsm.py, tdmpc_plsm.py, spr_plsm.py, repo_plsm.py or tdmpc2_plsm.py (default: the preset's)"""
@@ -253,8 +266,18 @@ def expand(args: Args) -> list[Run]:
         for variant in args.variants:
             for seed in range(args.start_seed, args.start_seed + num_seeds):
                 run_dir = str(Path(args.run_root, name, Path(script).stem, f"{env}__{variant}__{seed}"))
-                argv = (args.python, script, "--env", env, "--seed", str(seed), VARIANT_FLAG[variant], *extra_argv,
-                        "--run-dir", run_dir)  # fmt: skip
+                argv = (
+                    args.python,
+                    script,
+                    "--env",
+                    env,
+                    "--seed",
+                    str(seed),
+                    VARIANT_FLAG[variant],
+                    *extra_argv,
+                    "--run-dir",
+                    run_dir,
+                )
                 runs.append(Run(script, env, variant, seed, run_dir, argv))
     return runs
 
@@ -348,8 +371,10 @@ def main(args: Args) -> int:
     n_resume = sum(status(r) == "resume" for r in todo)
     if args.preset:
         print(f"preset {args.preset}: {PRESETS[args.preset].about}")
-    print(f"sweep {name}: {len(runs)} runs, {len(runs) - len(todo)} done already, {len(todo)} to run "
-          f"({n_resume} resumed from a checkpoint)")  # fmt: skip
+    print(
+        f"sweep {name}: {len(runs)} runs, {len(runs) - len(todo)} done already, {len(todo)} to run "
+        f"({n_resume} resumed from a checkpoint)"
+    )
     if args.dry_run:
         for r in todo:
             print(shlex.join(launch_argv(r)))

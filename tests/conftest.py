@@ -22,8 +22,9 @@ def run_script(data_dir):
     def run(script: str, *flags: str, check: bool = True, timeout: int = 300) -> subprocess.CompletedProcess:
         # one intra-op thread: tiny runs gain nothing from two, and two thrash when the cores are shared
         env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir), "PYTHONUNBUFFERED": "1"}
-        proc = subprocess.run([sys.executable, str(ROOT / script), *flags], cwd=ROOT, env=env, capture_output=True,
-                              text=True, timeout=timeout)  # fmt: skip
+        proc = subprocess.run(
+            [sys.executable, str(ROOT / script), *flags], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout
+        )
         if check and proc.returncode != 0:
             raise AssertionError(f"{script} {' '.join(flags)} failed ({proc.returncode}):\n{proc.stdout}\n{proc.stderr}")
         return proc

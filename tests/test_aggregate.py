@@ -19,8 +19,18 @@ PAPER = json.loads((ROOT / "benchmarks" / "paper_results.json").read_text())
 def write_run(root: Path, script: str, env: str, seed: int, plsm: bool, **fields) -> Path:
     run_dir = root / f"{Path(script).stem}" / f"{env}__{'plsm' if plsm else 'baseline'}__{seed}"
     run_dir.mkdir(parents=True)
-    summary = {"script": script, "env": env, "seed": seed, "plsm": plsm, "beta": 0.1, "global_step": 100,
-               "wall_time_s": 1.0, "sps": 1.0, "args": {}, **fields}  # fmt: skip
+    summary = {
+        "script": script,
+        "env": env,
+        "seed": seed,
+        "plsm": plsm,
+        "beta": 0.1,
+        "global_step": 100,
+        "wall_time_s": 1.0,
+        "sps": 1.0,
+        "args": {},
+        **fields,
+    }
     (run_dir / "summary.json").write_text(json.dumps(summary))
     return run_dir
 
@@ -57,20 +67,51 @@ def test_statistics_by_hand():
 
 def test_cwm_tables_by_hand(tmp_path):
     for seed, (h1, h10) in enumerate([(0.9, 0.6), (0.8, 0.5), (0.7, 0.4)], 1):
-        write_run(tmp_path, "cwm_plsm.py", "shapes", seed, True, model="plsm", args={"num_objects": 9},
-                  eval=cwm_eval(h1, 0.95, h10), eval_noise_0_1=cwm_eval(0.5, 0.5, 0.5))  # fmt: skip
-        write_run(tmp_path, "cwm_plsm.py", "shapes", seed, False, model="cwm", args={"num_objects": 9},
-                  eval=cwm_eval(0.5, 0.6, 0.1 * seed))  # fmt: skip
+        write_run(
+            tmp_path,
+            "cwm_plsm.py",
+            "shapes",
+            seed,
+            True,
+            model="plsm",
+            args={"num_objects": 9},
+            eval=cwm_eval(h1, 0.95, h10),
+            eval_noise_0_1=cwm_eval(0.5, 0.5, 0.5),
+        )
+        write_run(
+            tmp_path,
+            "cwm_plsm.py",
+            "shapes",
+            seed,
+            False,
+            model="cwm",
+            args={"num_objects": 9},
+            eval=cwm_eval(0.5, 0.6, 0.1 * seed),
+        )
     for seed in (1, 2):  # the App. H slots row, with the paper's number beside it
-        write_run(tmp_path, "cwm_plsm.py", "cubes", seed, True, model="cswm-plsm", args={"num_objects": 9},
-                  eval=cwm_eval(1.0, 1.0, 0.98 + 0.01 * seed))  # fmt: skip
-        write_run(tmp_path, "cwm_plsm.py", "cubes", seed, False, model="cswm", args={"num_objects": 9},
-                  eval=cwm_eval(1.0, 1.0, 0.96))  # fmt: skip
+        write_run(
+            tmp_path,
+            "cwm_plsm.py",
+            "cubes",
+            seed,
+            True,
+            model="cswm-plsm",
+            args={"num_objects": 9},
+            eval=cwm_eval(1.0, 1.0, 0.98 + 0.01 * seed),
+        )
+        write_run(
+            tmp_path, "cwm_plsm.py", "cubes", seed, False, model="cswm", args={"num_objects": 9}, eval=cwm_eval(1.0, 1.0, 0.96)
+        )
     out = A.main(A.Args(runs_dir=(str(tmp_path),), output_dir=str(tmp_path / "out")))
     text = (out / "results.md").read_text()
     # Hits@1 at H=1: PLSM 0.9, 0.8, 0.7 -> 80.00 +- std 10 / sqrt(3) = 5.77; baseline 0.5 x 3 -> 50.00 +- 0.00
-    assert md_row(text, "shapes 9", "CWM / PLSM", "eval", "1")[4:9] == ["80.00 ± 5.77", "50.00 ± 0.00", "95.00 ± 0.00",
-                                                                       "60.00 ± 0.00", "3 / 3"]  # fmt: skip
+    assert md_row(text, "shapes 9", "CWM / PLSM", "eval", "1")[4:9] == [
+        "80.00 ± 5.77",
+        "50.00 ± 0.00",
+        "95.00 ± 0.00",
+        "60.00 ± 0.00",
+        "3 / 3",
+    ]
     # H=10: PLSM 0.6, 0.5, 0.4 -> 50.00 +- 5.77; baseline 0.1, 0.2, 0.3 -> 20.00 +- 5.77
     assert md_row(text, "shapes 9", "CWM / PLSM", "eval", "10")[4:6] == ["50.00 ± 5.77", "20.00 ± 5.77"]
     assert md_row(text, "shapes 9", "CWM / PLSM", "eval_noise_0_1", "1")[4:6] == ["50.00 ± 0.00", "—"]
@@ -90,12 +131,29 @@ def test_cwm_tables_by_hand(tmp_path):
 def test_dmc_tables_and_curves_by_hand(tmp_path):
     for seed, ret in enumerate([100.0, 200.0, 300.0], 1):
         curve = [[0, 0.0], [500, ret / 2], [1000, ret]]
-        write_run(tmp_path, "tdmpc_plsm.py", "acrobot-swingup", seed, True, global_step=1000, eval_return_mean=ret,
-                  eval_curve=curve)  # fmt: skip
-        write_run(tmp_path, "tdmpc_plsm.py", "acrobot-swingup", seed, False, global_step=1000, eval_return_mean=50.0,
-                  eval_curve=[[0, 0.0], [1000, 50.0]])  # fmt: skip
-        write_run(tmp_path, "repo_plsm.py", "hopper-stand", seed, True, global_step=2000, eval_return_mean=10.0 * seed,
-                  eval_curve=[[1000, 1.0], [2000, 10.0 * seed]])  # fmt: skip
+        write_run(
+            tmp_path, "tdmpc_plsm.py", "acrobot-swingup", seed, True, global_step=1000, eval_return_mean=ret, eval_curve=curve
+        )
+        write_run(
+            tmp_path,
+            "tdmpc_plsm.py",
+            "acrobot-swingup",
+            seed,
+            False,
+            global_step=1000,
+            eval_return_mean=50.0,
+            eval_curve=[[0, 0.0], [1000, 50.0]],
+        )
+        write_run(
+            tmp_path,
+            "repo_plsm.py",
+            "hopper-stand",
+            seed,
+            True,
+            global_step=2000,
+            eval_return_mean=10.0 * seed,
+            eval_curve=[[1000, 1.0], [2000, 10.0 * seed]],
+        )
     out = A.main(A.Args(runs_dir=(str(tmp_path),), output_dir=str(tmp_path / "out")))
     text = (out / "results.md").read_text()
     # 100, 200, 300: mean 200, 95% CI half-width t(0.975, 2) * 100 / sqrt(3) = 248.4; the paper's reference beside it
@@ -138,8 +196,15 @@ def test_atari_hns_table_by_hand(tmp_path):
     out = A.main(A.Args(runs_dir=(str(tmp_path),), output_dir=str(tmp_path / "out"), rliable=False))
     text = (out / "results.md").read_text()
     # Pong: PLSM 1, 3 -> 2.0 +- 1.0, HNS (2 + 20.7) / 35.3 = 0.643 +- 1 / 35.3 = 0.028; SPR -10.7 -> 10 / 35.3 = 0.283
-    assert md_row(text, "Pong")[1:8] == ["-20.7", "14.6", "-10.7 ± 0.0", "2.0 ± 1.0", "0.283 ± 0.000", "0.643 ± 0.028",
-                                         "2 / 2"]  # fmt: skip
+    assert md_row(text, "Pong")[1:8] == [
+        "-20.7",
+        "14.6",
+        "-10.7 ± 0.0",
+        "2.0 ± 1.0",
+        "0.283 ± 0.000",
+        "0.643 ± 0.028",
+        "2 / 2",
+    ]
     # Breakout: PLSM 16.7 -> (16.7 - 1.7) / 28.8 = 0.521 +- 1 / 28.8 = 0.035; SPR 8.9 -> 7.2 / 28.8 = 0.250
     assert md_row(text, "Breakout")[3:7] == ["8.9 ± 0.0", "16.7 ± 1.0", "0.250 ± 0.000", "0.521 ± 0.035"]
     # the paper's columns: Pong SPR -5.4, SPR+PLSM 1.1 -> HNS 15.3 / 35.3 = 0.433 and 21.8 / 35.3 = 0.618
@@ -236,9 +301,15 @@ def test_tiny_sweep_end_to_end(tmp_path, data_dir, monkeypatch):
     """A real 2-run sweep of cwm_plsm.py (a few seconds each), a re-launch that skips both, and the aggregate table."""
     monkeypatch.setenv("PLSM_DATA_DIR", str(data_dir))
     monkeypatch.setenv("OMP_NUM_THREADS", "1")
-    args = S.Args(script="cwm_plsm.py", env_ids=["shapes"], num_seeds=1, run_root=str(tmp_path / "runs"), name="e2e",
-                  extra_flags="--epochs 2 --batch-size 64 --hidden-dim 64 --eval-episodes 40 --train-episodes 4 "
-                  "--encoder small --no-cuda")  # fmt: skip
+    args = S.Args(
+        script="cwm_plsm.py",
+        env_ids=["shapes"],
+        num_seeds=1,
+        run_root=str(tmp_path / "runs"),
+        name="e2e",
+        extra_flags="--epochs 2 --batch-size 64 --hidden-dim 64 --eval-episodes 40 --train-episodes 4 "
+        "--encoder small --no-cuda",
+    )
     assert S.main(args) == 0
     assert all(S.status(r) == "done" for r in S.expand(args)) and S.main(args) == 0
     out = A.main(A.Args(runs_dir=(str(tmp_path / "runs" / "e2e"),)))

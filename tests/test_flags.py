@@ -104,8 +104,13 @@ def test_docs_list_every_range(script):
 def test_the_command_line_prints_one_line(script):
     """From the shell, a negative seed and a NaN learning rate end in one line that names both, without a traceback."""
     learning_rate = "--" + next(n for n in ("learning_rate", "model_lr") if n in SCRIPTS[script].BOUNDS).replace("_", "-")
-    proc = subprocess.run([sys.executable, str(ROOT / script), "--seed", "-1", learning_rate, "nan"], cwd=ROOT,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / script), "--seed", "-1", learning_rate, "nan"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     assert last.startswith(f"{script}: error:") and "--seed" in last and learning_rate in last, proc.stderr

@@ -43,8 +43,18 @@ def calls(log: Path) -> list[str]:
 
 
 def test_presets_expand_to_the_papers_grids():
-    sizes = {"atari100k": 26 * 5 * 2, "dmc-tdmpc": 5 * 5 * 2, "distracting": 5 * 5 * 2, "cwm": 6 * 5 * 2, "cwm-slots": 10,
-             "tiny": 4, "tiny-tdmpc": 4, "dmc-tdmpc2": 5 * 3 * 2, "walker-tdmpc2": 2, "tiny-tdmpc2": 4}  # fmt: skip
+    sizes = {
+        "atari100k": 26 * 5 * 2,
+        "dmc-tdmpc": 5 * 5 * 2,
+        "distracting": 5 * 5 * 2,
+        "cwm": 6 * 5 * 2,
+        "cwm-slots": 10,
+        "tiny": 4,
+        "tiny-tdmpc": 4,
+        "dmc-tdmpc2": 5 * 3 * 2,
+        "walker-tdmpc2": 2,
+        "tiny-tdmpc2": 4,
+    }
     assert set(sizes) == set(S.PRESETS)
     for name, size in sizes.items():
         runs = S.expand(S.Args(preset=name))
@@ -66,8 +76,13 @@ def test_every_preset_command_parses_with_its_script_and_gets_the_papers_beta():
     import tdmpc2_plsm
     import tdmpc_plsm
 
-    modules = {"cwm_plsm.py": cwm_plsm, "tdmpc_plsm.py": tdmpc_plsm, "spr_plsm.py": spr_plsm, "repo_plsm.py": repo_plsm,
-               "tdmpc2_plsm.py": tdmpc2_plsm}  # fmt: skip
+    modules = {
+        "cwm_plsm.py": cwm_plsm,
+        "tdmpc_plsm.py": tdmpc_plsm,
+        "spr_plsm.py": spr_plsm,
+        "repo_plsm.py": repo_plsm,
+        "tdmpc2_plsm.py": tdmpc2_plsm,
+    }
     paper_beta = {"cwm_plsm.py": 0.1, "spr_plsm.py": 5.0, "repo_plsm.py": 1e-7, "tdmpc_plsm.py": 0.1, "tdmpc2_plsm.py": 0.1}
     for name in S.PRESETS:
         for run in S.expand(S.Args(preset=name)):
@@ -83,8 +98,15 @@ def test_every_preset_command_parses_with_its_script_and_gets_the_papers_beta():
 
 
 def test_command_strings_and_run_dirs():
-    args = S.Args(script="tdmpc_plsm.py", env_ids=["walker-walk", "cheetah-run"], num_seeds=2, start_seed=3,
-                  extra_flags="--total-timesteps 1000 --exp-name 'a b'", checkpoint_freq=500, python="python")  # fmt: skip
+    args = S.Args(
+        script="tdmpc_plsm.py",
+        env_ids=["walker-walk", "cheetah-run"],
+        num_seeds=2,
+        start_seed=3,
+        extra_flags="--total-timesteps 1000 --exp-name 'a b'",
+        checkpoint_freq=500,
+        python="python",
+    )
     runs = S.expand(args)
     assert [r.command for r in runs][:3] == [
         "python tdmpc_plsm.py --env walker-walk --seed 3 --plsm --total-timesteps 1000 --exp-name 'a b' --checkpoint-freq "
@@ -95,9 +117,12 @@ def test_command_strings_and_run_dirs():
         "--checkpoint-freq 500 --run-dir runs/sweeps/tdmpc_plsm/tdmpc_plsm/walker-walk__baseline__3",
     ]
     assert [(r.env, r.variant, r.seed) for r in runs][3:] == [
-        ("walker-walk", "baseline", 4), ("cheetah-run", "plsm", 3), ("cheetah-run", "plsm", 4),
-        ("cheetah-run", "baseline", 3), ("cheetah-run", "baseline", 4),
-    ]  # fmt: skip
+        ("walker-walk", "baseline", 4),
+        ("cheetah-run", "plsm", 3),
+        ("cheetah-run", "plsm", 4),
+        ("cheetah-run", "baseline", 3),
+        ("cheetah-run", "baseline", 4),
+    ]
     # a preset's parts can be overridden; --name names the folder
     runs = S.expand(S.Args(preset="atari100k", env_ids=["Pong"], num_seeds=1, variants=["baseline"], name="pong-only"))
     assert [r.run_dir for r in runs] == ["runs/sweeps/pong-only/spr_plsm/Pong__baseline__1"]
@@ -144,8 +169,14 @@ def test_status_skip_resume_and_stale_folders(tmp_path, capsys):
 
 def test_local_pool_runs_skips_and_resumes(tmp_path, fake_python, capsys):
     python, log = fake_python
-    args = S.Args(script="cwm_plsm.py", env_ids=["shapes", "cubes"], num_seeds=2, run_root=str(tmp_path / "runs"),
-                  python=str(python), workers=2)  # fmt: skip
+    args = S.Args(
+        script="cwm_plsm.py",
+        env_ids=["shapes", "cubes"],
+        num_seeds=2,
+        run_root=str(tmp_path / "runs"),
+        python=str(python),
+        workers=2,
+    )
     runs = S.expand(args)
     Path(runs[1].run_dir).mkdir(parents=True)
     Path(runs[1].run_dir, "checkpoint.pt").write_text("")
@@ -161,9 +192,17 @@ def test_local_pool_runs_skips_and_resumes(tmp_path, fake_python, capsys):
 
 def test_slurm_array_script(tmp_path, fake_python):
     python, log = fake_python
-    args = S.Args(preset="tiny", num_seeds=3, run_root=str(tmp_path / "runs"), python=str(python), slurm=True,
-                  slurm_max_parallel=2, slurm_partition="gpu", slurm_setup="export PLSM_SWEEP_TEST=1; true",
-                  slurm_extra=["--account=abc", "qos=normal"])  # fmt: skip
+    args = S.Args(
+        preset="tiny",
+        num_seeds=3,
+        run_root=str(tmp_path / "runs"),
+        python=str(python),
+        slurm=True,
+        slurm_max_parallel=2,
+        slurm_partition="gpu",
+        slurm_setup="export PLSM_SWEEP_TEST=1; true",
+        slurm_extra=["--account=abc", "qos=normal"],
+    )
     runs = S.expand(args)
     assert S.main(args) == 0
     path = tmp_path / "runs" / "tiny" / "slurm" / "sweep.sbatch"
