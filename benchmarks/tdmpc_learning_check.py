@@ -78,8 +78,7 @@ if __name__ == "__main__":
             ax.plot(*zip(*curve), marker="o", label=f"{label}, 1 seed")
     if ref:
         last = max(max(steps, default=0), 100_000)
-        ax.plot(*zip(*[(s, r) for s, r in ref.items() if s <= last]), marker="s", ls="--", color="gray",
-                label=ref_label)  # fmt: skip
+        ax.plot(*zip(*[(s, r) for s, r in ref.items() if s <= last]), marker="s", ls="--", color="gray", label=ref_label)
     ax.set(xlabel="env steps", ylabel="eval return", title=env)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), fontsize="small")  # below the axes: no curve hides

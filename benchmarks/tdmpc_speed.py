@@ -1,18 +1,23 @@
-"""Speed of tdmpc_plsm.py's plan() and update() at the default acrobot-swingup config; prints figures, asserts nothing.
+"""Speed of tdmpc_plsm.py's plan() and update() against the reference layout as the reference runs it; prints figures,
+asserts nothing.
 
-    python benchmarks/tdmpc_speed.py                    # CPU (or the GPU, when there is one): fp32, --bf16, reference
-    python benchmarks/tdmpc_speed.py --compile          # also the torch.compile'd forward passes
+    python benchmarks/tdmpc_speed.py --threads 1 2 --pairs 25     # acrobot-swingup's default config, fp32, CPU
     python benchmarks/tdmpc_speed.py --env humanoid-walk
-    python benchmarks/tdmpc_speed.py --no-bf16          # fp32 and reference only (a CPU without bfloat16 units)
-    python benchmarks/tdmpc_speed.py --end-to-end       # a short run: 500 seeding updates, then 100 planned steps
+    python benchmarks/tdmpc_speed.py --bf16 --compile             # also this script's --bf16 / torch.compile'd rows
+    python benchmarks/tdmpc_speed.py --end-to-end                 # a short run: 500 seeding updates, 100 planned steps
+    python benchmarks/tdmpc_speed.py --checkpoint                 # checkpoint.pt's size and write time, 1M-step buffer
 
-For --plsm and --no-plsm it prints the median wall time of one plan() (full horizon 5, 512 samples + 25 policy
-trajectories, 6 iterations) and one update() (batch 512, horizon 5), the env steps/s they imply after seeding
-(action repeat / (plan + update)), and the achieved FLOP/s, counted from the layer shapes, next to the fp32 and the
-bf16 matmul peaks measured in the same run (each figure against its own precision's peak). The variants run
-interleaved (A, B, C, A, B, C, ...) on the same weights, and every ratio is taken within this run: `bf16` is
-`--bf16`; `reference` re-states the reference's step-by-step structure (separate MLPs, one Q at a time, TD targets
-per step, unfused Adam), and the script checks that it computes the same loss.
+`Reference` below restates nicklashansen/tdmpc (f4d85ec) `src/algorithm/tdmpc.py` and `helper.py` as they run: TOLD's
+separate nn.Sequential MLPs (enc, mlp, q, orthogonal_init, the zeroed last layers), `TDMPC.plan` step by step (the
+policy rollout, the CEM loop, the elite drawn on the host with np.random.choice), `TDMPC.update` step by step (per step
+the online Q, the next latent and, under no_grad, the target latent and the TD target; the 1/H gradient hook;
+`update_pi` with track_q_grad) and its optimisers, `torch.optim.Adam(..., lr)` with its defaults. --plsm adds PLSM as the
+reference fixture tests/data/tdmpc_v1_plsm_update.pt builds it on the reference (`_query`, z' = z + d(h, a), beta ||h||^2).
+
+Both get the same weights (this script's TOLD has the reference's parameter names) and the same fixed replay batch
+(replay sampling is left out: the reference copies every priority to the host). For each --threads count the four
+calls take turns, reference plan, this plan, reference update, this update, for --pairs rounds after 2 warm-up rounds;
+it prints the medians, the ratio reference / this (above 1: this script is faster) and how many pairs this script won.
 """
 
 import argparse
@@ -24,97 +29,326 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import torch
+import torch.nn as nn
 import torch.nn.functional as F
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from timing import checkpoint_write_figures, interleaved, matmul_peaks, medians, timed  # noqa: E402
+from timing import checkpoint_write_figures, timed  # noqa: E402
 
 import tdmpc_plsm as T  # noqa: E402
 
 
-def mlp_flops(*dims: int) -> int:
-    """Multiply-adds x 2 of one row through Linear layers of these sizes."""
-    return 2 * sum(a * b for a, b in zip(dims, dims[1:]))
+# ---- the reference, restated: tdmpc's helper.py ----
+def ref_enc(obs_dim, enc_dim, latent_dim):
+    return nn.Sequential(nn.Linear(obs_dim, enc_dim), nn.ELU(), nn.Linear(enc_dim, latent_dim))
 
 
-def count_flops(args: T.Args, obs_dim: int, act_dim: int) -> tuple[float, float]:
-    """(plan, update) FLOPs from the layer shapes; backward = 2 x forward where weights get gradients, 1 x where only
-    the input does (the frozen Q in the policy loss)."""
-    L, M, H, B = args.latent_dim, args.mlp_dim, args.horizon, args.batch_size
-    mlp3 = lambda i, o: mlp_flops(i, M, M, o)  # noqa: E731
-    enc = mlp_flops(obs_dim, args.enc_dim, L)
-    nxt = mlp3(L + act_dim, L) + mlp3(L + act_dim, 1) + (mlp3(L + act_dim, L) if args.plsm else 0)
-    q2, pi = 2 * mlp3(L + act_dim, 1), mlp3(L, act_dim)
-    num_pi = int(args.mixture_coef * args.num_samples)
-    N = args.num_samples + num_pi
-    plan = H * num_pi * (pi + nxt) + args.iterations * N * (H * nxt + pi + q2)
-    model_fwd = B * enc + H * B * (nxt + q2)  # the graph that gets gradients
-    no_grad = 2 * H * B * enc + H * B * (pi + q2)  # target encoder, TD targets
-    pi_fwd = (H + 1) * B * (pi + q2)
-    update = 3 * model_fwd + no_grad + pi_fwd + (H + 1) * B * (2 * pi + q2)
-    return plan, update
+ELU = nn.ELU()  # helper.py's act_fn=nn.ELU() default, one module shared by every MLP
+
+
+def ref_mlp(in_dim, mlp_dim, out_dim, act_fn=ELU):
+    return nn.Sequential(nn.Linear(in_dim, mlp_dim), act_fn, nn.Linear(mlp_dim, mlp_dim), act_fn, nn.Linear(mlp_dim, out_dim))
+
+
+def ref_q(in_dim, mlp_dim, act_fn=ELU):
+    return nn.Sequential(
+        nn.Linear(in_dim, mlp_dim),
+        nn.LayerNorm(mlp_dim),
+        nn.Tanh(),
+        nn.Linear(mlp_dim, mlp_dim),
+        act_fn,
+        nn.Linear(mlp_dim, 1),
+    )
+
+
+def ref_orthogonal_init(m):
+    if isinstance(m, nn.Linear):
+        nn.init.orthogonal_(m.weight.data)
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)
+
+
+def ref_truncated_normal_sample(mu, std, clip=0.3, low=-1.0, high=1.0, eps=1e-6):
+    """helper.TruncatedNormal(mu, std).sample(clip): the noise clipped, the action clamped with a straight-through grad"""
+    noise = torch.clamp(torch.randn_like(mu) * std, -clip, clip)
+    x = mu + noise
+    return x - x.detach() + torch.clamp(x, low + eps, high - eps).detach()
+
+
+# ---- tdmpc.py ----
+class RefTOLD(nn.Module):
+    def __init__(self, obs_dim, act_dim, args: T.Args):
+        super().__init__()
+        L, M, self.plsm = args.latent_dim, args.mlp_dim, args.plsm
+        self._encoder = ref_enc(obs_dim, args.enc_dim, L)
+        if args.plsm:  # as the reference fixture's PLSM
+            self._query = ref_mlp(L + act_dim, M, L)
+        self._dynamics = ref_mlp(L + act_dim, M, L)
+        self._reward = ref_mlp(L + act_dim, M, 1)
+        self._pi = ref_mlp(L, M, act_dim)
+        self._Q1, self._Q2 = ref_q(L + act_dim, M), ref_q(L + act_dim, M)
+        self.apply(ref_orthogonal_init)
+        for m in [self._reward, self._Q1, self._Q2]:
+            m[-1].weight.data.fill_(0)
+            m[-1].bias.data.fill_(0)
+
+    def track_q_grad(self, enable=True):
+        for m in [self._Q1, self._Q2]:
+            for p in m.parameters():
+                p.requires_grad_(enable)
+
+    def h(self, obs):
+        return self._encoder(obs)
+
+    def next(self, z, a):
+        x = torch.cat([z, a], dim=-1)
+        if not self.plsm:
+            return self._dynamics(x), self._reward(x), None
+        h = self._query(x)
+        return z + self._dynamics(torch.cat([h, a], dim=-1)), self._reward(x), h
+
+    def pi(self, z, std=0):
+        mu = torch.tanh(self._pi(z))
+        if std > 0:
+            return ref_truncated_normal_sample(mu, torch.ones_like(mu) * std)
+        return mu
+
+    def Q(self, z, a):
+        x = torch.cat([z, a], dim=-1)
+        return self._Q1(x), self._Q2(x)
 
 
 class Reference:
-    """tdmpc's TOLD and update, step by step, on the weights of a T.TOLD (for timing; plan as T.plan's structure)."""
+    """tdmpc.py's TDMPC: plan, estimate_value, update, update_pi, _td_target, as the reference runs them"""
 
-    def __init__(self, model: T.TOLD):
-        self.m = model
+    def __init__(self, obs_dim, act_dim, args: T.Args):
+        self.cfg, self.act_dim, self.std = args, act_dim, 0.05
+        self.model = RefTOLD(obs_dim, act_dim, args)
+        self.model_target = copy.deepcopy(self.model)
+        self.optim = torch.optim.Adam(self.model.parameters(), lr=args.learning_rate)
+        self.pi_optim = torch.optim.Adam(self.model._pi.parameters(), lr=args.learning_rate)
+        self.model.eval()
+        self.model_target.eval()
 
-    def _mlp(self, x, heads: T.Heads, g: int):
-        H = heads.hidden
-        y = x @ heads.w1[:, g * H : (g + 1) * H] + heads.b1[g * H : (g + 1) * H]
-        y = torch.tanh(F.layer_norm(y, (H,)) * heads.ln_weight[g] + heads.ln_bias[g]) if heads.ln_tanh else F.elu(y)
-        return F.elu(y @ heads.w2[g] + heads.b2[g]) @ heads.w3[g] + heads.b3[g]
+    @torch.no_grad()
+    def estimate_value(self, z, actions, horizon):
+        G, discount = 0, 1
+        for t in range(horizon):
+            z, reward, _ = self.model.next(z, actions[t])
+            G += discount * reward
+            discount *= self.cfg.discount
+        G += discount * torch.min(*self.model.Q(z, self.model.pi(z, self.cfg.min_std)))
+        return G
 
-    def next(self, z, a):
-        x = torch.cat([z, a], -1)
-        out, reward = self._mlp(x, self.m._next, 0), self._mlp(x, self.m._next, 1)
-        if not self.m.plsm:
-            return out, reward, None
-        return z + self.m._dynamics(torch.cat([out, a], -1)), reward, out
+    @torch.no_grad()
+    def plan(self, obs, eval_mode=False, t0=True):
+        cfg = self.cfg
+        obs = torch.tensor(obs, dtype=torch.float32).unsqueeze(0)
+        horizon = cfg.horizon  # at full horizon (step past the schedule)
+        num_pi_trajs = int(cfg.mixture_coef * cfg.num_samples)
+        if num_pi_trajs > 0:
+            pi_actions = torch.empty(horizon, num_pi_trajs, self.act_dim)
+            z = self.model.h(obs).repeat(num_pi_trajs, 1)
+            for t in range(horizon):
+                pi_actions[t] = self.model.pi(z, cfg.min_std)
+                z, _, _ = self.model.next(z, pi_actions[t])
+        z = self.model.h(obs).repeat(cfg.num_samples + num_pi_trajs, 1)
+        mean = torch.zeros(horizon, self.act_dim)
+        std = 2 * torch.ones(horizon, self.act_dim)
+        if not t0 and hasattr(self, "_prev_mean"):
+            mean[:-1] = self._prev_mean[1:]
+        for _ in range(cfg.iterations):
+            actions = torch.clamp(
+                mean.unsqueeze(1) + std.unsqueeze(1) * torch.randn(horizon, cfg.num_samples, self.act_dim, device=std.device),
+                -1,
+                1,
+            )
+            if num_pi_trajs > 0:
+                actions = torch.cat([actions, pi_actions], dim=1)
+            value = self.estimate_value(z, actions, horizon).nan_to_num_(0)
+            elite_idxs = torch.topk(value.squeeze(1), cfg.num_elites, dim=0).indices
+            elite_value, elite_actions = value[elite_idxs], actions[:, elite_idxs]
+            max_value = elite_value.max(0)[0]
+            score = torch.exp(cfg.temperature * (elite_value - max_value))
+            score /= score.sum(0)
+            _mean = torch.sum(score.unsqueeze(0) * elite_actions, dim=1) / (score.sum(0) + 1e-9)
+            _std = torch.sqrt(
+                torch.sum(score.unsqueeze(0) * (elite_actions - _mean.unsqueeze(1)) ** 2, dim=1) / (score.sum(0) + 1e-9)
+            )
+            _std = _std.clamp_(self.std, 2)
+            mean, std = cfg.momentum * mean + (1 - cfg.momentum) * _mean, _std
+        score = score.squeeze(1).cpu().numpy()
+        actions = elite_actions[:, np.random.choice(np.arange(score.shape[0]), p=score)]
+        self._prev_mean = mean
+        mean, std = actions[0], _std[0]
+        a = mean
+        if not eval_mode:
+            a += std * torch.randn(self.act_dim, device=std.device)
+        return a
 
-    def Q(self, z, a):
-        x = torch.cat([z, a], -1)
-        return self._mlp(x, self.m._Q, 0), self._mlp(x, self.m._Q, 1)
+    def update_pi(self, zs):
+        self.pi_optim.zero_grad(set_to_none=True)
+        self.model.track_q_grad(False)
+        pi_loss = 0
+        for t, z in enumerate(zs):
+            a = self.model.pi(z, self.cfg.min_std)
+            Q = torch.min(*self.model.Q(z, a))
+            pi_loss += -Q.mean() * (self.cfg.rho**t)
+        pi_loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model._pi.parameters(), self.cfg.grad_clip_norm, error_if_nonfinite=False)
+        self.pi_optim.step()
+        self.model.track_q_grad(True)
+        return pi_loss.item()
+
+    @torch.no_grad()
+    def _td_target(self, next_obs, reward):
+        next_z = self.model.h(next_obs)
+        return reward + self.cfg.discount * torch.min(*self.model_target.Q(next_z, self.model.pi(next_z, self.cfg.min_std)))
+
+    def losses(self, batch):
+        """the loss part of TDMPC.update: (weighted loss, priorities, zs, the terms it logs)"""
+        cfg = self.cfg
+        obs, next_obses, action, reward, idxs, weights = batch
+        z = self.model.h(obs)
+        zs = [z.detach()]
+        consistency_loss, reward_loss, value_loss, priority_loss, plsm_loss = 0, 0, 0, 0, 0
+        for t in range(cfg.horizon):
+            Q1, Q2 = self.model.Q(z, action[t])
+            z, reward_pred, hq = self.model.next(z, action[t])
+            with torch.no_grad():
+                next_obs = next_obses[t]
+                next_z = self.model_target.h(next_obs)
+                td_target = self._td_target(next_obs, reward[t])
+            zs.append(z.detach())
+            rho = cfg.rho**t
+            consistency_loss += rho * torch.mean(F.mse_loss(z, next_z, reduction="none"), dim=1, keepdim=True)
+            reward_loss += rho * F.mse_loss(reward_pred, reward[t], reduction="none")
+            value_loss += rho * (F.mse_loss(Q1, td_target, reduction="none") + F.mse_loss(Q2, td_target, reduction="none"))
+            priority_loss += rho * (F.l1_loss(Q1, td_target, reduction="none") + F.l1_loss(Q2, td_target, reduction="none"))
+            if hq is not None:
+                plsm_loss += rho * hq.pow(2).sum(-1, keepdim=True)
+        total_loss = (
+            cfg.consistency_coef * consistency_loss.clamp(max=1e4)
+            + cfg.reward_coef * reward_loss.clamp(max=1e4)
+            + cfg.value_coef * value_loss.clamp(max=1e4)
+        )
+        if cfg.plsm:
+            total_loss = total_loss + cfg.beta * plsm_loss.clamp(max=1e4)
+        terms = {"consistency_loss": consistency_loss, "reward_loss": reward_loss, "value_loss": value_loss}
+        return (total_loss.squeeze(1) * weights).mean(), priority_loss, zs, {**terms, "total_loss": total_loss}
+
+    def update(self, replay_buffer, step):
+        batch = replay_buffer.sample()
+        self.optim.zero_grad(set_to_none=True)
+        self.model.train()
+        weighted_loss, priority_loss, zs, terms = self.losses(batch)
+        weighted_loss.register_hook(lambda grad: grad * (1 / self.cfg.horizon))
+        weighted_loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip_norm, error_if_nonfinite=False)
+        self.optim.step()
+        replay_buffer.update_priorities(batch[4], priority_loss.clamp(max=1e4).detach())
+        pi_loss = self.update_pi(zs)
+        if step % self.cfg.update_freq == 0:
+            with torch.no_grad():
+                for p, p_target in zip(self.model.parameters(), self.model_target.parameters()):
+                    p_target.data.lerp_(p.data, self.cfg.tau)
+        self.model.eval()
+        logged = {k: float(v.mean().item()) for k, v in terms.items()}  # its return dict: one host sync per term
+        return {
+            **logged,
+            "pi_loss": pi_loss,
+            "weighted_loss": float(weighted_loss.mean().item()),
+            "grad_norm": float(grad_norm),
+        }
 
 
-def reference_value(model, z, actions, args):
-    ref, G, discount = Reference(model), 0, 1
-    for t in range(len(actions)):
-        z, reward, _ = ref.next(z, actions[t])
-        G = G + discount * reward[:, 0]
-        discount *= args.discount
-    return G + discount * torch.min(*ref.Q(z, model.pi(z, args.min_std)))[:, 0]
+class FixedBatch:
+    """one replay batch for every update of both (sample() takes the reference's no-argument form too)"""
+
+    def __init__(self, batch):
+        self.batch = batch
+
+    def sample(self, batch_size=None):
+        return self.batch
+
+    def update_priorities(self, idxs, priorities):
+        pass
 
 
-def reference_loss(model, target, batch, args):
-    """tdmpc's loop: per step, the online Q, the next latent, and under no_grad the target latent and the TD target."""
-    obs, next_obs, action, reward, _, weights = batch
-    ref, tref = Reference(model), Reference(target)
-    z = model.h(obs)
-    zs, cons, rew, val, prio, reg = [z.detach()], 0, 0, 0, 0, 0
-    for t in range(args.horizon):
-        q1, q2 = ref.Q(z, action[t])
-        z, r, h = ref.next(z, action[t])
-        with torch.no_grad():
-            next_z = target.h(next_obs[t])
-            zo = model.h(next_obs[t])
-            td = reward[t] + args.discount * torch.min(*tref.Q(zo, model.pi(zo, args.min_std)))
-        zs.append(z.detach())
-        rho = args.rho**t
-        cons = cons + rho * (z - next_z).pow(2).mean(1, keepdim=True)
-        rew = rew + rho * (r - reward[t]).pow(2)
-        val = val + rho * ((q1 - td).pow(2) + (q2 - td).pow(2))
-        prio = prio + rho * ((q1 - td).abs() + (q2 - td).abs())
-        if h is not None:
-            reg = reg + rho * h.pow(2).sum(-1, keepdim=True)
-    total = args.consistency_coef * cons.clamp(max=1e4) + args.reward_coef * rew.clamp(max=1e4)
-    total = total + args.value_coef * val.clamp(max=1e4) + (args.beta * reg.clamp(max=1e4) if args.plsm else 0)
-    stats = {"consistency_loss": cons.detach().mean()}
-    return (total[:, 0] * weights).mean(), prio.detach(), stats, torch.stack(zs), {}  # as model_loss: no per-sample terms
+def compare(cli, env, threads: int) -> None:
+    torch.set_num_threads(threads)
+    for plsm in (False, True):
+        compare_one(cli, env, threads, plsm)
+
+
+def compare_one(cli, env, threads: int, plsm: bool) -> None:
+    args = T.resolve_defaults(T.Args(env=cli.env, plsm=plsm))
+    torch.manual_seed(0)
+    ours = T.TOLD(env.obs_dim, env.action_dim, args)
+    ref = Reference(env.obs_dim, env.action_dim, args)
+    ref.model.load_state_dict(ours.state_dict())  # the same weights, under the same names
+    ref.model_target.load_state_dict(ours.state_dict())
+    target = copy.deepcopy(ours).requires_grad_(False)
+    optim, pi_optim = T.make_optimizers(ours, args)
+    ep_len = 1000 // args.action_repeat
+    buf = T.ReplayBuffer(4, ep_len, env.obs_dim, env.action_dim, args.horizon, 0.6, 0.4, "cpu")
+    g = torch.Generator().manual_seed(1)
+    for _ in range(4):
+        buf.add(
+            torch.randn(ep_len + 1, env.obs_dim, generator=g),
+            torch.rand(ep_len, env.action_dim, generator=g) * 2 - 1,
+            torch.rand(ep_len, generator=g),
+        )
+    batch = FixedBatch(buf.sample(args.batch_size))
+    torch.manual_seed(2)
+    ref_loss = ref.losses(batch.batch)[0].item()
+    torch.manual_seed(2)
+    our_loss = T.model_loss(ours, target, batch.batch, args)[0].item()
+    obs = batch.batch[0][0].numpy()
+    calls = {
+        "reference plan": lambda: ref.plan(obs, t0=True),
+        "this plan": lambda: T.plan(ours, torch.as_tensor(obs), None, args.horizon, 0.05, args, True),
+        "reference update": lambda: ref.update(batch, 1),
+        "this update": lambda: T.update(ours, target, optim, pi_optim, batch, args, 1),
+    }
+    if cli.bf16:
+        bf = replace(args, bf16=True)
+        calls["this plan --bf16"] = lambda: T.plan(ours, torch.as_tensor(obs), None, bf.horizon, 0.05, bf, True)
+        calls["this update --bf16"] = lambda: T.update(ours, target, optim, pi_optim, batch, bf, 1)
+    if cli.compile:
+        value_fn, loss_fn = torch.compile(T.estimate_value), torch.compile(T.model_loss)
+        calls["this plan --compile"] = lambda: T.plan(
+            ours, torch.as_tensor(obs), None, args.horizon, 0.05, args, True, value_fn
+        )
+        calls["this update --compile"] = lambda: T.update(ours, target, optim, pi_optim, batch, args, 1, loss_fn)
+    times = {name: [] for name in calls}
+    for i in range(2 + cli.pairs):
+        for name, fn in calls.items():
+            t = timed(fn, torch.device("cpu"))
+            if i >= 2:
+                times[name].append(t)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    model = "tdmpc-plsm" if plsm else "tdmpc"
+    print(
+        f"\n{model}, {cli.env}, {threads} thread(s), {cli.pairs} pairs; same weights, same batch: loss reference "
+        f"{ref_loss:.6f}, this script {our_loss:.6f}"
+    )
+    print("| call | reference ms | this script ms | reference / this | pairs this script won |")
+    print("|---|---|---|---|---|")
+    for what in ("plan", "update"):
+        r, o = times[f"reference {what}"], times[f"this {what}"]
+        won = sum(a > b for a, b in zip(r, o))
+        print(
+            f"| {what} | {1e3 * med[f'reference {what}']:.1f} | {1e3 * med[f'this {what}']:.1f} | "
+            f"{med[f'reference {what}'] / med[f'this {what}']:.2f}x | {won}/{len(r)} |"
+        )
+    for name in calls:
+        if "--" in name:
+            ref_name = name.split(" --")[0].replace("this", "reference")
+            print(f"| {name} | | {1e3 * med[name]:.1f} | {med[ref_name] / med[name]:.2f}x | |")
 
 
 def end_to_end(cli, env, device) -> None:
@@ -139,8 +373,16 @@ def end_to_end(cli, env, device) -> None:
                 o, r, _ = run_env.step(action.cpu().numpy())
                 obs.append(torch.as_tensor(o, device=device)), acts.append(action), rews.append(r)
             buf.add(torch.stack(obs), torch.stack(acts), torch.tensor(rews, device=device))
-        runs[bf16] = {"args": args, "env": run_env, "model": model, "target": target, "optims": (optim, pi_optim),
-                      "buf": buf, "obs": torch.as_tensor(run_env.reset(), device=device), "mean": None}  # fmt: skip
+        runs[bf16] = {
+            "args": args,
+            "env": run_env,
+            "model": model,
+            "target": target,
+            "optims": (optim, pi_optim),
+            "buf": buf,
+            "obs": torch.as_tensor(run_env.reset(), device=device),
+            "mean": None,
+        }
 
     def updates(run, k):
         for _ in range(k):
@@ -182,86 +424,36 @@ def checkpoint_figures(env_name: str) -> None:
     for _ in range(episodes):
         buf.add(torch.randn(ep_len + 1, env.obs_dim), torch.rand(ep_len, env.action_dim), torch.rand(ep_len))
     T.update(model, target, optim, pi_optim, buf, args, 0)  # so that Adam has its moments
-    state = {"args": vars(args), "model": model.state_dict(), "target": target.state_dict(), "optim": optim.state_dict(),
-             "pi_optim": pi_optim.state_dict(), "buffer": buf.state_dict(), "rng": T.rng_state((env,))}  # fmt: skip
+    state = {
+        "args": vars(args),
+        "model": model.state_dict(),
+        "target": target.state_dict(),
+        "optim": optim.state_dict(),
+        "pi_optim": pi_optim.state_dict(),
+        "buffer": buf.state_dict(),
+        "rng": T.rng_state((env,)),
+    }
     checkpoint_write_figures(T.save_checkpoint, state, env_name, episodes)
 
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="acrobot-swingup")
-    p.add_argument("--repeats", type=int, default=20, help="timed repetitions per variant (medians), after 2 warm-ups")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time at, in turn")
+    p.add_argument("--pairs", type=int, default=25, help="timed rounds (medians), after 2 warm-up rounds")
+    p.add_argument("--bf16", action="store_true", help="also time this script's --bf16 (slow where bfloat16 is emulated)")
+    p.add_argument("--compile", action="store_true", help="also time this script's torch.compile'd forward passes")
     p.add_argument("--end-to-end", action="store_true", help="time a short run (500 seeding updates, 100 planned steps)")
-    p.add_argument("--compile", action="store_true", help="also time the torch.compile'd forward passes")
-    p.add_argument("--no-bf16", action="store_true", help="skip the --bf16 rows (on a CPU without bfloat16 units, where "
-                   "bfloat16 is emulated and an order of magnitude slower)")  # fmt: skip
-    p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
     p.add_argument("--checkpoint", action="store_true", help="only time a checkpoint.pt write with a full 1M-step buffer")
     cli = p.parse_args()
-    device = torch.device("cuda" if torch.cuda.is_available() and not cli.cpu else "cpu")
-    name = torch.cuda.get_device_name() if device.type == "cuda" else f"CPU, {torch.get_num_threads()} threads"
-    print(f"device: {name}; torch {torch.__version__}")
+    print(f"CPU {T.machine(torch.device('cpu'), False)['cpu']}; torch {torch.__version__}")
     if cli.checkpoint:
         checkpoint_figures(cli.env)
         sys.exit()
     domain, task = T.parse_env(cli.env)
     env = T.DMCEnv(domain, task, 1, T.resolve_defaults(T.Args(env=cli.env)).action_repeat, 1000)
     if cli.end_to_end:
-        end_to_end(cli, env, device)
+        end_to_end(cli, env, torch.device("cpu"))
         sys.exit()
-    rows = []
-    peaks = matmul_peaks(device, cli.repeats, bf16_too=not cli.no_bf16)
-    for plsm in (False, True):
-        args = T.resolve_defaults(T.Args(env=cli.env, plsm=plsm))
-        torch.manual_seed(0)
-        model = T.TOLD(env.obs_dim, env.action_dim, args).to(device)
-        target = copy.deepcopy(model).requires_grad_(False)
-        ep_len = 1000 // args.action_repeat
-        buf = T.ReplayBuffer(40, ep_len, env.obs_dim, env.action_dim, args.horizon, 0.6, 0.4, device)
-        for _ in range(40):
-            buf.add(torch.randn(ep_len + 1, env.obs_dim, device=device), torch.rand(ep_len, env.action_dim, device=device),
-                    torch.rand(ep_len, device=device))  # fmt: skip
-        # same weights, same batch: the fused loss equals the reference's step-by-step loss; bf16 stays within rounding
-        torch.manual_seed(1)
-        batch = buf.sample(args.batch_size)
-        losses = {}
-        for name, loss_fn, bf16 in (("fp32", T.model_loss, False), ("step-by-step", reference_loss, False),
-                                    ("bf16", T.model_loss, True))[: 2 if cli.no_bf16 else 3]:  # fmt: skip
-            torch.manual_seed(2)
-            with T.autocast(replace(args, bf16=bf16), device):
-                losses[name] = loss_fn(model, target, batch, replace(args, bf16=bf16))[0].item()
-        print(f"{'plsm' if plsm else 'tdmpc'}: loss on one batch " + ", ".join(f"{k} {v:.6f}" for k, v in losses.items()))
-        obs = torch.randn(env.obs_dim, device=device)
-        f_plan, f_update = count_flops(args, env.obs_dim, env.action_dim)
-        variants = {"fp32": (args, T.estimate_value, T.model_loss, True),
-                    "bf16": (replace(args, bf16=True), T.estimate_value, T.model_loss, True),
-                    "reference": (args, reference_value, reference_loss, False)}  # fmt: skip
-        if cli.no_bf16:
-            del variants["bf16"]
-        if cli.compile:
-            variants["compiled"] = (args, torch.compile(T.estimate_value), torch.compile(T.model_loss), True)
-        calls = {}
-        for variant, (a, value_fn, loss_fn, fused) in variants.items():
-            optim = torch.optim.Adam(model.parameters(), lr=a.learning_rate, fused=fused)  # tdmpc_plsm.py: fused
-            pi_optim = torch.optim.Adam(model._pi.parameters(), lr=a.learning_rate, fused=fused)
-            calls[f"{variant} plan"] = functools.partial(T.plan, model, obs, None, a.horizon, 0.05, a, True, value_fn)
-            calls[f"{variant} update"] = functools.partial(T.update, model, target, optim, pi_optim, buf, a, 0, loss_fn)
-        med = medians(interleaved(calls, cli.repeats, device))
-        for variant in variants:
-            t_plan, t_upd = med[f"{variant} plan"], med[f"{variant} update"]
-            rows.append((("plsm" if plsm else "tdmpc"), variant, t_plan, t_upd, f_plan, f_update, args.action_repeat))
-    print(f"\nmatmul peaks (2048^2 @ 2048^2, medians of {cli.repeats}, interleaved): fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
-          f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
-    print(f"medians of {cli.repeats} interleaved repetitions after 2 warm-up rounds; % of the variant's precision's peak")
-    print("| model | variant | plan ms | plan GFLOP/s (% peak) | update ms | update GFLOP/s (% peak) | env steps/s | "
-          "plan, update speed-up vs fp32 |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
-    base = {(m, "fp32"): (tp, tu) for m, v, tp, tu, *_ in rows if v == "fp32"}
-    for model_name, variant, tp, tu, fp, fu, ar in rows:
-        peak = peaks["bf16" if variant == "bf16" else "fp32"]
-        plan_col = f"{1e3 * tp:.1f} | {fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%)"
-        update_col = f"{1e3 * tu:.1f} | {fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%)"
-        bp, bu = base[(model_name, "fp32")]
-        print(
-            f"| {model_name} | {variant} | {plan_col} | {update_col} | {ar / (tp + tu):.1f} | {bp / tp:.2f}x, {bu / tu:.2f}x |"
-        )
+    for n in cli.threads:
+        compare(cli, env, n)

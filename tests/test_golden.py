@@ -86,34 +86,12 @@ TDMPC_FIXTURES = {False: "tdmpc_v1_update.pt", True: "tdmpc_v1_plsm_update.pt"}
 TDMPC_TOL = 1e-12  # tests/data/README.md: float64, another layout reaches the same values up to rounding
 
 
-def told_layout(plsm: bool, M: int) -> dict:
-    """reference name -> (this repo's parameter name, a view of that parameter in the reference's (out, in) layout).
+def told_layout(model: nn.Module) -> dict:
+    """reference name -> (this repo's parameter name, a view of that parameter in the reference's layout).
 
-    tdmpc_plsm.TOLD packs the dynamics (PLSM: the query) and the reward side by side in `_next`, and Q1 / Q2 in `_Q`:
-    first layers in one (in, G*M) matrix, group g's columns g*M:(g+1)*M; the middle layers stacked [g]; the last ones
-    per group. The encoder, the policy and PLSM's `_dynamics` d(h, a) are nn.Sequential MLPs, one to one.
-    """
-    layout = {}
-    plain = ["_encoder.0", "_encoder.2", "_pi.0", "_pi.2", "_pi.4"]
-    if plsm:  # PLSM: d(h, a)
-        plain += ["_dynamics.0", "_dynamics.2", "_dynamics.4"]
-    for name in plain:
-        layout[f"{name}.weight"] = (f"{name}.weight", lambda t: t)
-        layout[f"{name}.bias"] = (f"{name}.bias", lambda t: t)
-    heads = [("_query" if plsm else "_dynamics", "_next", 0), ("_reward", "_next", 1), ("_Q1", "_Q", 0), ("_Q2", "_Q", 1)]
-    for ref, ours, g in heads:
-        first, middle, last = ("0", "3", "5") if ours == "_Q" else ("0", "2", "4")
-        cols = slice(g * M, (g + 1) * M)
-        layout[f"{ref}.{first}.weight"] = (f"{ours}.w1", lambda t, c=cols: t[:, c].T)
-        layout[f"{ref}.{first}.bias"] = (f"{ours}.b1", lambda t, c=cols: t[c])
-        if ours == "_Q":  # the LayerNorm's affine
-            layout[f"{ref}.1.weight"] = (f"{ours}.ln_weight", lambda t, g=g: t[g])
-            layout[f"{ref}.1.bias"] = (f"{ours}.ln_bias", lambda t, g=g: t[g])
-        layout[f"{ref}.{middle}.weight"] = (f"{ours}.w2", lambda t, g=g: t[g].T)
-        layout[f"{ref}.{middle}.bias"] = (f"{ours}.b2", lambda t, g=g: t[g])
-        layout[f"{ref}.{last}.weight"] = (f"{ours}.w3.{g}", lambda t: t.T)
-        layout[f"{ref}.{last}.bias"] = (f"{ours}.b3.{g}", lambda t: t)
-    return layout
+    tdmpc_plsm.TOLD holds tdmpc's own networks under tdmpc's names (`_encoder`, `_dynamics`, `_reward`, `_pi`, `_Q1`,
+    `_Q2`, and PLSM's `_query` as in the fixture built on the reference), so the mapping is one to one."""
+    return {name: (name, lambda t: t) for name, _ in model.named_parameters()}
 
 
 def in_reference_layout(tensors: dict, layout: dict) -> dict:
@@ -179,14 +157,29 @@ def run_tdmpc_fixture(plsm: bool, monkeypatch, loss_fn=T.model_loss) -> tuple[di
     fx = load(TDMPC_FIXTURES[plsm])
     cfg, out = fx["config"], fx["outputs"]
     assert cfg["plsm"] == plsm and cfg["dtype"] == "float64"
-    args = T.resolve_defaults(T.Args(
-        plsm=plsm, beta=cfg["beta"] if plsm else None, latent_dim=cfg["latent_dim"], mlp_dim=cfg["mlp_dim"],
-        enc_dim=cfg["enc_dim"], horizon=cfg["horizon"], batch_size=cfg["batch_size"], learning_rate=cfg["lr"],
-        rho=cfg["rho"], consistency_coef=cfg["consistency_coef"], reward_coef=cfg["reward_coef"],
-        value_coef=cfg["value_coef"], discount=cfg["discount"], min_std=cfg["min_std"],
-        grad_clip_norm=cfg["grad_clip_norm"], tau=cfg["tau"], update_freq=cfg["update_freq"]))  # fmt: skip
-    layout = told_layout(plsm, cfg["mlp_dim"])
+    args = T.resolve_defaults(
+        T.Args(
+            plsm=plsm,
+            beta=cfg["beta"] if plsm else None,
+            latent_dim=cfg["latent_dim"],
+            mlp_dim=cfg["mlp_dim"],
+            enc_dim=cfg["enc_dim"],
+            horizon=cfg["horizon"],
+            batch_size=cfg["batch_size"],
+            learning_rate=cfg["lr"],
+            rho=cfg["rho"],
+            consistency_coef=cfg["consistency_coef"],
+            reward_coef=cfg["reward_coef"],
+            value_coef=cfg["value_coef"],
+            discount=cfg["discount"],
+            min_std=cfg["min_std"],
+            grad_clip_norm=cfg["grad_clip_norm"],
+            tau=cfg["tau"],
+            update_freq=cfg["update_freq"],
+        )
+    )
     model = T.TOLD(cfg["obs_shape"][0], cfg["action_dim"], args).double()
+    layout = told_layout(model)
     load_told(model, fx["reference_params"], layout)
     target = copy.deepcopy(model).requires_grad_(False)
     load_told(target, fx["target_params"], layout)
@@ -268,11 +261,40 @@ def test_tdmpc_update_matches_reference(plsm, monkeypatch):
 TDMPC2_FIXTURES = {False: "tdmpc2_update.pt", True: "tdmpc2_plsm_update.pt"}
 TDMPC2_TOL = 1e-10  # README section 7: float64; the rounding of another layout sits about 4 orders below
 # config keys that are tdmpc2_plsm.Args fields of the same name and meaning (`lr` is --learning-rate)
-TDMPC2_ARGS = ("latent_dim", "mlp_dim", "enc_dim", "num_enc_layers", "num_q", "simnorm_dim", "dropout", "batch_size",
-               "enc_lr_scale", "grad_clip_norm", "consistency_coef", "reward_coef", "value_coef", "rho", "tau",
-               "discount", "horizon", "iterations", "num_samples", "num_elites", "num_pi_trajs", "temperature",
-               "min_std", "max_std", "log_std_min", "log_std_max", "entropy_coef", "num_bins", "vmin", "vmax", "plsm",
-               "beta")  # fmt: skip
+TDMPC2_ARGS = (
+    "latent_dim",
+    "mlp_dim",
+    "enc_dim",
+    "num_enc_layers",
+    "num_q",
+    "simnorm_dim",
+    "dropout",
+    "batch_size",
+    "enc_lr_scale",
+    "grad_clip_norm",
+    "consistency_coef",
+    "reward_coef",
+    "value_coef",
+    "rho",
+    "tau",
+    "discount",
+    "horizon",
+    "iterations",
+    "num_samples",
+    "num_elites",
+    "num_pi_trajs",
+    "temperature",
+    "min_std",
+    "max_std",
+    "log_std_min",
+    "log_std_max",
+    "entropy_coef",
+    "num_bins",
+    "vmin",
+    "vmax",
+    "plsm",
+    "beta",
+)
 # the reference's Q ensemble leaf -> (QEnsemble's ParameterList, a view of it in the reference's layout): weights are
 # stored (Q, in, out) here and (Q, out, in) there; biases and LayerNorm affines carry a broadcast dim, (Q, 1, out)
 TDMPC2_Q_LEAVES = {
@@ -392,8 +414,16 @@ def run_tdmpc2_fixture(fx: dict) -> dict:
     scale.value.copy_(out["scale_before"])  # the fixture's 1.25, so that the clamp at 1 hides nothing
     optim, pi_optim = T2.make_optimizers(model, args)
     names = {p: n for n, p in model.named_parameters()}
-    rec = {"args": args, "model": model, "layout": layout, "optim": optim, "pi_optim": pi_optim, "scale": scale,
-           "values": [], "clips": []}  # fmt: skip
+    rec = {
+        "args": args,
+        "model": model,
+        "layout": layout,
+        "optim": optim,
+        "pi_optim": pi_optim,
+        "scale": scale,
+        "values": [],
+        "clips": [],
+    }
 
     def value_fn(*a):  # the plan's value estimate, one call per MPPI iteration
         rec["values"].append(T2.estimate_value(*a))
@@ -410,8 +440,12 @@ def run_tdmpc2_fixture(fx: dict) -> dict:
 
     plan_in = fx["plan"]
     assert plan_in["t0"] is False and plan_in["eval_mode"] is False  # warm start from prev_mean; the action noise on
-    codes = {"plan": T2.plan.__wrapped__.__code__, "model_loss": T2.model_loss.__code__,
-             "policy_loss": T2.policy_loss.__code__, "scale_update": T2.RunningScale.update.__code__}  # fmt: skip
+    codes = {
+        "plan": T2.plan.__wrapped__.__code__,
+        "model_loss": T2.model_loss.__code__,
+        "policy_loss": T2.policy_loss.__code__,
+        "scale_update": T2.RunningScale.update.__code__,
+    }
     with pytest.MonkeyPatch.context() as mp:
         mp.setattr(torch.nn.utils, "clip_grad_norm_", recording_clip)
         for part in ("plan", "update"):
@@ -419,8 +453,9 @@ def run_tdmpc2_fixture(fx: dict) -> dict:
             with mp.context() as draw_mp, locals_of(codes) as seen:
                 draws.patch(draw_mp)
                 if part == "plan":
-                    rec["action"], rec["mean"], _ = T2.plan(model, plan_in["obs"][0], plan_in["prev_mean"], args, False,
-                                                            value_fn=value_fn)  # fmt: skip
+                    rec["action"], rec["mean"], _ = T2.plan(
+                        model, plan_in["obs"][0], plan_in["prev_mean"], args, False, value_fn=value_fn
+                    )
                 else:
                     rec["stats"] = T2.update(model, optim, pi_optim, scale, TDMPC2FixtureBuffer(fx["batch"]), args)
             draws.assert_used_up()
@@ -469,9 +504,13 @@ def tdmpc2_pairs_by_group(fx: dict, rec: dict) -> dict:
         "pi_scaled_entropy (returned)": (rec["stats"]["pi_entropy"], out["reference_return"]["pi_scaled_entropy"]),
     }
     if args.plsm:  # PLSM:
-        groups["losses"].update({"plsm_loss": (terms["plsm_reg"], out["plsm_loss"]),
-                                 "total_loss_with_plsm": (total, out["total_loss_with_plsm"]),
-                                 "hs": (torch.stack(L["hs"]), out["hs"])})  # fmt: skip
+        groups["losses"].update(
+            {
+                "plsm_loss": (terms["plsm_reg"], out["plsm_loss"]),
+                "total_loss_with_plsm": (total, out["total_loss_with_plsm"]),
+                "hs": (torch.stack(L["hs"]), out["hs"]),
+            }
+        )
     (model_clip, pi_clip), layout = rec["clips"], rec["layout"]
     grads = in_reference_layout(model_clip["grads"], {r: v for r, v in layout.items() if v[0] in model_clip["grads"]})
     groups["model_grads"] = {f"grad {n}": (grads[n], g) for n, g in out["grads"].items()}
@@ -509,7 +548,8 @@ def test_tdmpc2_fixture_setup(tdmpc2_update):
     params = {p: n for n, p in rec["model"].named_parameters()}
     for optim, ref in ((rec["optim"], fx["optimizer"]["model"]), (rec["pi_optim"], fx["optimizer"]["pi"])):
         assert {k: optim.defaults[k] for k in ("betas", "eps", "weight_decay")} == {
-            k: ref["defaults"][k] for k in ("betas", "eps", "weight_decay")}  # fmt: skip
+            k: ref["defaults"][k] for k in ("betas", "eps", "weight_decay")
+        }
         lrs = {ours[params[p]]: g["lr"] for g in optim.param_groups for p in g["params"]}
         assert lrs == {n: g["lr"] for g in ref["groups"] for n in g["params"]}, f"{name}: optimiser groups differ"
     P = rec["plan"]
@@ -583,12 +623,26 @@ def spr_args(cfg: dict) -> S.Args:
     assert cfg["q_l1_type"] == ["value", "advantage"] and cfg["final_classifier"] == "linear" and cfg["norm_type"] == "bn"
     assert cfg["dynamics_blocks"] == 0 and cfg["residual_tm"] == 0 and cfg["augmentation"] == ["none"]
     assert cfg["t0_spr_loss_weight"] == cfg["reward_loss_weight"] == cfg["model_rl_weight"] == 0  # terms the repo drops
-    return S.Args(env="Breakout", plsm=False, batch_size=cfg["batch_size"], hidden_size=cfg["dqn_hidden_size"],
-                  jumps=cfg["jumps"], n_step=cfg["n_step"], gamma=cfg["discount"], n_atoms=cfg["n_atoms"],
-                  v_min=cfg["v_min"], v_max=cfg["v_max"], noisy_std=cfg["noisy_nets_std"],
-                  spr_weight=cfg["model_spr_weight"], momentum_tau=cfg["momentum_tau"],
-                  clip_grad_norm=cfg["clip_grad_norm"], learning_rate=cfg["optimizer"]["lr"],
-                  adam_eps=cfg["optimizer"]["eps"], pri_alpha=cfg["pri_alpha"], pri_beta0=cfg["pri_beta"])  # fmt: skip
+    return S.Args(
+        env="Breakout",
+        plsm=False,
+        batch_size=cfg["batch_size"],
+        hidden_size=cfg["dqn_hidden_size"],
+        jumps=cfg["jumps"],
+        n_step=cfg["n_step"],
+        gamma=cfg["discount"],
+        n_atoms=cfg["n_atoms"],
+        v_min=cfg["v_min"],
+        v_max=cfg["v_max"],
+        noisy_std=cfg["noisy_nets_std"],
+        spr_weight=cfg["model_spr_weight"],
+        momentum_tau=cfg["momentum_tau"],
+        clip_grad_norm=cfg["clip_grad_norm"],
+        learning_rate=cfg["optimizer"]["lr"],
+        adam_eps=cfg["optimizer"]["eps"],
+        pri_alpha=cfg["pri_alpha"],
+        pri_beta0=cfg["pri_beta"],
+    )
 
 
 def run_spr_fixture(spr_fx: dict, mutate=None) -> dict:
@@ -612,13 +666,25 @@ def run_spr_fixture(spr_fx: dict, mutate=None) -> dict:
     optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
     support, cpu = torch.linspace(args.v_min, args.v_max, args.n_atoms), torch.device("cpu")
     b = spr_fx["batch"]
-    np_batch = {"idx": b["T_idxs"].numpy(), "obs": b["obs"].numpy(), "next_obs": b["next_obs"].numpy(),
-                "actions": b["actions"].numpy(), "dones": b["dones"].numpy().astype(np.float32),
-                "returns": b["returns"].numpy(), "done_n": b["done_n"].numpy().astype(np.float32),
-                "weights": b["is_weights"].numpy()}  # fmt: skip
+    np_batch = {
+        "idx": b["T_idxs"].numpy(),
+        "obs": b["obs"].numpy(),
+        "next_obs": b["next_obs"].numpy(),
+        "actions": b["actions"].numpy(),
+        "dones": b["dones"].numpy().astype(np.float32),
+        "returns": b["returns"].numpy(),
+        "done_n": b["done_n"].numpy().astype(np.float32),
+        "weights": b["is_weights"].numpy(),
+    }
     names = {p: n for n, p in model.named_parameters()}
-    out = {"model_before": copy.deepcopy(model), "model": model, "learner": learner, "noise_draws": 0, "clip_calls": [],
-           "spr_loss": []}  # fmt: skip
+    out = {
+        "model_before": copy.deepcopy(model),
+        "model": model,
+        "learner": learner,
+        "noise_draws": 0,
+        "clip_calls": [],
+        "spr_loss": [],
+    }
     real_clip, real_spr_loss = torch.nn.utils.clip_grad_norm_, S.spr_loss
 
     def online_noise():  # the epsilons the reference's head.reset_noise() drew under noise_seed
@@ -632,8 +698,13 @@ def run_spr_fixture(spr_fx: dict, mutate=None) -> dict:
         if not out["clip_calls"]:  # the first clip: every gradient is still the raw d total / d theta
             out["grads"] = {names[p]: p.grad.clone() for p in model.parameters() if p.grad is not None}
         norm = real_clip(parameters, max_norm, *a, **kw)
-        out["clip_calls"].append(([names[p] for p in parameters], norm, torch.linalg.vector_norm(
-            torch.stack([torch.linalg.vector_norm(p.grad) for p in parameters]))))  # fmt: skip
+        out["clip_calls"].append(
+            (
+                [names[p] for p in parameters],
+                norm,
+                torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(p.grad) for p in parameters])),
+            )
+        )
         return norm
 
     def recording_spr_loss(pred, target):
@@ -666,10 +737,12 @@ def spr_run(spr_fx):
 
 def c51_pairs(spr_run: dict, ref: dict) -> dict:
     L = spr_run["locals"]
-    return {"c51_loss_per_sample": (L["ce"], ref["c51_loss_per_sample"]),
-            "kl_priorities": (L["kl"], ref["kl_priorities"]),
-            "priorities_to_buffer": (torch.from_numpy(spr_run["priorities"]), ref["priorities_to_buffer"]),
-            "c51_loss_weighted_mean": (torch.tensor(spr_run["values"]["td"]), ref["c51_loss_weighted_mean"])}  # fmt: skip
+    return {
+        "c51_loss_per_sample": (L["ce"], ref["c51_loss_per_sample"]),
+        "kl_priorities": (L["kl"], ref["kl_priorities"]),
+        "priorities_to_buffer": (torch.from_numpy(spr_run["priorities"]), ref["priorities_to_buffer"]),
+        "c51_loss_weighted_mean": (torch.tensor(spr_run["values"]["td"]), ref["c51_loss_weighted_mean"]),
+    }
 
 
 def spr_pairs(spr_run: dict, ref: dict) -> dict:
@@ -677,11 +750,13 @@ def spr_pairs(spr_run: dict, ref: dict) -> dict:
     the reference config and which this repo does not compute; test_spr_fixture_t0_term checks it separately."""
     L, K, w = spr_run["locals"], spr_run["args"].jumps, spr_run["args"].spr_weight
     masked = ref["spr_loss_per_step_unmasked"][1:] * ref["nonterminals"][1:]  # (K, B)
-    pairs = {"spr_loss_per_step_unmasked[1:]": (spr_run["spr_loss"][0].T, ref["spr_loss_per_step_unmasked"][1:]),
-             "nonterminals[1:]": (L["nonterminal"].T, ref["nonterminals"][1:]),
-             "spr_loss_per_sample": (L["spr_k"].mean(1), ref["spr_loss_per_sample"]),
-             "model_spr_loss_weighted_mean": (torch.tensor(spr_run["values"]["spr"] / w), ref["model_spr_loss_weighted_mean"]),
-             "total_loss": (torch.tensor(spr_run["values"]["total"]), ref["total_loss"])}  # fmt: skip
+    pairs = {
+        "spr_loss_per_step_unmasked[1:]": (spr_run["spr_loss"][0].T, ref["spr_loss_per_step_unmasked"][1:]),
+        "nonterminals[1:]": (L["nonterminal"].T, ref["nonterminals"][1:]),
+        "spr_loss_per_sample": (L["spr_k"].mean(1), ref["spr_loss_per_sample"]),
+        "model_spr_loss_weighted_mean": (torch.tensor(spr_run["values"]["spr"] / w), ref["model_spr_loss_weighted_mean"]),
+        "total_loss": (torch.tensor(spr_run["values"]["total"]), ref["total_loss"]),
+    }
     for k in range(1, K + 1):  # the logged per-step values: the batch mean of the masked row k, no IS weights
         pairs[f"spr_step{k} (logged)"] = (torch.tensor(spr_run["values"][f"spr_step{k}"]), masked[k - 1].mean())
     return pairs
@@ -725,10 +800,15 @@ def test_spr_fixture_t0_term(spr_fx, spr_run):
     with torch.no_grad():
         row0 = S.spr_loss(predictor(qnet.head.project(L["z0"])), spr_target.head.project(spr_target.latent(L["x0"])))
     nonterminal0 = 1 - spr_fx["batch"]["dones"][:, 0].float()  # 1 - sign(cumsum(d_t..d_t))
-    compare({"spr_loss_per_step_unmasked[0]": (row0, ref["spr_loss_per_step_unmasked"][0]),
-             "nonterminals[0]": (nonterminal0, ref["nonterminals"][0]),
-             "t0_spr_loss_weighted_mean": ((row0 * nonterminal0 * w).mean(), ref["t0_spr_loss_weighted_mean"])},
-            SPR_TOL, "SPR t0 term (weight 0)")  # fmt: skip
+    compare(
+        {
+            "spr_loss_per_step_unmasked[0]": (row0, ref["spr_loss_per_step_unmasked"][0]),
+            "nonterminals[0]": (nonterminal0, ref["nonterminals"][0]),
+            "t0_spr_loss_weighted_mean": ((row0 * nonterminal0 * w).mean(), ref["t0_spr_loss_weighted_mean"]),
+        },
+        SPR_TOL,
+        "SPR t0 term (weight 0)",
+    )
 
 
 def test_spr_fixture_gradients(spr_fx, spr_run):
@@ -759,8 +839,14 @@ def test_spr_fixture_grad_norms_and_clipping(spr_fx, spr_run):
     assert dyn_names == [f"transition.{n}" for n, _ in model.transition.named_parameters()]
     assert spr_fx["outputs"]["grad_norm_stem"] > max_norm and spr_fx["outputs"]["grad_norm_dynamics"] > max_norm
     assert rel_diff(stem_after, torch.tensor(max_norm)) < SPR_TOL and rel_diff(dyn_after, torch.tensor(max_norm)) < SPR_TOL
-    compare({f"predictor.{n} (after the step)": (p.grad, spr_fx["outputs"]["grads"][f"global_final_classifier.0.{n}"])
-             for n, p in model.predictor.named_parameters()}, SPR_TOL, "SPR predictor gradients, unclipped")  # fmt: skip
+    compare(
+        {
+            f"predictor.{n} (after the step)": (p.grad, spr_fx["outputs"]["grads"][f"global_final_classifier.0.{n}"])
+            for n, p in model.predictor.named_parameters()
+        },
+        SPR_TOL,
+        "SPR predictor gradients, unclipped",
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------------
@@ -796,9 +882,19 @@ REPO_MAPPING = {
 }
 
 # the reference's config key -> the project's Args field, for settings the project must take at their defaults
-REPO_DEFAULTS = {"gamma": "gamma", "gae_lambda": "gae_lambda", "action_ent_coef": "action_entropy", "target_kl": "target_kl",
-            "kl_alpha": "kl_balance", "init_beta": "init_lagrange", "beta_lr": "lagrange_lr", "model_lr": "model_lr",
-            "actor_lr": "actor_lr", "value_lr": "value_lr", "grad_clip_norm": "grad_clip"}  # fmt: skip
+REPO_DEFAULTS = {
+    "gamma": "gamma",
+    "gae_lambda": "gae_lambda",
+    "action_ent_coef": "action_entropy",
+    "target_kl": "target_kl",
+    "kl_alpha": "kl_balance",
+    "init_beta": "init_lagrange",
+    "beta_lr": "lagrange_lr",
+    "model_lr": "model_lr",
+    "actor_lr": "actor_lr",
+    "value_lr": "value_lr",
+    "grad_clip_norm": "grad_clip",
+}
 
 
 def repo_project_name(ref_name: str) -> tuple[str, str]:
@@ -816,9 +912,16 @@ def repo_reference_params(fx: dict) -> dict:
 def repo_args(cfg: dict) -> repo_plsm.Args:
     """The README's mapping: the fixture's sizes; every other training setting at the project's defaults."""
     plsm = {"beta": cfg["beta"], "query_dim": cfg["query_dim"]} if cfg["plsm"] else {}
-    args = repo_plsm.Args(plsm=cfg["plsm"], batch_size=cfg["batch_size"], chunk_length=cfg["chunk_size"],
-                          deter_size=cfg["belief_size"], stoch_size=cfg["state_size"], hidden_size=cfg["hidden_size"],
-                          horizon=cfg["horizon"], **plsm)  # fmt: skip
+    args = repo_plsm.Args(
+        plsm=cfg["plsm"],
+        batch_size=cfg["batch_size"],
+        chunk_length=cfg["chunk_size"],
+        deter_size=cfg["belief_size"],
+        stoch_size=cfg["state_size"],
+        hidden_size=cfg["hidden_size"],
+        horizon=cfg["horizon"],
+        **plsm,
+    )
     assert cfg["embedding_size"] == 1024 and cfg["latent_ent_coef"] == 0 and cfg["min_std"] == 0.1
     assert cfg["kl_alpha"] == cfg["prior_train_steps"] / (cfg["prior_train_steps"] + 1)
     return args
@@ -828,8 +931,11 @@ def repo_training_loop_body():
     """The script's training-loop body, compiled from its source with the script's file name and line numbers, to run
     once: the `for _ in range(args.train_steps)` loop with range(1)."""
     source = Path(inspect.getsourcefile(repo_plsm)).read_text()
-    loops = [node for node in ast.walk(ast.parse(source)) if isinstance(node, ast.For)
-             and ast.unparse(node.iter) == "range(args.train_steps)"]  # fmt: skip
+    loops = [
+        node
+        for node in ast.walk(ast.parse(source))
+        if isinstance(node, ast.For) and ast.unparse(node.iter) == "range(args.train_steps)"
+    ]
     assert len(loops) == 1, "repo_plsm.py no longer has exactly one `for _ in range(args.train_steps)` training loop"
     loop = loops[0]
     loop.iter = ast.copy_location(ast.parse("range(1)", mode="eval").body, loop.iter)
@@ -854,8 +960,11 @@ class NoiseQueue:
 
     def __init__(self, fx: dict):
         noise = fx["noise"]
-        self.draws = [(f"{key}[{step}]", noise[key] if noise[key].dim() == len(shape) else noise[key][step])
-                      for key, step, _, shape in fx["noise_draw_order"] if key != "observe_prior_unused"]  # fmt: skip
+        self.draws = [
+            (f"{key}[{step}]", noise[key] if noise[key].dim() == len(shape) else noise[key][step])
+            for key, step, _, shape in fx["noise_draw_order"]
+            if key != "observe_prior_unused"
+        ]
 
     def randn_like(self, like: torch.Tensor, **_) -> torch.Tensor:
         return self.next(like.shape, like.dtype)
@@ -877,9 +986,11 @@ def run_repo_fixture(fx: dict, mutate=None) -> dict:
     gradients. `mutate(namespace, monkeypatch)` may break something first (the mutation check)."""
     args = repo_args(fx["config"])
     action_dim = fx["config"]["action_dim"]
-    modules = {"wm": repo_plsm.WorldModel(args, action_dim),
-               "actor": repo_plsm.Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim),
-               "value": repo_plsm.mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1)}  # fmt: skip
+    modules = {
+        "wm": repo_plsm.WorldModel(args, action_dim),
+        "actor": repo_plsm.Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim),
+        "value": repo_plsm.mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1),
+    }
     states = {owner: {} for owner in modules}
     for ref_name, p in repo_reference_params(fx).items():
         owner, name = repo_project_name(ref_name)
@@ -910,8 +1021,10 @@ def run_repo_fixture(fx: dict, mutate=None) -> dict:
 
     def behaviour_losses(wm, actor, value, *a, **kw):  # records imagination, the heads and the λ-returns
         heads = {"prior": [], "reward": [], "value": []}
-        hooks = [m.register_forward_hook(lambda _, __, out, k=k: heads[k].append(out))
-                 for k, m in (("prior", wm.rssm.fc_prior), ("reward", wm.reward), ("value", value))]  # fmt: skip
+        hooks = [
+            m.register_forward_hook(lambda _, __, out, k=k: heads[k].append(out))
+            for k, m in (("prior", wm.rssm.fc_prior), ("reward", wm.reward), ("value", value))
+        ]
         imagine_fn = wm.rssm.imagine
 
         def imagine(*ia, **ikw):
@@ -936,8 +1049,18 @@ def run_repo_fixture(fx: dict, mutate=None) -> dict:
         rec["norms"].append(clip_fn(*a, **kw))
         return rec["norms"][-1]
 
-    namespace = {**vars(repo_plsm), "args": args, "device": torch.device("cpu"), "buffer": RepoFixtureBuffer(fx["batch"]),
-                 "writer": None, "global_step": 0, "skipped": 0, "sums": {}, "count": 0, **modules}  # fmt: skip
+    namespace = {
+        **vars(repo_plsm),
+        "args": args,
+        "device": torch.device("cpu"),
+        "buffer": RepoFixtureBuffer(fx["batch"]),
+        "writer": None,
+        "global_step": 0,
+        "skipped": 0,
+        "sums": {},
+        "count": 0,
+        **modules,
+    }
     lambda_return_fn, clip_fn = repo_plsm.lambda_return, nn.utils.clip_grad_norm_
     noise = NoiseQueue(fx)
     dtype = torch.get_default_dtype()
@@ -967,8 +1090,10 @@ def run_repo_fixture(fx: dict, mutate=None) -> dict:
     assert namespace["count"] == 1, "the training step was skipped"
     rec.update({k: namespace[k] for k in ("terms", "stats", "model_loss", "lagrange_loss", "behaviour", "log_lagrange")})
     # each group's backward is the last to write its parameters' .grad, and the Adam steps leave .grad as it was
-    rec["grads"] = {ref_name: modules[owner].get_parameter(name).grad
-                    for ref_name, (owner, name) in ((r, repo_project_name(r)) for r in repo_reference_params(fx))}  # fmt: skip
+    rec["grads"] = {
+        ref_name: modules[owner].get_parameter(name).grad
+        for ref_name, (owner, name) in ((r, repo_project_name(r)) for r in repo_reference_params(fx))
+    }
     rec["args"], rec["modules"] = args, modules
     return rec
 
@@ -998,10 +1123,16 @@ def repo_pairs_by_group(fx: dict, rec: dict) -> dict:
     if args.plsm:  # PLSM:
         groups["losses"]["plsm_reg"] = terms["plsm_reg"]
     embeds = rec["embeds"].view(T - 1, B, -1)
-    groups["observe"] = {"beliefs": post["belief"], "posterior_states": post["state"], "posterior_means": post["post_mean"],
-                         "posterior_std_devs": post["post_std"], "prior_means": post["prior_mean"],
-                         "prior_std_devs": post["prior_std"], "embeds": embeds[..., :64],
-                         "embed_grad": rec["embeds"].grad.view(T - 1, B, -1)}  # fmt: skip
+    groups["observe"] = {
+        "beliefs": post["belief"],
+        "posterior_states": post["state"],
+        "posterior_means": post["post_mean"],
+        "posterior_std_devs": post["post_std"],
+        "prior_means": post["prior_mean"],
+        "prior_std_devs": post["prior_std"],
+        "embeds": embeds[..., :64],
+        "embed_grad": rec["embeds"].grad.view(T - 1, B, -1),
+    }
     if args.plsm:  # PLSM:
         groups["observe"]["h"] = post["h"]
 
@@ -1020,15 +1151,25 @@ def repo_pairs_by_group(fx: dict, rec: dict) -> dict:
     imag_belief, imag_state = rec["imag"]
     heads = rec["heads"]
     prior_mean, prior_std = repo_plsm.RSSM.gaussian(torch.stack(heads["prior"]))
-    groups["imagination"] = {"imag_beliefs": imag_belief, "imag_states": imag_state, "imag_prior_means": prior_mean,
-                             "imag_prior_std_devs": prior_std, "imag_reward_preds": heads["reward"][0].squeeze(-1),
-                             "imag_value_preds": heads["value"][0].squeeze(-1), "lambda_returns": rec["returns"],
-                             "action_entropy": rec["behaviour"]["action_entropy"]}  # fmt: skip
+    groups["imagination"] = {
+        "imag_beliefs": imag_belief,
+        "imag_states": imag_state,
+        "imag_prior_means": prior_mean,
+        "imag_prior_std_devs": prior_std,
+        "imag_reward_preds": heads["reward"][0].squeeze(-1),
+        "imag_value_preds": heads["value"][0].squeeze(-1),
+        "lambda_returns": rec["returns"],
+        "action_entropy": rec["behaviour"]["action_entropy"],
+    }
     groups["actor_grads"]["actor_loss"] = rec["behaviour"]["actor_loss"]
     groups["value_grads"]["value_loss"] = rec["behaviour"]["value_loss"]
 
-    refs = {**out, **fx["grads"], **{f"|{n}|": v for n, v in fx["grad_norms_per_param"].items()},
-            **{f"{n}[sampled]": s["value"] for n, s in fx["encoder_grad_samples"].items()}}  # fmt: skip
+    refs = {
+        **out,
+        **fx["grads"],
+        **{f"|{n}|": v for n, v in fx["grad_norms_per_param"].items()},
+        **{f"{n}[sampled]": s["value"] for n, s in fx["encoder_grad_samples"].items()},
+    }
     return {g: {name: (got, torch.as_tensor(refs[name])) for name, got in pairs.items()} for g, pairs in groups.items()}
 
 
@@ -1094,8 +1235,12 @@ def cswm_layout(K: int, D: int, hidden: int, slot_actions: int) -> dict:
     for leaf in ("weight", "bias", "running_mean", "running_var"):
         layout[f"obj_extractor.ln1.{leaf}"] = (f"encoder.cnn.1.{leaf}", (c,))
     layout["obj_extractor.ln1.num_batches_tracked"] = ("encoder.cnn.1.num_batches_tracked", ())
-    modules = {"obj_encoder.fc1": "encoder.mlp.0", "obj_encoder.fc2": "encoder.mlp.2", "obj_encoder.ln": "encoder.mlp.3",
-               "obj_encoder.fc3": "encoder.mlp.5"}  # fmt: skip
+    modules = {
+        "obj_encoder.fc1": "encoder.mlp.0",
+        "obj_encoder.fc2": "encoder.mlp.2",
+        "obj_encoder.ln": "encoder.mlp.3",
+        "obj_encoder.fc3": "encoder.mlp.5",
+    }
     for i in (0, 2, 3, 5):
         modules[f"transition_model.edge_mlp.{i}"] = f"transition.edge.{i}"
         modules[f"transition_model.node_mlp.{i}"] = f"transition.dynamics.{i}"
@@ -1129,13 +1274,25 @@ def run_cswm_fixture(step_losses=None) -> tuple[dict, dict]:
     fx = load("cswm_step.pt")
     cfg, out, b = fx["config"], fx["outputs"], fx["batch"]
     K, D, A = cfg["num_objects"], cfg["embedding_dim"], cfg["num_actions"]
-    args = C.resolve_defaults(C.Args(env="shapes", arch="slots", plsm=False, hidden_dim=cfg["hidden_dim"], num_slots=K,
-                                     slot_dim=D, extractor=cfg["encoder"], copy_action=cfg["copy_action"]))  # fmt: skip
+    args = C.resolve_defaults(
+        C.Args(
+            env="shapes",
+            arch="slots",
+            plsm=False,
+            hidden_dim=cfg["hidden_dim"],
+            num_slots=K,
+            slot_dim=D,
+            extractor=cfg["encoder"],
+            copy_action=cfg["copy_action"],
+        )
+    )
     assert args.hinge == "state" and args.margin == cfg["hinge"], "C-SWM's defaults: c-swm's hinge against z_t, margin 1"
     encoder, transition = C.build_model(args, (3, 50, 50), A, torch.device("cpu"))
     encoder, transition = encoder.double(), transition.double()
-    ours = {**{f"encoder.{n}": t for n, t in encoder.state_dict(keep_vars=True).items()},
-            **{f"transition.{n}": t for n, t in transition.state_dict(keep_vars=True).items()}}  # fmt: skip
+    ours = {
+        **{f"encoder.{n}": t for n, t in encoder.state_dict(keep_vars=True).items()},
+        **{f"transition.{n}": t for n, t in transition.state_dict(keep_vars=True).items()},
+    }
     layout = cswm_layout(K, D, cfg["hidden_dim"], A // K)
     reference = {**fx["reference_params"], **fx["reference_buffers"]}
     assert sorted(layout) == sorted(reference), "the mapping must cover every reference parameter and buffer"

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import tyro
 from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -27,8 +28,17 @@ TINY = ["--env", "cartpole-swingup", "--total-timesteps", "3200", "--learning-st
 
 
 def tiny_args(**kw) -> T.Args:
-    args = T.Args(env="cartpole-swingup", batch_size=16, num_samples=32, num_elites=8, iterations=2, mlp_dim=32,
-                  enc_dim=16, latent_dim=8, horizon=3)  # fmt: skip
+    args = T.Args(
+        env="cartpole-swingup",
+        batch_size=16,
+        num_samples=32,
+        num_elites=8,
+        iterations=2,
+        mlp_dim=32,
+        enc_dim=16,
+        latent_dim=8,
+        horizon=3,
+    )
     return T.resolve_defaults(replace(args, **kw))
 
 
@@ -85,18 +95,34 @@ def test_new_episodes_get_the_max_priority():
     assert torch.allclose(buf.priority[10:17], torch.tensor(7.0 + 1e-6)) and (buf.priority[17:20] == 0).all()
 
 
-def test_heads_equal_separate_mlps():
+@pytest.mark.parametrize("plsm", [True, False])
+def test_the_reference_networks_under_the_reference_names(plsm):
+    """tdmpc's TOLD (src/algorithm/tdmpc.py, helper.py): separate nn.Sequential MLPs, orthogonal weights and zero biases,
+    the last layers of the reward and both Qs zeroed; PLSM adds the query, an MLP of the dynamics' size."""
     torch.manual_seed(0)
-    heads = T.Heads(7, 16, (5, 1), zero_last=(1,))
-    x = torch.randn(9, 7)
-    out = heads(x)
-    for g in range(2):
-        y = torch.nn.functional.elu(x @ heads.w1[:, g * 16 : (g + 1) * 16] + heads.b1[g * 16 : (g + 1) * 16])
-        y = torch.nn.functional.elu(y @ heads.w2[g] + heads.b2[g])
-        torch.testing.assert_close(out[g], y @ heads.w3[g] + heads.b3[g])
-    assert (out[1] == 0).all()  # tdmpc zeroes the reward's last layer
-    w = heads.w1[:, :16]
-    torch.testing.assert_close(w @ w.T, torch.eye(7), atol=1e-5, rtol=0)  # orthogonal init
+    model = T.TOLD(5, 2, tiny_args(plsm=plsm))
+    shapes = {n: tuple(p.shape) for n, p in model.named_parameters()}
+    mlp = lambda name, i, o: {f"{name}.0.weight": (32, i), f"{name}.2.weight": (32, 32), f"{name}.4.weight": (o, 32)}  # noqa: E731
+    expected = {
+        "_encoder.0.weight": (16, 5),
+        "_encoder.2.weight": (8, 16),
+        **mlp("_dynamics", 10, 8),
+        **mlp("_reward", 10, 1),
+        **mlp("_pi", 8, 2),
+        **({**mlp("_query", 10, 8)} if plsm else {}),
+    }
+    for q in ("_Q1", "_Q2"):  # Linear-LayerNorm-Tanh-Linear-ELU-Linear
+        expected.update(
+            {f"{q}.0.weight": (32, 10), f"{q}.1.weight": (32,), f"{q}.3.weight": (32, 32), f"{q}.5.weight": (1, 32)}
+        )
+    assert {n: s for n, s in shapes.items() if n.endswith("weight")} == expected
+    for name, m in model.named_modules():
+        if isinstance(m, torch.nn.Linear):
+            zeroed = name in ("_reward.4", "_Q1.5", "_Q2.5")
+            assert (m.bias == 0).all() and ((m.weight == 0).all() if zeroed else not (m.weight == 0).any()), name
+            if not zeroed:
+                w = m.weight if m.weight.shape[0] <= m.weight.shape[1] else m.weight.T
+                torch.testing.assert_close(w @ w.T, torch.eye(len(w)), atol=1e-5, rtol=0)  # orthogonal rows or columns
 
 
 @pytest.mark.parametrize("plsm", [True, False])
@@ -104,7 +130,7 @@ def test_plsm_term_present_or_absent(plsm):
     args = tiny_args(plsm=plsm, beta=0.5)
     torch.manual_seed(0)
     model = T.TOLD(5, 1, args)
-    assert hasattr(model, "_dynamics") == plsm
+    assert hasattr(model, "_query") == plsm
     z, a = torch.randn(4, 8), torch.rand(4, 1)
     z_next, reward, h = model.next(z, a)
     assert z_next.shape == z.shape and reward.shape == (4, 1) and (h is not None) == plsm
@@ -130,6 +156,7 @@ def test_plsm_term_present_or_absent(plsm):
         torch.testing.assert_close(weighted, without)
 
 
+@pytest.mark.slow
 def test_compiled_loss_and_value_match_eager():
     """--compile wraps model_loss and estimate_value in torch.compile: same values and gradients as eager."""
     args = tiny_args()
@@ -149,8 +176,12 @@ def test_compiled_loss_and_value_match_eager():
     for a, b in zip(eager, compiled):
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
     z, actions = torch.randn(16, 8), torch.rand(3, 16, 1) * 2 - 1
-    torch.testing.assert_close(torch.compile(T.estimate_value)(model, z, actions, args),
-                               T.estimate_value(model, z, actions, args), rtol=1e-4, atol=1e-5)  # fmt: skip
+    torch.testing.assert_close(
+        torch.compile(T.estimate_value)(model, z, actions, args),
+        T.estimate_value(model, z, actions, args),
+        rtol=1e-4,
+        atol=1e-5,
+    )
 
 
 def test_plan_returns_bounded_actions_and_survives_nan_values():
@@ -172,7 +203,7 @@ def test_plan_returns_bounded_actions_and_survives_nan_values():
     assert torch.isfinite(action).all() and torch.isfinite(mean).all() and torch.isfinite(stats["plan_elite_value"])
 
 
-def test_update_skips_nonfinite_loss_and_stops_with_one_line():
+def test_update_skips_nonfinite_loss_and_stops_with_one_line(tmp_path):
     args = tiny_args(skip_nonfinite=True)
     torch.manual_seed(0)
     model = T.TOLD(5, 1, args)
@@ -186,14 +217,20 @@ def test_update_skips_nonfinite_loss_and_stops_with_one_line():
     assert T.update(model, target, optim, pi_optim, buf, args, 0) is None
     assert all(torch.equal(a, b) for a, b in zip(before, model.parameters()))
     stats = T.update(model, target, optim, pi_optim, buf, replace(args, skip_nonfinite=False), 0)
-    with pytest.raises(SystemExit, match=r"non-finite (reward_loss|total_loss|value_loss) at update 7"):
-        T.episode_means([{"reward_loss": torch.tensor(1.0)}] * 2 + [stats], 8, 400, False)
+    line = r"non-finite (reward_loss|total_loss|value_loss) at update 7 \(global_step=400\); no checkpoint was written$"
+    with pytest.raises(SystemExit, match=line):
+        T.episode_means([{"reward_loss": torch.tensor(1.0)}] * 2 + [stats], 8, 400, tmp_path)
     history = [{k: torch.tensor(v) for k in stats} for v in (1.0, 4.0)]
     compacted = T.compact(history)  # what the loop does every 50 updates: same means, same index
     assert all(v.tolist() == [1.0, 4.0] for v in compacted[0].values())
-    assert T.episode_means(compacted + history, 4, 400, False) == {k: 2.5 for k in stats}
-    with pytest.raises(SystemExit, match=r"non-finite (reward_loss|total_loss|value_loss) at update 7"):
-        T.episode_means(compacted + [stats], 8, 400, False)
+    assert T.episode_means(compacted + history, 4, 400, tmp_path) == {k: 2.5 for k in stats}
+    (tmp_path / "checkpoint.pt").touch()
+    with pytest.raises(SystemExit, match=line.replace("no checkpoint was written", "checkpoint.pt holds the last good state")):
+        T.episode_means(compacted + [stats], 8, 400, tmp_path)
+    fresh = T.TOLD(5, 1, args)
+    assert T.first_nonfinite({"model": fresh}) is None  # what the loop checks before it writes a checkpoint
+    fresh._pi[2].bias.data[3] = float("inf")
+    assert T.first_nonfinite({"model": fresh, "target": model}) == "model._pi.2.bias"
 
 
 def test_action_repeat_sums_rewards_and_episodes_end():
@@ -272,6 +309,7 @@ def bad_run(run_script, tmp_path, *flags):
     return proc.stderr.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_bad_inputs_from_the_command_line(run_script, tmp_path):
     assert "--env walker-fly is not a DeepMind Control task" in bad_run(run_script, tmp_path, "--env", "walker-fly")
     corrupt = tmp_path / "model.pt"
@@ -311,6 +349,7 @@ def plsm_run(run_script, tmp_path_factory):
     return run_dir
 
 
+@pytest.mark.slow
 def test_smoke_plsm(plsm_run):
     s = json.loads((plsm_run / "summary.json").read_text())
     assert s["script"] == "tdmpc_plsm.py" and s["plsm"] is True and s["beta"] == 0.1 and s["global_step"] == 3200
@@ -319,54 +358,105 @@ def test_smoke_plsm(plsm_run):
     assert s["args"]["action_repeat"] == 8 and s["sps"] > 0 and s["wall_time_s"] > 0
     check_machine(s)
     scalars = read_scalars(plsm_run)
-    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/consistency_loss",
-                "losses/reward_loss", "losses/value_loss", "losses/pi_loss", "losses/plsm_reg", "stats/h_norm",
-                "stats/z_norm", "stats/plan_elite_value", "eval/episodic_return"):  # fmt: skip
+    for key in (
+        "charts/episodic_return",
+        "charts/episodic_length",
+        "charts/SPS",
+        "losses/consistency_loss",
+        "losses/reward_loss",
+        "losses/value_loss",
+        "losses/pi_loss",
+        "losses/plsm_reg",
+        "stats/h_norm",
+        "stats/z_norm",
+        "stats/plan_elite_value",
+        "eval/episodic_return",
+    ):
         assert key in scalars and all(np.isfinite(scalars[key])), key
     assert len(scalars["charts/episodic_return"]) == 8 and scalars["charts/episodic_length"][0] == 400
     assert (plsm_run / "eval_curve.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
     out = tmp_path / "check.png"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(plsm_run),
-                           str(plsm_run), "--out", str(out)], capture_output=True, text=True, check=True)  # fmt: skip
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "tdmpc_learning_check.py"),
+            str(plsm_run),
+            str(plsm_run),
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     curve = json.loads((plsm_run / "summary.json").read_text())["eval_curve"]
     rows = [line for line in proc.stdout.splitlines() if line.startswith("| 1600 |") or line.startswith("| 3200 |")]
     assert rows == [f"| {step} | {ret:.1f} | {ret:.1f} |  |" for step, ret in curve]  # no reference point this early
     assert out.stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_same_seed_same_numbers(run_script, plsm_run, tmp_path):
     run_script("tdmpc_plsm.py", *TINY, "--run-dir", str(tmp_path / "again"))
     a, b = (json.loads((d / "summary.json").read_text()) for d in (plsm_run, tmp_path / "again"))
     assert a["eval_curve"] == b["eval_curve"] and a["eval_returns"] == b["eval_returns"]
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
     run_dir = tmp_path / "killed"
     flags = [*TINY, "--run-dir", str(run_dir), "--checkpoint-freq", "1200"]
     env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir), "MUJOCO_GL": "disable"}
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     deadline = time.time() + 120
     while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert (run_dir / "checkpoint.pt").exists() and not (run_dir / "summary.json").exists()
-    subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags, "--resume"], cwd=ROOT, env=env, check=True,
-                   capture_output=True)  # fmt: skip
+    subprocess.run(
+        [sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags, "--resume"], cwd=ROOT, env=env, check=True, capture_output=True
+    )
     a, b = (json.loads((d / "summary.json").read_text()) for d in (plsm_run, run_dir))
     assert a["eval_curve"] == b["eval_curve"] and a["eval_returns"] == b["eval_returns"]
     assert b["global_step"] == 3200
-    changed = subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags, "--resume", "--latent-dim", "8"],
-                             cwd=ROOT, env=env, capture_output=True, text=True)  # fmt: skip
+    changed = subprocess.run(
+        [sys.executable, str(ROOT / "tdmpc_plsm.py"), *flags, "--resume", "--latent-dim", "8"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert changed.returncode != 0 and "--latent-dim 16 -> 8" in changed.stderr and "Traceback" not in changed.stderr
     # --eval-only takes a run's checkpoint.pt as well as a model.pt, and prints the evaluation as training does
-    proc = subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), "--eval-only", "--checkpoint",
-                           str(run_dir / "checkpoint.pt"), "--eval-episodes", "1", "--run-dir", str(tmp_path / "e")],
-                          cwd=ROOT, env=env, capture_output=True, text=True, check=True)  # fmt: skip
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tdmpc_plsm.py"),
+            "--eval-only",
+            "--checkpoint",
+            str(run_dir / "checkpoint.pt"),
+            "--eval-episodes",
+            "1",
+            "--run-dir",
+            str(tmp_path / "e"),
+        ],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     e = json.loads((tmp_path / "e" / "summary.json").read_text())
     assert e["global_step"] == 2400  # the last checkpoint before the end (every 1200 env steps, none at the end)
     assert f"eval global_step=2400: return {e['eval_return_mean']:.1f} +- 0.0 over 1 episodes" in proc.stdout.splitlines()
@@ -374,8 +464,14 @@ def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
 
 def start_tiny(run_dir: Path, *flags: str) -> subprocess.Popen:
     env = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "disable"}
-    return subprocess.Popen([sys.executable, str(ROOT / "tdmpc_plsm.py"), *TINY, "--run-dir", str(run_dir), *flags],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "tdmpc_plsm.py"), *TINY, "--run-dir", str(run_dir), *flags],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
@@ -437,17 +533,29 @@ def foreign_checkpoints(tmp_path: Path) -> dict:
         torch.save({"script": script, "args": {"env": "x"}, "model": {}, "global_step": 0}, files[script])
     files["older"] = tmp_path / "older.pt"  # tdmpc2_plsm.py's keys and arguments, from before the "script" key
     torch.save({"args": {"env": "x", "model_size": 5}, "model": {}, "optim": {}, "rng": {}, "global_step": 0}, files["older"])
+    files["fused"] = tmp_path / "fused.pt"  # this script before issue 30: its arguments, but the fused Heads' parameters
+    fused = {"_encoder.0.weight": torch.zeros(32, 5), "_next.w1": torch.zeros(17, 128), "_Q.w1": torch.zeros(17, 128)}
+    state = {"args": vars(T.resolve_defaults(tyro.cli(T.Args, args=TINY))), "model": fused, "target": fused}
+    torch.save(
+        {"script": "tdmpc_plsm.py", **state, "optim": {}, "rng": {}, "global_step": 800, "plan_std": 0.5}, files["fused"]
+    )
     return files
 
 
+@pytest.mark.slow
 def test_every_file_read_fails_with_one_line(run_script, tmp_path):
     """--checkpoint and --resume on other scripts' files, a directory and an empty file: one line naming the flag, the
     path and the problem, no traceback, and no run dir left behind."""
     empty = tmp_path / "empty.pt"
     empty.write_bytes(b"")
     cases = {**foreign_checkpoints(tmp_path), "directory": tmp_path, "empty": empty}
-    problems = {"directory": "cannot read it (Is a directory)", "empty": "corrupt, or not a checkpoint (EOFError)",
-                "older": "not a checkpoint of this version of tdmpc_plsm.py"}  # fmt: skip
+    older = "not a checkpoint of this version of tdmpc_plsm.py (made by another script or an older version)"
+    problems = {
+        "directory": "cannot read it (Is a directory)",
+        "empty": "corrupt, or not a checkpoint (EOFError)",
+        "older": older,
+        "fused": older,
+    }
     for name, path in cases.items():
         problem = problems.get(name, f"made by {name}, not tdmpc_plsm.py")
         line = bad_run(run_script, tmp_path, "--eval-only", "--checkpoint", str(path), "--run-dir", str(tmp_path / "e"))
@@ -462,6 +570,7 @@ def test_every_file_read_fails_with_one_line(run_script, tmp_path):
     assert not (tmp_path / "e").exists()
 
 
+@pytest.mark.slow
 def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     run_dir = tmp_path / "baseline"
     run_script("tdmpc_plsm.py", *TINY, "--no-plsm", "--save-model", "--run-dir", str(run_dir))
@@ -470,13 +579,30 @@ def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     scalars = read_scalars(run_dir)
     assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/consistency_loss" in scalars
     ckpt = torch.load(run_dir / "model.pt", weights_only=True)
-    assert not any(k.startswith("_dynamics") for k in ckpt["model"])  # TD-MPC's absolute dynamics: no PLSM network
+    assert not any(k.startswith("_query") for k in ckpt["model"])  # TD-MPC's absolute dynamics: no PLSM query network
     env = {"OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl", "EGL_PLATFORM": "surfaceless", "GALLIUM_DRIVER": "llvmpipe"}
     eval_dir = tmp_path / "eval"
-    proc = subprocess.run([sys.executable, str(ROOT / "tdmpc_plsm.py"), "--eval-only", "--checkpoint",
-                           str(run_dir / "model.pt"), "--eval-episodes", "2", "--episode-length", "160",
-                           "--capture-video", "--run-dir", str(eval_dir)], cwd=ROOT, env={**os.environ, **env},
-                          capture_output=True, text=True, timeout=300)  # fmt: skip
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "tdmpc_plsm.py"),
+            "--eval-only",
+            "--checkpoint",
+            str(run_dir / "model.pt"),
+            "--eval-episodes",
+            "2",
+            "--episode-length",
+            "160",
+            "--capture-video",
+            "--run-dir",
+            str(eval_dir),
+        ],
+        cwd=ROOT,
+        env={**os.environ, **env},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     e = json.loads((eval_dir / "summary.json").read_text())
     mean, std = e["eval_return_mean"], e["eval_return_std"]
@@ -488,6 +614,7 @@ def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     assert (eval_dir / "videos" / "eval_3200.mp4").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     """The end-of-seeding updates (5000 at the defaults, about 25 minutes on 2 cores), the planned episodes and the
     evaluation each print progress lines with an ETA; --progress-interval 0 prints them all."""
