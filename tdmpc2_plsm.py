@@ -17,7 +17,8 @@ import shlex
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass
+import timeit
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Literal
 
@@ -56,23 +57,17 @@ class Args:
     checkpoint: str | None = None
     """a model.pt (or a run's checkpoint.pt) to evaluate with --eval-only"""
     checkpoint_freq: int = 1000
-    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at the end of an episode,
-    atomically (0: never). The default, every episode of 1000 env steps, loses at most about 8 minutes of a run on a
-    2-core CPU at --model-size 5 (500 plans and updates of 0.4-0.5 s each), except during seeding's one-off burst of
-    2500 updates (up to 19 minutes) and an evaluation (10 episodes, up to 46 minutes every --eval-freq); Ctrl-C and
-    SIGTERM stop the run and fall back to the last checkpoint"""
+    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at an episode's end (0: never)"""
     checkpoint_buffer: bool = True
-    """keep the replay buffer in checkpoint.pt (the episodes stored so far: at most 15 MiB for acrobot-swingup and 59
-    MiB for walker-walk at the default 1M env steps); without it a resumed run no longer matches an uninterrupted one"""
+    """keep the replay buffer in checkpoint.pt; without it a resumed run no longer matches an uninterrupted one"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt (on CPU the same seed then gives the same numbers)"""
     skip_nonfinite: bool = False
     """skip an update whose loss is not finite (counted in charts/skipped_updates) instead of stopping the run"""
     bf16: bool = False
-    """autocast the matmuls to bfloat16; weights, Adam's state, losses, targets and MPPI scores stay fp32 (default fp32)"""
+    """autocast the matmuls to bfloat16; weights, Adam's state, losses, targets and MPPI scores stay fp32"""
     compile: bool = False
-    """torch.compile the plan's value estimate and the update's model loss (tdmpc2's compile, on in its config); the
-    Qs' dropout inside them then draws from inductor's own generator, so the numbers differ from an eager run's"""
+    """torch.compile the plan's value estimate and the model loss (tdmpc2's compile); dropout then draws differently"""
     progress_interval: float = 10.0
     """seconds between progress lines on the terminal (training, pretraining updates, evaluation); 0 prints them all"""
 
@@ -161,11 +156,11 @@ class Args:
     """highest bin, in symlog space"""
 
     # PLSM specific arguments
-    plsm: bool = True  # PLSM:
+    plsm: bool = True  # PLSM: the switch between PLSM's dynamics and TD-MPC2's
     """PLSM dynamics z' = SimNorm(z + d(f(z, a), a)) with beta * ||h||^2; --no-plsm is TD-MPC2's z' = d(z, a)"""
-    beta: float | None = None  # PLSM:
+    beta: float | None = None  # PLSM: the regulariser's weight
     """weight of the PLSM regulariser beta * ||h||^2; default 0.1, and 0.001 for humanoid (the paper's TD-MPC values)"""
-    plsm_residual: Literal["z", "log-z"] = "z"  # PLSM:
+    plsm_residual: Literal["z", "log-z"] = "z"  # PLSM: where the residual adds
     """where d(h, a) adds: "z" is SimNorm(z + d(h, a)); "log-z" is SimNorm(log z + d(h, a)), an exact identity at d = 0"""
 
 
@@ -173,7 +168,7 @@ class Args:
 # check_args enforces it, and docs/tdmpc2_plsm.md lists it (tests/test_flags.py checks both against this table).
 BOUNDS = {
     "seed": "[0, 4294957295]",  # numpy seeds are < 2^32, and the eval env's seed adds 10000
-    "beta": "[0, inf)",  # PLSM:
+    "beta": "[0, inf)",  # PLSM: the regulariser's weight is not negative
     "checkpoint_freq": "[0, inf)", "progress_interval": "[0, inf)", "action_repeat": "[1, inf)",
     "episode_length": "[1, inf)", "total_timesteps": "[1, inf)", "learning_starts": "[0, inf)", "eval_freq": "[1, inf)",
     "eval_episodes": "[1, inf)", "buffer_size": "[1, inf)", "model_size": "[1, 317]", "latent_dim": "[1, inf)",
@@ -186,7 +181,6 @@ BOUNDS = {
     "log_std_max": "(-inf, inf)", "entropy_coef": "[0, inf)", "num_bins": "[2, inf)", "vmin": "(-inf, inf)",
     "vmax": "(-inf, inf)",
 }  # fmt: skip
-
 # tdmpc2:common/__init__.py MODEL_SIZE (num_q 5 from config.yaml where a size does not set it)
 MODEL_SIZE = {
     1: {"enc_dim": 256, "mlp_dim": 384, "latent_dim": 128, "num_enc_layers": 2, "num_q": 2},
@@ -200,36 +194,12 @@ EVAL_FROM_CLI = ("exp_name", "seed", "torch_deterministic", "cuda", "track", "wa
                  "capture_video", "run_dir", "save_model", "eval_only", "checkpoint", "checkpoint_freq",
                  "checkpoint_buffer", "resume", "skip_nonfinite", "episode_length", "eval_episodes", "compile",
                  "progress_interval")  # fmt: skip
-# arguments a resumed run may change; any other difference is refused, since it would change the run (--compile
-# changes only the random draws inside the compiled functions: such a resume is not bit-identical, but the same model)
+# what a resumed run may change; any other difference would change the run (--compile: the same model, other draws)
 RESUME_MAY_CHANGE = ("total_timesteps", "checkpoint_freq", "checkpoint_buffer", "resume", "run_dir", "track",
                      "wandb_project_name", "wandb_entity", "save_model", "capture_video", "cuda", "compile",
                      "progress_interval")  # fmt: skip
-
-
-def fail(message: str):
-    raise SystemExit(f"tdmpc2_plsm.py: error: {message}")
-
-
-def parse_env(name: str) -> tuple[str, str]:
-    """DOMAIN-TASK -> a (domain, task) of dm_control.suite; cup is ball_in_cup, and finger-turn-hard is finger-turn_hard."""
-    from dm_control import suite
-
-    domain, _, task = name.partition("-")
-    domain = {"cup": "ball_in_cup"}.get(domain, domain)
-    task = task.replace("-", "_")
-    if (domain, task) not in suite.ALL_TASKS:
-        names = {f"{d}-{t}".replace("_", "-"): f"{d}-{t}" for d, t in suite.ALL_TASKS}
-        close = [names[n] for n in difflib.get_close_matches(name.lower().replace("_", "-"), names, n=3, cutoff=0.6)]
-        hint = f"; did you mean {' or '.join(close)}?" if close else ""
-        fail(f"--env {name} is not a DeepMind Control task{hint} (every task: dm_control.suite.ALL_TASKS as DOMAIN-TASK)")
-    return domain, task
-
-
-def heuristic_discount(decisions: int) -> float:
-    """tdmpc2's _get_discount: (L/5 - 1) / (L/5) for an episode of L decisions, clipped to [0.95, 0.995]"""
-    frac = decisions / 5
-    return min(max((frac - 1) / frac, 0.95), 0.995)
+# the counters that checkpoint.pt holds beside the networks, the optimisers, the replay buffer and the RNG states
+COUNTERS = ("global_step", "n_updates", "skipped", "eval_curve", "eval_returns", "train_time")
 
 
 def resolve_defaults(args: Args) -> Args:
@@ -243,9 +213,10 @@ def resolve_defaults(args: Args) -> Args:
     if args.buffer_size is None:
         args.buffer_size = 1_000_000 * args.action_repeat
     if args.beta is None:  # PLSM: the paper's TD-MPC choice, 0.001 for humanoid-walk and 0.1 elsewhere
-        args.beta = 1e-3 if args.env.partition("-")[0] == "humanoid" else 0.1  # PLSM:
+        args.beta = 1e-3 if args.env.partition("-")[0] == "humanoid" else 0.1  # PLSM: beta's default per task
     if args.discount is None and args.episode_length > 0 and args.action_repeat > 0:
-        args.discount = heuristic_discount(decisions)
+        frac = decisions / 5  # tdmpc2's _get_discount: (L/5 - 1) / (L/5) for L decisions, clipped to [0.95, 0.995]
+        args.discount = min(max((frac - 1) / frac, 0.95), 0.995)
     return args
 
 
@@ -254,73 +225,18 @@ def replay_capacity(args: Args) -> int:
     return max(1, min(args.buffer_size, args.total_timesteps) // args.episode_length)
 
 
-def out_of_bounds(args: Args) -> list[str]:
-    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
-    problems = []
-    for name, interval in BOUNDS.items():
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        value = getattr(args, name)
-        if value is None:  # not resolved yet: resolve_defaults (or the env's action dimension) fills it
-            continue
-        above = low < value if interval[0] == "(" else low <= value
-        below = value < high if interval[-1] == ")" else value <= high
-        if not (above and below and math.isfinite(value)):
-            kind = "a finite number" if isinstance(value, float) else "an integer"
-            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
-    return problems
+def parse_env(name: str) -> tuple[str, str]:
+    """DOMAIN-TASK -> a (domain, task) of dm_control.suite; cup is ball_in_cup, and finger-turn-hard is finger-turn_hard."""
+    from dm_control import suite
 
-
-def check_args(args: Args) -> None:
-    """Stop with one clear line on bad input, before any work is done."""
-    problems = out_of_bounds(args)
-    if problems:  # the checks below assume every value is in range
-        fail("; ".join(problems))
-    if args.model_size not in MODEL_SIZE:  # the other checks need its dimensions
-        fail(f"--model-size must be one of {', '.join(map(str, MODEL_SIZE))}, got {args.model_size}")
-    if parse_env(args.env)[0] == "lqr":
-        problems.append(f"--env {args.env}: lqr's actions are unbounded and its episodes end early; pick another task")
-    if args.episode_length % args.action_repeat or args.episode_length // args.action_repeat <= args.horizon:
-        problems.append(f"--episode-length {args.episode_length} must be a multiple of --action-repeat "
-                        f"{args.action_repeat} and longer than --horizon {args.horizon} decisions (at least "
-                        f"{(args.horizon + 1) * args.action_repeat})")  # fmt: skip
-    if not args.eval_only and args.learning_starts < args.episode_length:
-        problems.append(f"--learning-starts {args.learning_starts} must cover one episode: at least --episode-length "
-                        f"{args.episode_length} (the first update samples from finished episodes)")  # fmt: skip
-    if not args.eval_only and args.total_timesteps <= args.learning_starts:
-        problems.append(
-            f"--total-timesteps {args.total_timesteps} must be at least {args.learning_starts + 1}, above "
-            f"--learning-starts {args.learning_starts} (the random steps before the first update)"
-        )
-    if args.buffer_size < args.episode_length:
-        problems.append(f"--buffer-size {args.buffer_size} must hold one episode: at least --episode-length "
-                        f"{args.episode_length}")  # fmt: skip
-    if args.latent_dim % args.simnorm_dim:
-        near = [(args.latent_dim // args.simnorm_dim + k) * args.simnorm_dim for k in (0, 1)]
-        problems.append(
-            f"--latent-dim {args.latent_dim} must be a multiple of --simnorm-dim {args.simnorm_dim} (e.g. "
-            f"{' or '.join(str(d) for d in near if d > 0)})"
-        )
-    if args.num_pi_trajs >= args.num_samples:
-        problems.append(f"--num-pi-trajs {args.num_pi_trajs} must be below --num-samples {args.num_samples} (at most "
-                        f"{args.num_samples - 1})")  # fmt: skip
-    if args.num_elites > args.num_samples:
-        problems.append(f"--num-elites {args.num_elites} must be at most --num-samples {args.num_samples}")
-    for low, high, relation in (
-        ("min_std", "max_std", "at most"),
-        ("log_std_min", "log_std_max", "below"),
-        ("vmin", "vmax", "below"),
-    ):
-        a, b = getattr(args, low), getattr(args, high)
-        if a > b or (a == b and relation == "below"):
-            problems.append(f"--{low.replace('_', '-')} {a} must be {relation} --{high.replace('_', '-')} {b}")
-    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
-        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and args.checkpoint is None:
-        problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
-    if problems:
-        fail("; ".join(problems))
+    domain, _, task = name.partition("-")
+    domain, task = {"cup": "ball_in_cup"}.get(domain, domain), task.replace("-", "_")
+    if (domain, task) not in suite.ALL_TASKS:
+        names = {f"{d}-{t}".replace("_", "-"): f"{d}-{t}" for d, t in suite.ALL_TASKS}
+        close = [names[n] for n in difflib.get_close_matches(name.lower().replace("_", "-"), names, n=3, cutoff=0.6)]
+        hint = f"; did you mean {' or '.join(close)}?" if close else ""
+        fail(f"--env {name} is not a DeepMind Control task{hint} (every task: dm_control.suite.ALL_TASKS as DOMAIN-TASK)")
+    return domain, task
 
 
 class DMCEnv:
@@ -331,14 +247,13 @@ class DMCEnv:
         from dm_control import suite
 
         self.env = suite.load(domain, task, task_kwargs={"random": seed}, visualize_reward=False)
-        self.action_repeat, self.episode_length = action_repeat, episode_length
+        self.action_repeat, self.episode_length, self.t = action_repeat, episode_length, 0
         self.camera_id = 2 if domain == "quadruped" else 0
         spec = self.env.action_spec()
         if not (np.all(spec.minimum == -1) and np.all(spec.maximum == 1)):
             fail(f"{domain}-{task}'s actions are not in [-1, 1], where TD-MPC2's tanh policy acts")
         self.action_dim, self.dtype = spec.shape[0], spec.dtype
         self.obs_dim = sum(int(np.prod(s.shape)) for s in self.env.observation_spec().values())
-        self.t = 0
         limit = math.ceil(getattr(self.env, "_step_limit", math.inf) - 1e-6)  # the task's time limit, in env steps
         if episode_length > limit:  # checked before the run dir exists; the episode loop checks the ends as well
             fail(f"--episode-length {episode_length} must be at most {limit}, where {domain}-{task}'s episodes end")
@@ -366,9 +281,8 @@ class DMCEnv:
 
 
 class ReplayBuffer:
-    """tdmpc2's Buffer (torchrl SliceSampler, strict_length): whole episodes, uniform sub-trajectories of horizon + 1
-    observations that never cross an episode's end. Episode e stores obs[e, 0..L] (the reset observation first),
-    action[e, t] and reward[e, t] of the decision taken at obs[e, t]. Kept on the training device."""
+    """tdmpc2's Buffer (torchrl SliceSampler, strict_length): whole episodes on the training device, uniform windows of
+    horizon + 1 observations inside one episode. Episode e: obs[e, 0..L], and action / reward[e, t] taken at obs[e, t]."""
 
     def __init__(self, capacity_episodes: int, ep_len: int, obs_dim: int, act_dim: int, horizon: int, device):
         self.capacity, self.ep_len, self.horizon, self.episodes = capacity_episodes, ep_len, horizon, 0
@@ -393,8 +307,7 @@ class ReplayBuffer:
 
     def state_dict(self) -> dict:
         n = min(self.episodes, self.capacity)
-        return {"episodes": self.episodes, "obs": self.obs[:n].cpu(), "action": self.action[:n].cpu(),
-                "reward": self.reward[:n].cpu()}  # fmt: skip
+        return {"episodes": self.episodes, **{k: getattr(self, k)[:n].cpu() for k in ("obs", "action", "reward")}}
 
     def load_state_dict(self, state: dict) -> None:
         self.episodes, n = state["episodes"], len(state["obs"])
@@ -402,7 +315,7 @@ class ReplayBuffer:
             getattr(self, k)[:n] = state[k].to(self.obs.device)
 
 
-# ALGO LOGIC: initialize agent here:
+# ALGO LOGIC: the networks (tdmpc2:common/layers.py, common/world_model.py)
 def symlog(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.log1p(x.abs())
 
@@ -434,11 +347,8 @@ def soft_ce(logits: torch.Tensor, target: torch.Tensor, args: Args) -> torch.Ten
 
 
 class Mish(torch.autograd.Function):
-    """tdmpc2's Mish, x tanh(softplus(x)), with one exp: for u = e^x, tanh(log(1 + u)) = n / (n + 2), n = u (u + 2).
-    torch's F.mish spends three transcendentals (exp, log1p, tanh), and Mish was 40% of a size-1 plan. As accurate in
-    float32: on float32 inputs in [-100, 100], against float64, 2.2e-7 relative (F.mish 1.7e-7) where |mish| > 1e-30,
-    and the gradients within 1.3e-6 (F.mish 9.7e-7) absolute. The backward recomputes u from x:
-    d/dx = t + x (1 - t^2) u / (1 + u), t = n / (n + 2)."""
+    """tdmpc2's Mish, x tanh(softplus(x)), with one exp (F.mish spends three): for u = e^x, tanh(log(1 + u)) =
+    n / (n + 2), n = u (u + 2); the backward recomputes u: d/dx = t + x (1 - t^2) u / (1 + u). Accuracy: see docs."""
 
     @staticmethod
     def forward(ctx, x: torch.Tensor) -> torch.Tensor:
@@ -462,8 +372,7 @@ def simnorm(x: torch.Tensor, group: int) -> torch.Tensor:
 
 
 class NormedLinear(nn.Linear):
-    """tdmpc2's NormedLinear: Linear -> LayerNorm -> Mish (or SimNorm, on the encoder's and the dynamics' last layer);
-    its dropout is used by the Qs alone, in QEnsemble"""
+    """tdmpc2's NormedLinear: Linear, LayerNorm, then Mish (SimNorm on a last layer; dropout: the Qs', in QEnsemble)"""
 
     def __init__(self, inp: int, out: int, simnorm_dim: int = 0):
         super().__init__(inp, out)
@@ -516,10 +425,10 @@ class WorldModel(nn.Module):
         super().__init__()
         L, M, self.args, self.plsm, self.act_dim = args.latent_dim, args.mlp_dim, args, args.plsm, act_dim
         self._encoder = mlp(obs_dim, max(args.num_enc_layers - 1, 1) * [args.enc_dim], L, simnorm_dim=args.simnorm_dim)
-        if args.plsm:  # PLSM:
+        if args.plsm:  # PLSM: the query network, and dynamics without their own SimNorm
             self._query = mlp(L + act_dim, [M, M], L)  # PLSM: h = f(z, a), a linear last layer so that h can shrink to 0
             self._dynamics = mlp(L + act_dim, [M, M], L)  # PLSM: d(h, a); SimNorm moves after the residual
-        else:
+        else:  # PLSM: (the branch of --no-plsm)
             self._dynamics = mlp(L + act_dim, [M, M], L, simnorm_dim=args.simnorm_dim)  # TD-MPC2's z' = d(z, a)
         self._reward = mlp(L + act_dim, [M, M], args.num_bins)
         self._pi = mlp(L, [M, M], 2 * act_dim)
@@ -551,8 +460,7 @@ class WorldModel(nn.Module):
         return self._reward(torch.cat([z, a], -1)).to(z.dtype)
 
     def pi(self, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """tdmpc2's WorldModel.pi: (tanh-squashed sample, tanh mean, scaled entropy (..., 1)). log_std is squashed into
-        [log_std_min, log_std_max] by a tanh; the scaled entropy is as tdmpc2 computes it (see docs)."""
+        """tdmpc2's WorldModel.pi: (tanh-squashed sample, tanh mean, tdmpc2's scaled entropy (..., 1); see docs)"""
         mean, log_std = self._pi(z).to(z.dtype).chunk(2, -1)
         a = self.args
         log_std = a.log_std_min + 0.5 * (a.log_std_max - a.log_std_min) * (torch.tanh(log_std) + 1)
@@ -570,8 +478,8 @@ class WorldModel(nn.Module):
         if kind == "all":
             return net(x.flatten(0, -2), None, dropout).unflatten(1, x.shape[:-1]).to(z.dtype)
         idx = torch.randperm(self.args.num_q, device=z.device)[:2]
-        if self.args.num_q == 2:  # both, in either order, which min and mean ignore; and --compile: inductor crashes on
-            idx = None  # w[randperm(2)] (torch 2.13, its randperm-index pattern)
+        if self.args.num_q == 2:  # both, in either order, which min and mean ignore (and inductor crashes on
+            idx = None  # w[randperm(2)] under --compile: see docs)
         q = two_hot_inv(net(x.flatten(0, -2), idx, dropout).to(z.dtype), self.args).unflatten(1, x.shape[:-1])
         return q.min(0).values if kind == "min" else q.sum(0) / 2
 
@@ -585,14 +493,13 @@ class RunningScale(nn.Module):
         self.register_buffer("value", torch.ones(1))
 
     def update(self, x: torch.Tensor) -> None:
-        """S <- lerp(S, max(1, p95 - p5 of x), tau), in x's dtype: the model's, which the buffer follows through the
-        module's .to() / .double() (tdmpc2's common/scale.py fixes float32 for both)"""
+        """S <- lerp(S, max(1, p95 - p5 of x), tau), in x's dtype (the model's; tdmpc2's common/scale.py fixes fp32)"""
         q = torch.tensor([0.05, 0.95], device=x.device, dtype=x.dtype)
         p = torch.quantile(x.detach().flatten(1), q, dim=0)
         self.value.lerp_((p[1] - p[0]).clamp(min=1.0), self.tau)
 
 
-# planning and update
+# ALGO LOGIC: planning and the update (tdmpc2:tdmpc2.py)
 def autocast(args: Args, device: torch.device) -> torch.autocast:
     """--bf16: the matmuls in bfloat16 under autocast; every network output comes back fp32 (the model's methods cast)."""
     return torch.autocast(device.type, dtype=torch.bfloat16, enabled=args.bf16)
@@ -604,14 +511,15 @@ def estimate_value(model: WorldModel, z: torch.Tensor, actions: torch.Tensor, ar
     G, discount = 0.0, 1.0
     for t in range(len(actions)):
         G = G + discount * two_hot_inv(model.reward(z, actions[t]), args)
-        z, _ = model.next(z, actions[t])
+        z, _ = model.next(z, actions[t])  # PLSM: next() also returns h, unused here
         discount *= args.discount
     return G + discount * model.Q(z, model.pi(z)[0], "avg")
 
 
 @torch.no_grad()
-def plan(model: WorldModel, obs: torch.Tensor, prev_mean: torch.Tensor | None, args: Args, eval_mode: bool,
-         value_fn=estimate_value):  # fmt: skip
+def plan(
+    model: WorldModel, obs: torch.Tensor, prev_mean: torch.Tensor | None, args: Args, eval_mode: bool, value_fn=estimate_value
+):
     """tdmpc2's _plan: MPPI over --num-samples sequences, --num-pi-trajs of them from the policy prior. prev_mean None
     is t0 (an episode's first step). Returns (action in [-1, 1], the mean for the next warm start, stats)."""
     with autocast(args, obs.device):
@@ -623,7 +531,7 @@ def plan(model: WorldModel, obs: torch.Tensor, prev_mean: torch.Tensor | None, a
         for t in range(H):  # the policy's trajectories, sampled once per plan
             pi_actions[t] = model.pi(zp)[0]
             if t < H - 1:
-                zp, _ = model.next(zp, pi_actions[t])
+                zp, _ = model.next(zp, pi_actions[t])  # PLSM: next() also returns h, unused here
         z = z.expand(args.num_samples, -1)
         mean = torch.zeros(H, A, device=dev, dtype=dtype)
         std = torch.full((H, A), args.max_std, device=dev, dtype=dtype)
@@ -655,9 +563,9 @@ def model_loss(model: WorldModel, batch, args: Args):
         next_z = model.encode(obs[1:])
         td = reward + args.discount * model.Q(next_z, model.pi(next_z)[0], "min", target=True)
     z = model.encode(obs[0])
-    zs, hs, consistency = [z], [], 0.0
+    zs, hs, consistency = [z], [], 0.0  # PLSM: hs keeps the queries
     for t in range(H):
-        z, h = model.next(z, action[t])
+        z, h = model.next(z, action[t])  # PLSM: and the query h_t
         consistency = consistency + F.mse_loss(z, next_z[t]) * args.rho**t  # mean over batch and latent
         zs.append(z)
         hs.append(h)  # PLSM: the queries of the rollout
@@ -668,17 +576,16 @@ def model_loss(model: WorldModel, batch, args: Args):
     # tdmpc2 loops over t and the Qs; the same means, as one soft_ce each: rew (H,), val (H,) summed over the Qs
     rew = soft_ce(reward_logits.flatten(0, 1), reward.flatten(0, 1), args).view(H, -1).mean(1)
     val = soft_ce(qs.flatten(0, 2), td.expand(len(qs), -1, -1, -1).flatten(0, 2), args).view(len(qs), H, -1).mean(2).sum(0)
-    terms = {"consistency_loss": consistency / H, "reward_loss": (rho * rew).sum() / H,
-             "value_loss": (rho * val).sum() / (H * args.num_q)}  # fmt: skip
+    terms = {"consistency_loss": consistency / H, "reward_loss": (rho * rew).sum() / H}
+    terms["value_loss"] = (rho * val).sum() / (H * args.num_q)
     total = args.consistency_coef * terms["consistency_loss"] + args.reward_coef * terms["reward_loss"]
     total = total + args.value_coef * terms["value_loss"]
-    if args.plsm:  # PLSM:
-        # PLSM: ||h_t||^2 summed over the latent, batch mean, rho-weighted over the horizon and / H (as the consistency)
-        terms["plsm_reg"] = (rho * torch.stack([h.pow(2).sum(-1).mean() for h in hs])).sum() / H  # PLSM:
-        total = total + args.beta * terms["plsm_reg"]  # PLSM:
-    stats = {k: v.detach() * (args.beta if k == "plsm_reg" else 1) for k, v in terms.items()}  # as added
+    if args.plsm:  # PLSM: ||h_t||^2 summed over the latent, batch mean, rho-weighted over the horizon, / H
+        terms["plsm_reg"] = (rho * torch.stack([h.pow(2).sum(-1).mean() for h in hs])).sum() / H  # PLSM: as consistency
+        total = total + args.beta * terms["plsm_reg"]  # PLSM: loss += beta * ||h||^2
+    stats = {k: v.detach() * (args.beta if k == "plsm_reg" else 1) for k, v in terms.items()}  # PLSM: beta x, as added
     stats["z_norm"] = zs[0].detach().norm(dim=-1).mean()
-    if args.plsm:  # PLSM:
+    if args.plsm:  # PLSM: the query's norm, logged
         stats["h_norm"] = hs[0].detach().norm(dim=-1).mean()  # PLSM: how much state the query still carries
     return total, stats, torch.stack(zs).detach(), {**terms, "td_target": td}
 
@@ -695,11 +602,10 @@ def policy_loss(model: WorldModel, zs: torch.Tensor, scale: RunningScale, args: 
 
 
 def make_optimizers(model: WorldModel, args: Args) -> tuple[torch.optim.Adam, torch.optim.Adam]:
-    """tdmpc2's Adams: the encoder at lr x enc_lr_scale, the rest of the model at lr; the policy's with eps 1e-5. Fused
-    (one kernel over all parameters), the same algorithm."""
+    """tdmpc2's Adams: the encoder at lr x enc_lr_scale, the rest of the model at lr; the policy's with eps 1e-5 (fused)"""
     rest = [p for n, p in model.named_parameters() if not n.startswith(("_encoder", "_pi", "_target_Qs"))]
-    optim = torch.optim.Adam([{"params": model._encoder.parameters(), "lr": args.learning_rate * args.enc_lr_scale},
-                              {"params": rest}], lr=args.learning_rate, fused=True)  # fmt: skip
+    groups = [{"params": model._encoder.parameters(), "lr": args.learning_rate * args.enc_lr_scale}, {"params": rest}]
+    optim = torch.optim.Adam(groups, lr=args.learning_rate, fused=True)
     return optim, torch.optim.Adam(model._pi.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
 
 
@@ -713,8 +619,8 @@ def update(model: WorldModel, optim, pi_optim, scale: RunningScale, buffer: Repl
         return None
     optim.zero_grad(set_to_none=True)
     total.backward()
-    stats["grad_norm"] = torch.nn.utils.clip_grad_norm_([p for g in optim.param_groups for p in g["params"]],
-                                                        args.grad_clip_norm)  # fmt: skip
+    params = [p for g in optim.param_groups for p in g["params"]]
+    stats["grad_norm"] = torch.nn.utils.clip_grad_norm_(params, args.grad_clip_norm)
     optim.step()
     pi_params = list(model._pi.parameters())
     with autocast(args, zs.device):
@@ -730,28 +636,158 @@ def update(model: WorldModel, optim, pi_optim, scale: RunningScale, buffer: Repl
     return stats
 
 
-# utilities
 def compact(history: list) -> list:
     """The updates' stats as one tensor per term, without a host sync (thousands of live 0-d tensors fragment a heap)."""
     return [{k: torch.cat([torch.atleast_1d(s[k]) for s in history]) for k in history[0]}]
 
 
-def episode_means(history: list, n_updates: int, global_step: int, checkpointing: bool) -> dict:
-    """Mean of each logged term over an episode's updates, in one host sync. A non-finite term stops the run with one
-    line naming the term and the update; the last checkpoint, written before it, stays on disk."""
+def episode_means(history: list, n_updates: int, global_step: int, run_dir: Path) -> dict:
+    """Mean of each logged term over an episode's updates, in one host sync; a non-finite term stops the run."""
     stacked = compact(history)[0]
-    bad = [k for k, v in stacked.items() if not torch.isfinite(v).all()]
-    if bad:
-        term = next((k for k in bad if k.endswith("_loss") or k == "plsm_reg"), bad[0])
+    if bad := [k for k, v in stacked.items() if not torch.isfinite(v).all()]:
+        term = next((k for k in bad if k.endswith("_loss") or k == "plsm_reg"), bad[0])  # PLSM: the PLSM term counts as a loss
         first = n_updates - len(stacked[term]) + int((~torch.isfinite(stacked[term])).nonzero()[0, 0])
-        kept = "checkpoint.pt holds the last good state" if checkpointing else "no checkpoint was written"
-        fail(f"non-finite {term} at update {first} (by global_step {global_step}); {kept}")
+        stop_nonfinite(term, first, global_step, run_dir)
     return {k: v.mean().item() for k, v in stacked.items()}
 
 
+def crossed(step: int, span: int, freq: int) -> bool:
+    """whether the last `span` env steps up to `step` passed a multiple of `freq`"""
+    return step // freq > (step - span) // freq
+
+
+def evaluate(model, env, args, device, global_step, plan_fn=plan, video_dir=None, progress=None, run_eta=None):
+    """tdmpc2's OnlineTrainer.eval: --eval-episodes episodes planning in eval mode (no action noise). run_eta is the
+    whole run's time left, printed beside the evaluation's own (None with --eval-only: the evaluation is the run)."""
+    returns, start, E, N = [], time.time(), args.episode_length, args.eval_episodes
+    for ep in range(N):
+        obs, done, ret, mean, frames = env.reset(), False, 0.0, None, []
+        while not done:
+            action, mean, _ = plan_fn(model, torch.as_tensor(obs, device=device), mean, args, True)
+            obs, reward, done = env.step(action.cpu().numpy())
+            ret += reward
+            if progress is not None and progress.due():
+                left = eta(ep * E + env.t, N * E, start)
+                print(f"  eval episode {ep + 1}/{N}, env step {env.t}/{E}, eval ETA {left}, run ETA {run_eta or left}")
+            if video_dir is not None and ep == 0:
+                frames.append(env.render())
+        returns.append(ret)
+        if frames:
+            write_video(video_dir / f"eval_{global_step}.mp4", frames)
+    print(
+        f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {len(returns)} episodes"
+    )
+    return returns
+
+
+def check_memory(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> None:
+    """Stop before building what will not fit (the model with its gradients and Adam, the replay buffer); on a CPU,
+    warn where 10k env steps take over an hour: a decision's FLOPs at half the measured fp32 matmul rate (see docs)."""
+    with torch.device("meta"):  # shapes only: no memory, no random draw
+        n = {k: sum(p.numel() for p in m.parameters()) for k, m in WorldModel(obs_dim, act_dim, args).named_children()}
+    floats = 4 * (sum(n.values()) - n["_target_Qs"]) + n["_target_Qs"]
+    buffer = replay_capacity(args) * ((args.episode_length // args.action_repeat + 1) * (obs_dim + act_dim + 1))
+    need, have = 4 * (floats + buffer), os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if device.type == "cuda":
+        have = torch.cuda.get_device_properties(device).total_memory
+    if need > have:
+        fail(
+            f"the model, its Adam state and the replay buffer need {need / 2**30:.1f} GiB, more than the {have / 2**30:.1f} "
+            f"GiB of this {device.type}; lower {'--model-size' if floats > buffer else '--buffer-size'}"
+        )
+    if device.type != "cpu":
+        return
+    H, B, pi, rew, enc, q = args.horizon, args.batch_size, n["_pi"], n["_reward"], n["_encoder"], n["_Qs"] / args.num_q
+    dyn = n["_dynamics"] + n.get("_query", 0)  # PLSM: the query's weights, beside the dynamics'
+    # multiply-adds per decision, each network's weights once per sample; a backward pass costs about twice its forward
+    plan_macs = args.num_pi_trajs * H * (pi + dyn) + args.iterations * args.num_samples * (H * (rew + dyn) + pi + 2 * q)
+    update_macs = B * (3 * (enc + H * (dyn + rew + n["_Qs"])) + H * (enc + pi + 2 * q) + 3 * (H + 1) * (pi + 2 * q))
+    x = torch.ones(512, 512)  # the shape of a size-5 plan's matmuls (512 samples x 512 units)
+    flop_s = 2 * 512**3 / min(timeit.repeat(lambda: x @ x, number=1, repeat=5)) / 2  # about what plan and update reach
+    if (hours := 10_000 / args.action_repeat * 2 * (plan_macs + update_macs) / flop_s / 3600) > 1:
+        print(
+            f"warning: 10k env steps will take about {hours:.1f} h on this CPU ({2 * (plan_macs + update_macs) / 1e9:.0f} "
+            f"GFLOP of matmuls per decision at {flop_s / 1e9:.0f} GFLOP/s, half its measured fp32 matmul rate); a GPU, "
+            "or a smaller --model-size, --num-samples or --batch-size, is faster"
+        )
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Run plumbing: argument checks, checkpoints and resume, RNG state, progress, the machine record, outputs
+# ----------------------------------------------------------------------------------------------------------------------
+SCRIPT = Path(__file__).name
+
+
+def fail(message: str):
+    raise SystemExit(f"{SCRIPT}: error: {message}")
+
+
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
+    problems = []
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        if (value := getattr(args, name)) is None:  # not resolved yet: resolve_defaults (or the env) fills it
+            continue
+        above = low < value if interval[0] == "(" else low <= value
+        below = value < high if interval[-1] == ")" else value <= high
+        if not (above and below and math.isfinite(value)):
+            kind = "a finite number" if isinstance(value, float) else "an integer"
+            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
+def check_args(args: Args) -> None:
+    """Stop with one clear line on bad input, before any work is done."""
+    if problems := out_of_bounds(args):  # the checks below assume every value is in range
+        fail("; ".join(problems))
+    if args.model_size not in MODEL_SIZE:  # the other checks need its dimensions
+        fail(f"--model-size must be one of {', '.join(map(str, MODEL_SIZE))}, got {args.model_size}")
+    a, E, AR, H, add = args, args.episode_length, args.action_repeat, args.horizon, problems.append
+    if parse_env(a.env)[0] == "lqr":
+        add(f"--env {a.env}: lqr's actions are unbounded and its episodes end early; pick another task")
+    if E % AR or E // AR <= H:
+        add(
+            f"--episode-length {E} must be a multiple of --action-repeat {AR} and longer than --horizon {H} decisions "
+            f"(at least {(H + 1) * AR})"
+        )
+    if not a.eval_only and a.learning_starts < E:
+        add(
+            f"--learning-starts {a.learning_starts} must cover one episode: at least --episode-length {E} (the first "
+            "update samples from finished episodes)"
+        )
+    if not a.eval_only and a.total_timesteps <= a.learning_starts:
+        add(
+            f"--total-timesteps {a.total_timesteps} must be at least {a.learning_starts + 1}, above --learning-starts "
+            f"{a.learning_starts} (the random steps before the first update)"
+        )
+    if a.buffer_size < E:
+        add(f"--buffer-size {a.buffer_size} must hold one episode: at least --episode-length {E}")
+    if a.latent_dim % a.simnorm_dim:
+        near = [str(d) for d in ((a.latent_dim // a.simnorm_dim + k) * a.simnorm_dim for k in (0, 1)) if d > 0]
+        add(f"--latent-dim {a.latent_dim} must be a multiple of --simnorm-dim {a.simnorm_dim} (e.g. {' or '.join(near)})")
+    if a.num_pi_trajs >= a.num_samples:
+        add(f"--num-pi-trajs {a.num_pi_trajs} must be below --num-samples {a.num_samples} (at most {a.num_samples - 1})")
+    if a.num_elites > a.num_samples:
+        add(f"--num-elites {a.num_elites} must be at most --num-samples {a.num_samples}")
+    if a.min_std > a.max_std:
+        add(f"--min-std {a.min_std} must be at most --max-std {a.max_std}")
+    if a.log_std_min >= a.log_std_max:
+        add(f"--log-std-min {a.log_std_min} must be below --log-std-max {a.log_std_max}")
+    if a.vmin >= a.vmax:
+        add(f"--vmin {a.vmin} must be below --vmax {a.vmax}")
+    if a.resume and (a.run_dir is None or not Path(a.run_dir, "checkpoint.pt").is_file()):
+        add(f"--resume needs --run-dir holding a checkpoint.pt (none in {a.run_dir})")
+    if a.eval_only and a.checkpoint is None:
+        add("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
+    if a.track and importlib.util.find_spec("wandb") is None:
+        add("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
+    if problems:
+        fail("; ".join(problems))
+
+
 def read_checkpoint(path, flag: str, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
-    the problem."""
+    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, path and problem"""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
@@ -759,40 +795,48 @@ def read_checkpoint(path, flag: str, keys: tuple) -> dict:
     except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
         fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
     made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
-    if made_by not in (None, "tdmpc2_plsm.py"):
-        fail(f"{flag} {path}: made by {made_by}, not tdmpc2_plsm.py")
-    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
-    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
-        fail(f"{flag} {path}: not a checkpoint of this version of tdmpc2_plsm.py (made by another script or an older version)")
+    if made_by not in (None, SCRIPT):
+        fail(f"{flag} {path}: made by {made_by}, not {SCRIPT}")
+    saved = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved, dict) or any(k not in ckpt for k in keys) or set(saved) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of {SCRIPT} (made by another script or an older version)")
     return ckpt
 
 
-def atomic_write(path: Path, write, flag: str) -> None:
-    """write(tmp) to a temporary file, then rename it: a kill during the write leaves the previous file intact, and an
-    interrupted or failed write removes its temporary file. A failure stops the run with one line naming `flag`."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except OSError as err:  # a full disk, a directory in the way
-        fail(f"{flag} {path}: cannot write it ({err.strerror or err})")
-    finally:
-        tmp.unlink(missing_ok=True)
+def check_resume(saved: dict, args: Args) -> None:
+    """A resume continues the same run: only RESUME_MAY_CHANGE may differ from the checkpoint's arguments."""
+    changed = [
+        f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}"
+        for k, v in saved.items()
+        if k not in RESUME_MAY_CHANGE and getattr(args, k) != v
+    ]
+    if changed:
+        fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
 
 
-def save_checkpoint(path: Path, state: dict, flag: str = "--checkpoint-freq") -> None:
-    atomic_write(path, functools.partial(torch.save, {"script": "tdmpc2_plsm.py", **state}), flag)
+def training_state(args, nets: dict, buffer, envs, counters: tuple) -> dict:
+    """What checkpoint.pt holds: the networks and optimisers, the replay buffer, every RNG and the COUNTERS."""
+    state = {"args": asdict(args), "rng": rng_state(envs), **{k: v.state_dict() for k, v in nets.items()}}
+    return {**state, "buffer": buffer.state_dict() if args.checkpoint_buffer else None, **dict(zip(COUNTERS, counters))}
+
+
+def restore(ckpt: dict, path: Path, nets: dict, buffer, envs) -> list:
+    """Load a checkpoint.pt into the run; returns its COUNTERS."""
+    for k, net in nets.items():
+        net.load_state_dict(ckpt[k])
+    if ckpt["buffer"] is not None:
+        buffer.load_state_dict(ckpt["buffer"])
+    set_rng_state(ckpt["rng"], envs)
+    print(f"resumed from {path} at global_step={ckpt['global_step']}")
+    return [ckpt[k] for k in COUNTERS]
 
 
 def rng_state(envs) -> dict:
-    """Every RNG the run draws from: python, numpy, torch and the environments' task RNGs; numpy's states keep their
-    key array as a tensor, a type that torch.load(weights_only=True) accepts."""
+    """python's, numpy's, torch's, cuda's and the envs' task RNGs (numpy's keys as tensors: weights_only loads them)"""
     np_states = [np.random.get_state()] + [e.env.task.random.get_state() for e in envs]
     saved = [[kind, torch.from_numpy(keys.copy()), *rest] for kind, keys, *rest in np_states]
     state = {"python": random.getstate(), "numpy": saved[0], "torch": torch.get_rng_state(), "envs": saved[1:]}
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
+    return state | ({"cuda": torch.cuda.get_rng_state_all()} if torch.cuda.is_available() else {})
 
 
 def set_rng_state(state: dict, envs) -> None:
@@ -804,8 +848,82 @@ def set_rng_state(state: dict, envs) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def atomic_write(path: Path, write) -> None:
+    """write(tmp), then rename it to path: a kill mid-write leaves the previous file, and no temporary file stays"""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as err:
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror})")
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    atomic_write(path, lambda tmp: torch.save({"script": SCRIPT, **state}, tmp))
+
+
+def write_json(path: Path, obj: dict) -> None:
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2)))
+
+
+def start_run(args: Args, run_dir: Path, resumed: dict | None) -> SummaryWriter:
+    """The run dir (or one line saying why not), the Ctrl-C / SIGTERM handlers, wandb with --track, and TensorBoard,
+    which on a resume drops what the stopped run logged after its checkpoint."""
+    make_run_dir(run_dir)
+    stop_on_signals(run_dir)
+    if args.track:
+        import wandb
+
+        run = {"config": vars(args), "name": run_dir.name, "sync_tensorboard": True, "save_code": True}
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, **run)
+    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    return writer
+
+
+def make_run_dir(run_dir: Path) -> None:
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
+    except OSError as err:
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
+
+
+def stop_on_signals(run_dir: Path) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run at once, exit status 128 + the signal (130, 143), with one line naming
+    the checkpoint to resume from (atomic_write leaves nothing half-written)."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = (
+            f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
+            if ckpt.is_file()
+            else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
+        )
+        print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
+def first_nonfinite(modules: dict) -> str | None:
+    """the name of the first parameter with a NaN or an inf (e.g. "model._dynamics.0.weight"), or None"""
+    return next((f"{m}.{n}" for m, mod in modules.items() for n, p in mod.named_parameters() if not p.isfinite().all()), None)
+
+
+def stop_nonfinite(what: str, update: int, global_step: int, run_dir: Path):
+    kept = "checkpoint.pt holds the last good state" if (run_dir / "checkpoint.pt").is_file() else "no checkpoint was written"
+    fail(f"non-finite {what} at update {update} (global_step={global_step}); {kept}")
+
+
 class Progress:
-    """Progress lines on the terminal at most every `interval` seconds, each phase with an ETA from its measured rate."""
+    """A progress line at most every `interval` seconds (due()); eta() is a phase's time left at its measured rate."""
 
     def __init__(self, interval: float):
         self.interval, self.last = interval, time.time()
@@ -816,17 +934,6 @@ class Progress:
             self.last = now
             return True
         return False
-
-
-def machine(device: torch.device) -> dict:
-    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all match."""
-    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
-    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
-    return {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
-            "torch": torch.__version__, "gpu": gpu}  # fmt: skip
 
 
 def hms(seconds: float | None) -> str:
@@ -842,341 +949,195 @@ def eta(done: float, total: float, since: float) -> str:
 
 
 def run_eta(args: Args, global_step: int, plan_since: tuple | None, update_s: float | None, burst_s: float = 0.0) -> str:
-    """The whole run's time left: at the rate of the planned decisions (a plan and an update each, evaluations
-    included) since they began in this process, or before that from the measured time of an update, a plan costing
-    about as much (1.1-1.6x: docs/tdmpc2_plsm.md#speed)."""
+    """The run's time left: at the planned decisions' rate in this process, or else an update's time x 2 per decision"""
     if plan_since is not None and global_step > plan_since[0]:
         return eta(global_step - plan_since[0], args.total_timesteps - plan_since[0], plan_since[1])
     planned = args.total_timesteps - max(global_step, args.learning_starts)
     return hms(None if update_s is None else burst_s + planned / args.action_repeat * 2 * update_s)
 
 
-def check_memory(args: Args, obs_dim: int, act_dim: int, device: torch.device) -> None:
-    """Stop before building what will not fit: the parameters with their gradients and Adam's two moments, the target
-    Qs and the replay buffer, against the memory of the machine (of the GPU on a GPU). On a CPU, warn where 10k env
-    steps project to more than an hour: the matmul FLOPs of a decision's plan and update, counted from the networks'
-    weights, at half of this CPU's fp32 matmul rate, measured here (docs/tdmpc2_plsm.md#speed)."""
-    with torch.device("meta"):  # shapes only: no memory, no random draw
-        n = {name: sum(p.numel() for p in m.parameters()) for name, m in WorldModel(obs_dim, act_dim, args).named_children()}
-    floats = 4 * (sum(n.values()) - n["_target_Qs"]) + n["_target_Qs"]
-    buffer = replay_capacity(args) * ((args.episode_length // args.action_repeat + 1) * (obs_dim + act_dim + 1))
-    need = 4 * (floats + buffer)
-    if device.type == "cuda":
-        have = torch.cuda.get_device_properties(device).total_memory
-    else:
-        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    if need > have:
-        lower = "--model-size" if floats > buffer else "--buffer-size"
-        fail(
-            f"the model, its Adam state and the replay buffer need {need / 2**30:.1f} GiB, more than the "
-            f"{have / 2**30:.1f} GiB of this {device.type}; lower {lower}"
-        )
-    if device.type != "cpu":
-        return
-    H, B, q, dyn = args.horizon, args.batch_size, n["_Qs"] / args.num_q, n["_dynamics"] + n.get("_query", 0)  # and PLSM's f
-    plan_macs = args.num_pi_trajs * H * (n["_pi"] + dyn) + args.iterations * args.num_samples * (
-        H * (n["_reward"] + dyn) + n["_pi"] + 2 * q
-    )  # per sample: each network's weights once; the update's backward passes cost about twice their forward
-    update_macs = B * (
-        3 * (n["_encoder"] + H * (dyn + n["_reward"] + n["_Qs"]))
-        + H * (n["_encoder"] + n["_pi"] + 2 * q)
-        + 3 * (H + 1) * (n["_pi"] + 2 * q)
-    )
-    x = torch.ones(512, 512)  # the shape of a size-5 plan's matmuls (512 samples x 512 units)
-    best = min(timed(lambda: x @ x) for _ in range(5))
-    flop_s = 2 * 512**3 / best / 2  # half of it: plan() and update() reach 50-69% of the peak (docs/tdmpc2_plsm.md#speed)
-    hours = 10_000 / args.action_repeat * 2 * (plan_macs + update_macs) / flop_s / 3600
-    if hours > 1:
+def machine(device: torch.device, bf16: bool) -> dict:
+    """What picks the kernels, and so the last bits of every float (a seed reproduces a run only where all match)"""
+    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
+    info = {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]}
+    info |= {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads()}
+    info |= {"torch": torch.__version__, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
+    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
+    if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
         print(
-            f"warning: 10k env steps will take about {hours:.1f} h on this CPU ({2 * (plan_macs + update_macs) / 1e9:.0f} "
-            f"GFLOP of matmuls per decision at {flop_s / 1e9:.0f} GFLOP/s, half its measured fp32 matmul rate); a GPU, "
-            "or a smaller --model-size, --num-samples or --batch-size, is faster",
-            flush=True,
+            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
+            "than fp32 (measured in the docs)"
         )
-
-
-def timed(fn) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
-
-
-def stop_on_signals(run_dir: Path, eval_only: bool = False) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
-    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt, model.pt and summary.json are
-    written to a temporary file and renamed, and an interrupted write removes its temporary file."""
-
-    def stop(signum, frame):
-        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
-        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
-            argv += ["--run-dir", str(run_dir)]
-        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
-               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
-        how = "--eval-only writes its summary.json only when the evaluation ends" if eval_only else how
-        print(f"tdmpc2_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
-        sys.exit(128 + signum)
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
-
-
-def evaluate(model, env, args, device, plan_fn=plan, video_path: Path | None = None, progress: Progress | None = None,
-             run_eta: str | None = None):  # fmt: skip
-    """tdmpc2's OnlineTrainer.eval: --eval-episodes episodes planning in eval mode (no added action noise). run_eta is
-    the whole run's time left, printed beside the evaluation's own (None with --eval-only: the evaluation is the run)."""
-    returns, start = [], time.time()
-    for ep in range(args.eval_episodes):
-        obs, done, ret, mean, frames = env.reset(), False, 0.0, None, []
-        while not done:
-            action, mean, _ = plan_fn(model, torch.as_tensor(obs, device=device), mean, args, True)
-            obs, reward, done = env.step(action.cpu().numpy())
-            ret += reward
-            if progress is not None and progress.due():
-                done_steps, all_steps = ep * args.episode_length + env.t, args.eval_episodes * args.episode_length
-                left = eta(done_steps, all_steps, start)
-                print(f"  eval episode {ep + 1}/{args.eval_episodes}, env step {env.t}/{args.episode_length}, "
-                      f"eval ETA {left}, run ETA {run_eta or left}", flush=True)  # fmt: skip
-            if video_path is not None and ep == 0:
-                frames.append(env.render())
-        returns.append(ret)
-        if frames:
-            write_video(video_path, frames)
-    return returns
+    return info
 
 
 def write_video(path: Path, frames: list) -> None:
     import cv2  # opencv-python-headless, a project dependency; imported only when --capture-video is set
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames[0].shape[:2]
-    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, (w, h))
+    out = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 30, frames[0].shape[1::-1])
     for f in frames:
         out.write(np.ascontiguousarray(f[..., ::-1]))
     out.release()
 
 
 def plot_curve(path: Path, curve: list, title: str) -> None:
-    import matplotlib
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend to pick, no global figure to close
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig = Figure(figsize=(5, 3.5), layout="tight")
+    ax = fig.subplots()
     ax.plot([s for s, _ in curve], [r for _, r in curve], marker="o")
     ax.set(xlabel="env steps", ylabel=f"eval return (mean of {title})")
     ax.grid(alpha=0.3)
-    fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
     os.environ.setdefault("MUJOCO_GL", "egl" if args.capture_video else "disable")  # before dm_control is imported
-    if args.eval_only and args.checkpoint:  # the model's shape comes from the file: a model.pt or a checkpoint.pt
+    sys.stdout.reconfigure(line_buffering=True)  # progress lines show at once, also in a log file
+    if args.eval_only and args.checkpoint:  # the model's shape and the planner's settings come from the file
         saved = read_checkpoint(args.checkpoint, "--checkpoint", ("args", "model", "global_step"))
-        for k, v in saved["args"].items():
-            if k not in EVAL_FROM_CLI:
-                setattr(args, k, v)
+        args = replace(args, **{k: v for k, v in saved["args"].items() if k not in EVAL_FROM_CLI})
     args = resolve_defaults(args)
     check_args(args)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     domain, task = parse_env(args.env)
     AR, ep_len = args.action_repeat, args.episode_length // args.action_repeat  # ep_len in decisions
     env = DMCEnv(domain, task, args.seed, AR, args.episode_length)
     eval_env = DMCEnv(domain, task, args.seed + 10_000, AR, args.episode_length)  # a separate env for evaluation
-    if args.iterations is None:
-        args.iterations = 6 + 2 * int(env.action_dim >= 20)  # tdmpc2's heuristic for large action spaces
+    args.iterations = args.iterations or 6 + 2 * int(env.action_dim >= 20)  # tdmpc2's heuristic for large action spaces
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
     resumed = None
-    if args.resume:  # check_args found run_dir/checkpoint.pt; read it before the estimates below print
+    if args.resume:  # check_args found run_dir/checkpoint.pt
         resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", ("args", "model", "optim", "rng", "global_step"))
-        changed = [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in resumed["args"].items()
-                   if k not in RESUME_MAY_CHANGE and getattr(args, k) != v]  # fmt: skip
-        if changed:
-            fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+        check_resume(resumed["args"], args)
     if not args.eval_only:  # before the run dir exists, so that a run that will not fit leaves nothing behind
         check_memory(args, env.obs_dim, env.action_dim, device)
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / ".write_test").touch()
-        (run_dir / ".write_test").unlink()
-    except OSError as err:
-        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
-    stop_on_signals(run_dir, args.eval_only)
-    if args.track:
-        import wandb
-
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
-    # a resume drops what the stopped run logged after its checkpoint: steps above it (the checkpoint's own were logged
-    # before it was written, and are not logged again)
-    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    writer = start_run(args, run_dir, resumed)
 
     # TRY NOT TO MODIFY: seeding
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
-    machine_info = machine(device)
-    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
-    if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
-        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-              "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
+    machine_info = machine(device, args.bf16)
 
     model = WorldModel(env.obs_dim, env.action_dim, args).to(device)
     scale = RunningScale(args.tau).to(device)
     plan_fn, loss_fn = plan, model_loss
     if args.compile:  # the loops of small matmuls and element-wise ops (Mish, SimNorm, two-hot) that inductor can fuse
         plan_fn, loss_fn = functools.partial(plan, value_fn=torch.compile(estimate_value)), torch.compile(model_loss)
-    name = "TD-MPC2 + PLSM" if args.plsm else "TD-MPC2"
     n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("_target_Qs"))
-    print(f"{name} on {args.env}: obs {env.obs_dim}, actions {env.action_dim}, action repeat {AR}, discount "
-          f"{args.discount:.4f}, {n_params / 1e6:.2f}M parameters, device {device}, run dir {run_dir}")  # fmt: skip
-
-    start_time, wall_before, global_step, step_base = time.time(), 0.0, 0, 0
-    progress = Progress(args.progress_interval)
+    shapes = f"obs {env.obs_dim}, actions {env.action_dim}, action repeat {AR}, discount {args.discount:.4f}"
+    name = "TD-MPC2 + PLSM" if args.plsm else "TD-MPC2"  # PLSM: the run's name
+    print(f"{name} on {args.env}: {shapes}, {n_params / 1e6:.2f}M parameters, device {device}, run dir {run_dir}")
+    global_step, n_updates, skipped, eval_curve, returns, wall_before = 0, 0, 0, [], [], 0.0
     if args.eval_only:
         model.load_state_dict(saved["model"])
         global_step = saved["global_step"]
-        video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-        returns = evaluate(model, eval_env, args, device, plan_fn, video, progress)
-        eval_curve, skipped = [[global_step, float(np.mean(returns))]], 0
-        print(
-            f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
-            f"over {len(returns)} episodes",
-            flush=True,
-        )
     else:
         optim, pi_optim = make_optimizers(model, args)
+        nets = {"model": model, "scale": scale, "optim": optim, "pi_optim": pi_optim}
         buffer = ReplayBuffer(replay_capacity(args), ep_len, env.obs_dim, env.action_dim, args.horizon, device)
-        n_updates, skipped, eval_curve, returns = 0, 0, [], []
         if resumed:
-            model.load_state_dict(resumed["model"])
-            scale.load_state_dict(resumed["scale"])
-            optim.load_state_dict(resumed["optim"])
-            pi_optim.load_state_dict(resumed["pi_optim"])
-            if resumed["buffer"] is not None:
-                buffer.load_state_dict(resumed["buffer"])
-            set_rng_state(resumed["rng"], (env, eval_env))
-            global_step, n_updates, skipped = resumed["global_step"], resumed["n_updates"], resumed["skipped"]
-            eval_curve, returns, wall_before = resumed["eval_curve"], resumed["eval_returns"], resumed["train_time"]
-            print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
-        step_base, seed_steps = global_step, args.learning_starts // AR  # seed_steps in decisions, as tdmpc2 counts
-        plan_since, update_s = None, None  # the rates the run's ETA comes from
-        while global_step < args.total_timesteps:
-            # ALGO LOGIC: one episode; from decision seed_steps on, one update per decision (tdmpc2's OnlineTrainer)
-            obs = torch.as_tensor(env.reset(), device=device)
-            ep_obs, ep_act, ep_rew, plan_stats, history = [obs], [], [], [], []
-            mean, done = None, False
-            while not done:
-                i = global_step // AR  # the decision's index in the run
-                if i > seed_steps:
-                    plan_since = plan_since or (global_step, time.time())
-                    action, mean, stats = plan_fn(model, obs, mean, args, False)
-                    plan_stats.append(stats)
-                else:
-                    action = torch.empty(env.action_dim, device=device).uniform_(-1, 1)
-                next_obs, reward, done = env.step(action.cpu().numpy())
-                obs = torch.as_tensor(next_obs, device=device)
-                ep_obs.append(obs)
-                ep_act.append(action)
-                ep_rew.append(reward)
-                global_step += AR
-                if i >= seed_steps:
-                    num_updates, phase_start = seed_steps if i == seed_steps else 1, time.time()
-                    for k in range(num_updates):
-                        stats = update(model, optim, pi_optim, scale, buffer, args, loss_fn)
-                        n_updates += 1
-                        if stats is None:
-                            skipped += 1
-                            writer.add_scalar("charts/skipped_updates", skipped, global_step)
-                            continue
-                        history.append(stats)
-                        if len(history) > 50:
-                            history = compact(history)
-                        if num_updates > 1:  # the end of seeding: 2500 updates at the defaults, 19 minutes on 2 cores
-                            update_s = (time.time() - phase_start) / (k + 1)
-                            if progress.due(force=k + 1 == num_updates):
-                                burst_left = (num_updates - k - 1) * update_s
-                                print(
-                                    f"pretraining updates {k + 1}/{num_updates} at global_step={global_step}, "
-                                    f"{1 / update_s:.1f} updates/s, ETA {hms(burst_left)} for these updates, run ETA "
-                                    f"{run_eta(args, global_step, plan_since, update_s, burst_left)}",
-                                    flush=True,
-                                )
-                if progress.due():
-                    sps = (global_step - step_base) / (time.time() - start_time)
-                    seed_eta = eta(global_step - step_base, args.learning_starts - step_base, start_time)
-                    phase = f"seeding ETA {seed_eta}, " if i < seed_steps else ""
-                    print(f"global_step={global_step}, SPS={int(sps)}, {phase}"
-                          f"run ETA {run_eta(args, global_step, plan_since, update_s)}", flush=True)  # fmt: skip
-            if len(ep_act) != ep_len:  # an --episode-length past the task's time limit
-                fail(f"an episode of {args.env} ended after {env.t} env steps, before --episode-length "
-                     f"{args.episode_length}; the replay needs episodes of one fixed length")  # fmt: skip
-            buffer.add(torch.stack(ep_obs), torch.stack(ep_act), torch.tensor(ep_rew, device=device))
-            episodic_return = float(sum(ep_rew))
-            writer.add_scalar("charts/episodic_return", episodic_return, global_step)
-            writer.add_scalar("charts/episodic_length", args.episode_length, global_step)
-            if history:
-                kept = (run_dir / "checkpoint.pt").is_file()
-                for k, v in episode_means(history, n_updates, global_step, kept).items():
-                    writer.add_scalar(f"losses/{k}" if k.endswith("_loss") or k == "plsm_reg" else f"stats/{k}", v,
-                                      global_step)  # fmt: skip
-            for k in plan_stats[0] if plan_stats else ():
-                writer.add_scalar(f"stats/{k}", torch.stack([s[k] for s in plan_stats]).mean().item(), global_step)
-            sps = int((global_step - step_base) / (time.time() - start_time))
-            writer.add_scalar("charts/SPS", sps, global_step)
-            left = run_eta(args, global_step, plan_since, update_s)
-            if progress.due(force=global_step >= args.total_timesteps):
-                print(f"global_step={global_step}, episodic_return={episodic_return:.1f}, SPS={sps}, updates={n_updates}, "
-                      f"run ETA {left}", flush=True)  # fmt: skip
-
-            # evaluate every --eval-freq env steps and at the end
-            if global_step // args.eval_freq > (global_step - args.episode_length) // args.eval_freq or (
-                global_step >= args.total_timesteps
-            ):
-                video = run_dir / "videos" / f"eval_{global_step}.mp4" if args.capture_video else None
-                returns = evaluate(model, eval_env, args, device, plan_fn, video, progress, left)
-                eval_curve.append([global_step, float(np.mean(returns))])
-                writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
-                print(f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} "
-                      f"over {len(returns)} episodes", flush=True)  # fmt: skip
-            if args.checkpoint_freq and (
-                global_step // args.checkpoint_freq > (global_step - args.episode_length) // args.checkpoint_freq
-            ) and global_step < args.total_timesteps:  # fmt: skip
-                if not all(torch.isfinite(p).all() for p in model.parameters()):
-                    fail(f"non-finite parameters at global_step {global_step}; checkpoint not written")
-                t0 = time.time()
-                save_checkpoint(run_dir / "checkpoint.pt", {
-                    "args": asdict(args), "model": model.state_dict(), "scale": scale.state_dict(),
-                    "optim": optim.state_dict(), "pi_optim": pi_optim.state_dict(),
-                    "buffer": buffer.state_dict() if args.checkpoint_buffer else None, "rng": rng_state((env, eval_env)),
-                    "global_step": global_step, "n_updates": n_updates, "skipped": skipped, "eval_curve": eval_curve,
-                    "eval_returns": returns, "train_time": wall_before + time.time() - start_time,
-                })  # fmt: skip
-                writer.add_scalar("charts/checkpoint_write_s", time.time() - t0, global_step)
-        if args.save_model:
-            save_checkpoint(
-                run_dir / "model.pt",
-                {"args": asdict(args), "model": model.state_dict(), "global_step": global_step},
-                "--save-model",
+            counters = restore(resumed, run_dir / "checkpoint.pt", nets, buffer, (env, eval_env))
+            global_step, n_updates, skipped, eval_curve, returns, wall_before = counters
+    video_dir = run_dir / "videos" if args.capture_video else None
+    start_time, progress, step_base = time.time(), Progress(args.progress_interval), global_step
+    seed_steps, plan_since, update_s = args.learning_starts // AR, None, None  # seed_steps in decisions; the ETA's rates
+    while not args.eval_only and global_step < args.total_timesteps:
+        # ALGO LOGIC: one episode; from decision seed_steps on, one update per decision (tdmpc2's OnlineTrainer)
+        obs = torch.as_tensor(env.reset(), device=device)
+        ep_obs, ep_act, ep_rew, plan_stats, history, mean, done = [obs], [], [], [], [], None, False
+        while not done:
+            i = global_step // AR  # the decision's index in the run
+            if i > seed_steps:
+                plan_since = plan_since or (global_step, time.time())
+                action, mean, stats = plan_fn(model, obs, mean, args, False)
+                plan_stats.append(stats)
+            else:
+                action = torch.empty(env.action_dim, device=device).uniform_(-1, 1)
+            next_obs, reward, done = env.step(action.cpu().numpy())
+            obs = torch.as_tensor(next_obs, device=device)
+            ep_obs.append(obs)
+            ep_act.append(action)
+            ep_rew.append(reward)
+            global_step += AR
+            num_updates, burst_start = seed_steps if i == seed_steps else int(i > seed_steps), time.time()
+            for k in range(num_updates):  # at seed_steps, one update per seed decision (tdmpc2's pretraining)
+                stats = update(model, optim, pi_optim, scale, buffer, args, loss_fn)
+                n_updates += 1
+                if stats is None:
+                    skipped += 1
+                    writer.add_scalar("charts/skipped_updates", skipped, global_step)
+                    continue
+                history = compact(history + [stats]) if len(history) >= 50 else history + [stats]
+                if num_updates > 1:  # the end of seeding's burst of updates takes minutes on a CPU
+                    update_s = (time.time() - burst_start) / (k + 1)
+                    if progress.due(force=k + 1 == num_updates):
+                        left = (num_updates - k - 1) * update_s
+                        done_of = f"pretraining updates {k + 1}/{num_updates} at global_step={global_step}"
+                        run_left = run_eta(args, global_step, plan_since, update_s, left)
+                        print(
+                            f"{done_of}, {1 / update_s:.1f} updates/s, ETA {hms(left)} for these updates, run ETA {run_left}"
+                        )
+            if progress.due():
+                seeding = eta(global_step - step_base, args.learning_starts - step_base, start_time)
+                phase = f"seeding ETA {seeding}, " if i < seed_steps else ""
+                sps = int((global_step - step_base) / (time.time() - start_time))
+                print(
+                    f"global_step={global_step}, SPS={sps}, {phase}run ETA {run_eta(args, global_step, plan_since, update_s)}"
+                )
+        if len(ep_act) != ep_len:  # an --episode-length past the task's time limit
+            fail(
+                f"an episode of {args.env} ended after {env.t} env steps, before --episode-length {args.episode_length}; "
+                "the replay needs episodes of one fixed length"
             )
-            print(f"model saved to {run_dir / 'model.pt'}")
+        buffer.add(torch.stack(ep_obs), torch.stack(ep_act), torch.tensor(ep_rew, device=device))
+        ret, sps = float(sum(ep_rew)), int((global_step - step_base) / (time.time() - start_time))
+        writer.add_scalar("charts/episodic_return", ret, global_step)
+        writer.add_scalar("charts/episodic_length", args.episode_length, global_step)
+        writer.add_scalar("charts/SPS", sps, global_step)
+        means = episode_means(history, n_updates, global_step, run_dir) if history else {}
+        means |= {k: torch.stack([s[k] for s in plan_stats]).mean().item() for k in (plan_stats[0] if plan_stats else ())}
+        for k, v in means.items():
+            tag = "losses" if k.endswith("_loss") or k == "plsm_reg" else "stats"  # PLSM: its term under losses/
+            writer.add_scalar(f"{tag}/{k}", v, global_step)
+        left, end = run_eta(args, global_step, plan_since, update_s), global_step >= args.total_timesteps
+        if progress.due(force=end):
+            print(f"global_step={global_step}, episodic_return={ret:.1f}, SPS={sps}, updates={n_updates}, run ETA {left}")
+
+        # evaluate every --eval-freq env steps and at the end; checkpoint every --checkpoint-freq env steps
+        if end or crossed(global_step, args.episode_length, args.eval_freq):
+            returns = evaluate(model, eval_env, args, device, global_step, plan_fn, video_dir, progress, left)
+            eval_curve.append([global_step, float(np.mean(returns))])
+            writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
+        if args.checkpoint_freq and not end and crossed(global_step, args.episode_length, args.checkpoint_freq):
+            if bad := first_nonfinite({"model": model}):  # never a checkpoint of a broken model
+                stop_nonfinite(bad, n_updates, global_step, run_dir)
+            t0, wall_time = time.time(), wall_before + time.time() - start_time
+            counters = (global_step, n_updates, skipped, eval_curve, returns, wall_time)
+            save_checkpoint(run_dir / "checkpoint.pt", training_state(args, nets, buffer, (env, eval_env), counters))
+            writer.add_scalar("charts/checkpoint_write_s", time.time() - t0, global_step)
+    if args.eval_only:
+        returns = evaluate(model, eval_env, args, device, global_step, plan_fn, video_dir, progress)
+        eval_curve = [[global_step, float(np.mean(returns))]]
+    elif args.save_model:
+        save_checkpoint(run_dir / "model.pt", {"args": asdict(args), "model": model.state_dict(), "global_step": global_step})
+        print(f"model saved to {run_dir / 'model.pt'}")
 
     train_time = time.time() - start_time
-    summary = {
-        "script": "tdmpc2_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
-        "global_step": global_step, "wall_time_s": wall_before + train_time,
-        "sps": 0.0 if args.eval_only else (global_step - step_base) / train_time, "args": asdict(args),
-        "machine": machine_info,
-        "eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns)),
-        "eval_returns": [float(r) for r in returns], "eval_curve": eval_curve, "skipped_updates": skipped,
-    }  # fmt: skip
-    atomic_write(run_dir / "summary.json", lambda tmp: tmp.write_text(json.dumps(summary, indent=2)), "--run-dir")
+    summary = {"script": SCRIPT, "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta}
+    summary |= {"global_step": global_step, "wall_time_s": wall_before + train_time, "args": asdict(args)}
+    summary |= {"sps": 0.0 if args.eval_only else (global_step - step_base) / train_time, "machine": machine_info}
+    summary |= {"eval_return_mean": float(np.mean(returns)), "eval_return_std": float(np.std(returns))}
+    summary |= {"eval_returns": [float(r) for r in returns], "eval_curve": eval_curve, "skipped_updates": skipped}
+    write_json(run_dir / "summary.json", summary)
     plot_curve(run_dir / "eval_curve.png", eval_curve, f"{args.eval_episodes} episodes, {args.env}")
     print(f"wrote {run_dir / 'summary.json'} and {run_dir / 'eval_curve.png'}")
     writer.close()
     if args.track:
-        wandb.finish()
+        sys.modules["wandb"].finish()  # start_run imported it

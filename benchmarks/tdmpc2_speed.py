@@ -57,10 +57,9 @@ def checkpoint_figures(env_name: str) -> None:
     for _ in range(episodes):
         buf.add(torch.randn(ep_len + 1, env.obs_dim), torch.rand(ep_len, env.action_dim) * 2 - 1, torch.rand(ep_len))
     T.update(model, optim, pi_optim, scale, buf, args)  # so that both Adams hold their moments
-    state = {"args": vars(args), "model": model.state_dict(), "scale": scale.state_dict(), "optim": optim.state_dict(),
-             "pi_optim": pi_optim.state_dict(), "buffer": buf.state_dict(), "rng": T.rng_state((env, env)),
-             "global_step": args.total_timesteps, "n_updates": 0, "skipped": 0, "eval_curve": [], "eval_returns": [],
-             "train_time": 0.0}  # fmt: skip
+    counters = (args.total_timesteps, 0, 0, [], [], 0.0)  # T.COUNTERS: global_step, n_updates, skipped, ...
+    nets = {"model": model, "scale": scale, "optim": optim, "pi_optim": pi_optim}
+    state = T.training_state(args, nets, buf, (env, env), counters)  # what checkpoint.pt holds
     checkpoint_write_figures(T.save_checkpoint, state, f"{env_name} (model size {args.model_size})", episodes)
 
 
@@ -72,12 +71,17 @@ if __name__ == "__main__":
     p.add_argument("--total-timesteps", type=int, default=100_000, help="env steps of the projected run")
     p.add_argument("--no-plsm-too", action=argparse.BooleanOptionalAction, default=True, help="also time --no-plsm")
     p.add_argument("--cpu", action="store_true", help="stay on the CPU even when a GPU is there")
-    p.add_argument("--threads", type=int, default=0, help="torch intra-op threads (0: torch's default); on a shared, "
-                   "loaded CPU 1 thread avoids OpenMP contention")  # fmt: skip
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch intra-op threads (0: torch's default); on a shared, loaded CPU 1 thread avoids OpenMP contention",
+    )
     p.add_argument("--checkpoint", action="store_true", help="only time a checkpoint.pt write at the default config")
     p.add_argument("--compile", action="store_true", help="also time --compile (torch.compile'd value estimate and loss)")
-    p.add_argument("--no-bf16", action="store_true", help="skip the --bf16 rows (emulated, so slow, on a CPU without "
-                   "bfloat16 units)")  # fmt: skip
+    p.add_argument(
+        "--no-bf16", action="store_true", help="skip the --bf16 rows (emulated, so slow, on a CPU without bfloat16 units)"
+    )
     cli = p.parse_args()
     if cli.threads:
         torch.set_num_threads(cli.threads)
@@ -100,8 +104,11 @@ if __name__ == "__main__":
             model = T.WorldModel(env.obs_dim, env.action_dim, args).to(device)
             buf = T.ReplayBuffer(10, 500, env.obs_dim, env.action_dim, args.horizon, device)
             for _ in range(10):
-                buf.add(torch.randn(501, env.obs_dim, device=device), torch.rand(500, env.action_dim, device=device) * 2 - 1,
-                        torch.rand(500, device=device))  # fmt: skip
+                buf.add(
+                    torch.randn(501, env.obs_dim, device=device),
+                    torch.rand(500, env.action_dim, device=device) * 2 - 1,
+                    torch.rand(500, device=device),
+                )
             obs = torch.randn(env.obs_dim, device=device)
             calls, variants = {}, {"fp32": (args, T.estimate_value, T.model_loss)}
             if not cli.no_bf16:
@@ -109,8 +116,11 @@ if __name__ == "__main__":
             if cli.compile:
                 variants["compiled"] = (args, torch.compile(T.estimate_value), torch.compile(T.model_loss))
             if cli.compile and not cli.no_bf16:  # what a CPU with bf16 units (or a GPU) would run
-                variants["bf16 compiled"] = (replace(args, bf16=True), torch.compile(T.estimate_value),
-                                             torch.compile(T.model_loss))  # fmt: skip
+                variants["bf16 compiled"] = (
+                    replace(args, bf16=True),
+                    torch.compile(T.estimate_value),
+                    torch.compile(T.model_loss),
+                )
             for precision, (a, value_fn, loss_fn) in variants.items():
                 optim, pi_optim = T.make_optimizers(model, a)
                 scale = T.RunningScale(a.tau).to(device)
@@ -121,15 +131,22 @@ if __name__ == "__main__":
             counted = flops(calls["fp32 plan"]), flops(calls["fp32 update"])
             n_params = sum(p.numel() for n, p in model.named_parameters() if not n.startswith("_target"))
             for precision in variants:
-                rows.append((size, n_params, plsm, precision, med[f"{precision} plan"], med[f"{precision} update"],
-                             args, counted))  # fmt: skip
-    print(f"\nmatmul peaks (2048^2 @ 2048^2, medians of {cli.repeats}, interleaved): fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
-          f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
-    print(f"medians of {cli.repeats} interleaved repetitions after 2 warm-up rounds ({cli.env}, action repeat 2); "
-          "GFLOP/s as a % of the variant's precision's peak")  # fmt: skip
-    print(f"| model size | parameters | variant | precision | plan ms | plan GFLOP/s (% peak) | update ms | "
-          f"update GFLOP/s (% peak) | (plan + update) per env step ms | {cli.total_timesteps // 1000}k env steps, "
-          "training | one evaluation (10 episodes) | plan, update speed vs fp32 |")  # fmt: skip
+                rows.append(
+                    (size, n_params, plsm, precision, med[f"{precision} plan"], med[f"{precision} update"], args, counted)
+                )
+    print(
+        f"\nmatmul peaks (2048^2 @ 2048^2, medians of {cli.repeats}, interleaved): fp32 {peaks['fp32'] / 1e9:.0f} GFLOP/s, "
+        f"bf16 {peaks['bf16'] / 1e9:.0f} GFLOP/s"
+    )
+    print(
+        f"medians of {cli.repeats} interleaved repetitions after 2 warm-up rounds ({cli.env}, action repeat 2); "
+        "GFLOP/s as a % of the variant's precision's peak"
+    )
+    print(
+        f"| model size | parameters | variant | precision | plan ms | plan GFLOP/s (% peak) | update ms | "
+        f"update GFLOP/s (% peak) | (plan + update) per env step ms | {cli.total_timesteps // 1000}k env steps, "
+        "training | one evaluation (10 episodes) | plan, update speed vs fp32 |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     base = {(size, plsm): (tp, tu) for size, _, plsm, precision, tp, tu, *_ in rows if precision == "fp32"}
     for size, n_params, plsm, precision, tp, tu, args, (fp, fu) in rows:
@@ -138,7 +155,9 @@ if __name__ == "__main__":
         evaluation = 10 * 500 * tp
         bp, bu = base[(size, plsm)]
         peak = peaks["bf16" if precision.startswith("bf16") else "fp32"]
-        print(f"| {size} | {n_params / 1e6:.2f}M | {'plsm' if plsm else 'tdmpc2'} | {precision} | {1e3 * tp:.1f} | "
-              f"{fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%) | {1e3 * tu:.1f} | "
-              f"{fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%) | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | "
-              f"{hms(evaluation)} | {bp / tp:.2f}x, {bu / tu:.2f}x |")  # fmt: skip
+        print(
+            f"| {size} | {n_params / 1e6:.2f}M | {'plsm' if plsm else 'tdmpc2'} | {precision} | {1e3 * tp:.1f} | "
+            f"{fp / tp / 1e9:.0f} ({100 * fp / tp / peak:.0f}%) | {1e3 * tu:.1f} | "
+            f"{fu / tu / 1e9:.0f} ({100 * fu / tu / peak:.0f}%) | {1e3 * (tp + tu) / 2:.1f} | {hms(train)} | "
+            f"{hms(evaluation)} | {bp / tp:.2f}x, {bu / tu:.2f}x |"
+        )

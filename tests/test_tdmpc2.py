@@ -29,8 +29,19 @@ TINY = ["--env", "cartpole-swingup", "--total-timesteps", "400", "--learning-sta
 
 
 def tiny_args(**kw) -> T.Args:
-    args = T.Args(env="cartpole-swingup", batch_size=8, num_samples=32, num_elites=8, num_pi_trajs=4, iterations=2,
-                  mlp_dim=32, enc_dim=16, latent_dim=16, episode_length=100, learning_starts=100)  # fmt: skip
+    args = T.Args(
+        env="cartpole-swingup",
+        batch_size=8,
+        num_samples=32,
+        num_elites=8,
+        num_pi_trajs=4,
+        iterations=2,
+        mlp_dim=32,
+        enc_dim=16,
+        latent_dim=16,
+        episode_length=100,
+        learning_starts=100,
+    )
     return T.resolve_defaults(replace(args, **kw))
 
 
@@ -105,9 +116,9 @@ def test_two_hot_round_trip_and_symlog_inverse():
 
 
 def test_discount_heuristic():
-    assert T.heuristic_discount(500) == pytest.approx(0.99)  # DMC: 1000 env steps at action repeat 2
-    assert T.heuristic_discount(100) == 0.95 and T.heuristic_discount(10_000) == 0.995  # the clip bounds
-    assert T.resolve_defaults(T.Args()).discount == pytest.approx(0.99)
+    discount = lambda decisions: T.resolve_defaults(T.Args(episode_length=2 * decisions)).discount  # action repeat 2
+    assert discount(500) == pytest.approx(0.99) and T.resolve_defaults(T.Args()).discount == discount(500)  # DMC's 1000
+    assert discount(100) == 0.95 and discount(10_000) == 0.995  # the clip bounds
     assert T.resolve_defaults(T.Args(episode_length=400)).discount == pytest.approx(0.975)  # 200 decisions
     assert T.resolve_defaults(T.Args(discount=0.9)).discount == 0.9
     assert T.resolve_defaults(T.Args()).learning_starts == 5000  # max(1000, 5 x 500) decisions x action repeat 2
@@ -227,7 +238,7 @@ def test_running_scale_and_losses():
         torch.testing.assert_close(total - without, 0.5 * torch.as_tensor(reg) / 3)  # PLSM: the same reduction, beta x
 
 
-def test_update_changes_the_model_and_skips_nonfinite():
+def test_update_changes_the_model_and_skips_nonfinite(tmp_path):
     args = tiny_args(skip_nonfinite=True)
     torch.manual_seed(0)
     model, scale = T.WorldModel(5, 1, args), T.RunningScale(args.tau)
@@ -245,10 +256,20 @@ def test_update_changes_the_model_and_skips_nonfinite():
     assert T.update(model, optim, pi_optim, scale, buf, args) is None
     assert all(torch.equal(a, b) for a, b in zip(before, model.parameters()))
     bad = T.update(model, optim, pi_optim, scale, buf, replace(args, skip_nonfinite=False))
-    with pytest.raises(SystemExit, match=r"non-finite (reward_loss|value_loss) at update 3 "):
-        T.episode_means([stats, stats, stats, bad], 4, 400, False)
+    message = r"non-finite (reward_loss|value_loss) at update 3 \(global_step=400\); no checkpoint was written$"
+    with pytest.raises(SystemExit, match=message):
+        T.episode_means([stats, stats, stats, bad], 4, 400, tmp_path)
+    (tmp_path / "checkpoint.pt").touch()
+    with pytest.raises(SystemExit, match=r"at update 3 \(global_step=400\); checkpoint.pt holds the last good state$"):
+        T.episode_means([stats, stats, stats, bad], 4, 400, tmp_path)
+    fresh = T.WorldModel(5, 1, args)  # the first non-finite parameter, by name, stops a checkpoint from being written
+    assert T.first_nonfinite({"model": fresh}) is None
+    with torch.no_grad():
+        fresh._reward[0].weight[0, 0] = float("inf")
+    assert T.first_nonfinite({"model": fresh}) == "model._reward.0.weight"
 
 
+@pytest.mark.slow
 def test_compiled_q_matches_eager_with_two_qs():
     """--compile with --num-q 2, where the 2 random Qs are the whole ensemble: indexing them by a randperm crashed
     inductor (torch 2.13), so they are used as they are. The compiled mean of the pair equals eager's. (Only
@@ -346,7 +367,7 @@ def test_memory_and_time_estimates_draw_no_random_number(monkeypatch, capsys):
     the buffer exceed the machine's memory, naming the larger part's flag, and on a CPU warns where 10k env steps
     project to more than an hour (here at a fixed 65 GFLOP/s: half of 130, a 2-core AMD EPYC's fp32 matmul peak)."""
     states = torch.get_rng_state(), random.getstate(), np.random.get_state()[1].copy()
-    monkeypatch.setattr(T, "timed", lambda fn: 512**3 / 65e9)
+    monkeypatch.setattr(T.timeit, "repeat", lambda *a, **kw: [512**3 / 65e9])
     cpu = torch.device("cpu")
     T.check_memory(tiny_args(), 5, 1, cpu)
     T.check_memory(T.resolve_defaults(T.Args(model_size=1, iterations=6)), 6, 1, cpu)  # 0.6 h: no warning
@@ -379,11 +400,11 @@ def test_writes_leave_no_temporary_file(tmp_path):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        T.atomic_write(tmp_path / "summary.json", interrupted, "--run-dir")
+        T.atomic_write(tmp_path / "summary.json", interrupted)
     (tmp_path / "model.pt").mkdir()  # a directory in the way
     with pytest.raises(SystemExit) as err:
-        T.save_checkpoint(tmp_path / "model.pt", {"args": {}}, "--save-model")
-    assert str(err.value) == f"tdmpc2_plsm.py: error: --save-model {tmp_path / 'model.pt'}: cannot write it (Is a directory)"
+        T.save_checkpoint(tmp_path / "model.pt", {"args": {}})
+    assert str(err.value) == f"tdmpc2_plsm.py: error: --run-dir {tmp_path}: cannot write model.pt (Is a directory)"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.pt"]
 
 
@@ -403,6 +424,7 @@ def bad_run(run_script, *flags):
     return proc.stderr.strip().splitlines()[-1]
 
 
+@pytest.mark.slow
 def test_bad_inputs_from_the_command_line(run_script, tmp_path):
     corrupt = tmp_path / "model.pt"
     corrupt.write_bytes(b"not a checkpoint")
@@ -410,8 +432,18 @@ def test_bad_inputs_from_the_command_line(run_script, tmp_path):
     assert line == f"tdmpc2_plsm.py: error: --checkpoint {corrupt}: corrupt, or not a checkpoint (UnpicklingError)"
     line = bad_run(run_script, "--seed", "-1", "--learning-rate", "nan", "--env", "walker-fly")  # ranges come first
     assert line.startswith("tdmpc2_plsm.py: error: --seed must be") and "--learning-rate" in line
-    line = bad_run(run_script, *TINY, "--episode-length", "1200", "--learning-starts", "1200", "--total-timesteps", "2400",
-                   "--run-dir", str(tmp_path / "long"))  # fmt: skip
+    line = bad_run(
+        run_script,
+        *TINY,
+        "--episode-length",
+        "1200",
+        "--learning-starts",
+        "1200",
+        "--total-timesteps",
+        "2400",
+        "--run-dir",
+        str(tmp_path / "long"),
+    )
     assert line == "tdmpc2_plsm.py: error: --episode-length 1200 must be at most 1000, where cartpole-swingup's episodes end"
     (tmp_path / "a_file").write_text("")  # a run dir under a file cannot be made, even by root
     line = bad_run(run_script, *TINY, "--run-dir", str(tmp_path / "a_file" / "run"))
@@ -438,11 +470,9 @@ def foreign_checkpoints(tmp_path: Path) -> dict:
     return files
 
 
-def test_every_file_read_fails_with_one_line(run_script, tmp_path):
+def test_every_file_read_fails_with_one_line(tmp_path):
     """--checkpoint and --resume on other scripts' files, a directory, an empty, a corrupt and a missing file: one line
-    naming the flag, the path and the problem (in-process, as the script reads them), and from the shell (the
-    issue's two cases: a TD-MPC file given to --eval-only, and a TD-MPC run dir resumed) no traceback and nothing left
-    behind."""
+    naming the flag, the path and the problem (in-process, as the script reads them)."""
     empty, corrupt = tmp_path / "empty.pt", tmp_path / "corrupt.pt"
     empty.write_bytes(b"")
     corrupt.write_bytes(b"not a checkpoint")
@@ -468,6 +498,14 @@ def test_every_file_read_fails_with_one_line(run_script, tmp_path):
                 T.read_checkpoint(path, flag, keys)
             problem = problems.get(name, f"made by {name}, not tdmpc2_plsm.py")
             assert str(err.value) == f"tdmpc2_plsm.py: error: {flag} {path}: {problem}"
+
+
+@pytest.mark.slow
+def test_foreign_files_from_the_shell_fail_with_one_line(run_script, tmp_path):
+    """The issue's two cases from the shell: a TD-MPC file given to --eval-only, and a TD-MPC run dir resumed; no
+    traceback and nothing left behind."""
+    cases = foreign_checkpoints(tmp_path)
+    older = "not a checkpoint of this version of tdmpc2_plsm.py (made by another script or an older version)"
     line = bad_run(run_script, "--eval-only", "--checkpoint", str(cases["tdmpc_plsm.py"]), "--run-dir", str(tmp_path / "e"))
     assert line == f"tdmpc2_plsm.py: error: --checkpoint {cases['tdmpc_plsm.py']}: made by tdmpc_plsm.py, not tdmpc2_plsm.py"
     run_dir = tmp_path / "tdmpc_run"
@@ -493,6 +531,7 @@ def plsm_run(run_script, tmp_path_factory):
     return run_dir
 
 
+@pytest.mark.slow
 def test_progress_lines_in_every_phase(plsm_run):
     """Every phase's first line has the whole run's ETA beside its own ("?" while seeding, before an update was
     timed), and no line has a nan."""
@@ -515,6 +554,14 @@ def test_progress_lines_in_every_phase(plsm_run):
     assert len(final) == 1 and final[0].endswith(", run ETA 0:00:00")
 
 
+# the TensorBoard tags the tiny PLSM run must log, each finite
+PLSM_RUN_SCALARS = ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/consistency_loss",
+                    "losses/reward_loss", "losses/value_loss", "losses/pi_loss", "losses/total_loss", "losses/plsm_reg",
+                    "stats/h_norm", "stats/z_norm", "stats/pi_scale", "stats/grad_norm", "stats/plan_elite_value",
+                    "eval/episodic_return")  # fmt: skip
+
+
+@pytest.mark.slow
 def test_smoke_plsm(plsm_run):
     s = json.loads((plsm_run / "summary.json").read_text())
     assert s["script"] == "tdmpc2_plsm.py" and s["plsm"] is True and s["beta"] == 0.1 and s["global_step"] == 400
@@ -524,53 +571,78 @@ def test_smoke_plsm(plsm_run):
     assert s["sps"] > 0 and s["wall_time_s"] > 0 and s["skipped_updates"] == 0
     check_machine(s)
     scalars = read_scalars(plsm_run)
-    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/consistency_loss",
-                "losses/reward_loss", "losses/value_loss", "losses/pi_loss", "losses/total_loss", "losses/plsm_reg",
-                "stats/h_norm", "stats/z_norm", "stats/pi_scale", "stats/grad_norm", "stats/plan_elite_value",
-                "eval/episodic_return"):  # fmt: skip
+    for key in PLSM_RUN_SCALARS:
         assert key in scalars and all(np.isfinite(scalars[key])), key
     assert len(scalars["charts/episodic_return"]) == 4 and scalars["charts/episodic_length"][0] == 100
     assert len(scalars["losses/consistency_loss"]) == 3  # the first episode was all seeding: no updates
     assert (plsm_run / "eval_curve.png").stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
     out = tmp_path / "check.png"
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(plsm_run),
-                           "--out", str(out)], capture_output=True, text=True, check=True)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(plsm_run), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     lines = proc.stdout.splitlines()
     assert lines[0] == "| env steps | TD-MPC2 + PLSM (ours), mlp 32, latent 16 | reference |"  # none for cartpole
     curve = json.loads((plsm_run / "summary.json").read_text())["eval_curve"]
     assert lines[2:4] == [f"| {step} | {ret:.1f} |  |" for step, ret in curve] and out.stat().st_size > 0
 
 
+@pytest.mark.slow
 def test_learning_check_labels_a_bf16_run(plsm_run, tmp_path):
     summary = json.loads((plsm_run / "summary.json").read_text())
     summary["args"]["bf16"] = True
     (tmp_path / "summary.json").write_text(json.dumps(summary))
-    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(tmp_path),
-                           "--out", str(tmp_path / "check.png")], capture_output=True, text=True, check=True)  # fmt: skip
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "tdmpc_learning_check.py"),
+            str(tmp_path),
+            "--out",
+            str(tmp_path / "check.png"),
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
     assert proc.stdout.splitlines()[0] == "| env steps | TD-MPC2 + PLSM (ours), mlp 32, latent 16, --bf16 | reference |"
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
     run_dir = tmp_path / "killed"
     flags = [*TINY, "--run-dir", str(run_dir), "--checkpoint-freq", "200"]
     env = {"OMP_NUM_THREADS": "1", **os.environ, "PLSM_DATA_DIR": str(data_dir), "MUJOCO_GL": "disable"}
-    proc = subprocess.Popen([sys.executable, str(ROOT / "tdmpc2_plsm.py"), *flags], cwd=ROOT, env=env,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)  # fmt: skip
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "tdmpc2_plsm.py"), *flags],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
     deadline = time.time() + 120
     while not (run_dir / "checkpoint.pt").exists() and proc.poll() is None and time.time() < deadline:
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert (run_dir / "checkpoint.pt").exists() and not (run_dir / "summary.json").exists()
-    subprocess.run([sys.executable, str(ROOT / "tdmpc2_plsm.py"), *flags, "--resume"], cwd=ROOT, env=env, check=True,
-                   capture_output=True)  # fmt: skip
+    subprocess.run(
+        [sys.executable, str(ROOT / "tdmpc2_plsm.py"), *flags, "--resume"], cwd=ROOT, env=env, check=True, capture_output=True
+    )
     a, b = (json.loads((d / "summary.json").read_text()) for d in (plsm_run, run_dir))
     assert a["eval_curve"] == b["eval_curve"] and a["eval_returns"] == b["eval_returns"] and b["global_step"] == 400
-    changed = subprocess.run([sys.executable, str(ROOT / "tdmpc2_plsm.py"), *flags, "--resume", "--latent-dim", "8"],
-                             cwd=ROOT, env=env, capture_output=True, text=True)  # fmt: skip
+    changed = subprocess.run(
+        [sys.executable, str(ROOT / "tdmpc2_plsm.py"), *flags, "--resume", "--latent-dim", "8"],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+    )
     assert changed.returncode != 0 and "--latent-dim 16 -> 8" in changed.stderr and "Traceback" not in changed.stderr
     # --eval-only takes a run's checkpoint.pt as well as a model.pt, and prints the evaluation as training does
     assert torch.load(run_dir / "checkpoint.pt", weights_only=True)["script"] == "tdmpc2_plsm.py"
@@ -585,8 +657,14 @@ def test_killed_run_resumes_to_the_same_numbers(data_dir, plsm_run, tmp_path):
 
 def start_tiny(run_dir: Path, *flags: str) -> subprocess.Popen:
     env = {"OMP_NUM_THREADS": "1", **os.environ, "MUJOCO_GL": "disable", "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, str(ROOT / "tdmpc2_plsm.py"), *TINY, "--run-dir", str(run_dir), *flags],
-                            cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    return subprocess.Popen(
+        [sys.executable, str(ROOT / "tdmpc2_plsm.py"), *TINY, "--run-dir", str(run_dir), *flags],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 @pytest.mark.slow
@@ -627,6 +705,7 @@ def test_sigterm_before_the_first_checkpoint_says_nothing_can_be_resumed(tmp_pat
     )
 
 
+@pytest.mark.slow
 def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     run_dir = tmp_path / "baseline"
     run_script("tdmpc2_plsm.py", *TINY, "--no-plsm", "--save-model", "--run-dir", str(run_dir))
@@ -639,8 +718,18 @@ def test_smoke_baseline_save_model_and_eval_only(run_script, tmp_path):
     assert not any(k.startswith("_query") for k in ckpt["model"])  # TD-MPC2's own dynamics: no PLSM network
     assert ckpt["script"] == "tdmpc2_plsm.py" and not list(run_dir.glob(".*.tmp"))
     eval_dir = tmp_path / "eval"
-    proc = run_script("tdmpc2_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), "--eval-episodes", "2",
-                      "--episode-length", "60", "--run-dir", str(eval_dir))  # fmt: skip
+    proc = run_script(
+        "tdmpc2_plsm.py",
+        "--eval-only",
+        "--checkpoint",
+        str(run_dir / "model.pt"),
+        "--eval-episodes",
+        "2",
+        "--episode-length",
+        "60",
+        "--run-dir",
+        str(eval_dir),
+    )
     e = json.loads((eval_dir / "summary.json").read_text())
     mean, std = e["eval_return_mean"], e["eval_return_std"]
     assert f"eval global_step=400: return {mean:.1f} +- {std:.1f} over 2 episodes" in proc.stdout.splitlines()
