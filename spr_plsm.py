@@ -61,13 +61,9 @@ class Args:
     checkpoint: str | None = None
     """a model.pt (--save-model) or a run's checkpoint.pt to evaluate with --eval-only"""
     checkpoint_freq: int = 500
-    """write the whole training state to {run_dir}/checkpoint.pt every N agent steps, atomically (0: never). Ctrl-C and
-    SIGTERM stop the run and fall back to the last one (none is written on the spot): the default loses at most 500
-    agent steps, 4-8 minutes on a 2-core CPU (1-2 agent steps/s once learning starts), much less on a GPU"""
+    """write the whole training state to {run_dir}/checkpoint.pt every N agent steps, atomically (0: never)"""
     checkpoint_buffer: bool = True
-    """include the replay buffer in checkpoint.pt (7081 bytes per agent step: 675 of its 766 MiB at 100k steps); without
-    it a resumed run starts with an empty buffer, collects --learning-starts steps with its current policy before
-    updating again, and no longer matches an uninterrupted run"""
+    """include the replay buffer in checkpoint.pt (without it a resumed run refills it and no longer matches)"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt (the same seed then gives the same numbers on CPU)"""
     skip_nonfinite: bool = False
@@ -75,19 +71,18 @@ class Args:
     log_freq: int = 100
     """log averaged losses to TensorBoard every N agent steps"""
     progress_interval: float = 10.0
-    """seconds between progress lines on the terminal (training, the random prefill, evaluation, checkpoint writes);
-    0 prints them all"""
+    """seconds between progress lines (training, the random prefill, evaluation, checkpoint writes); 0 prints all"""
 
     # Algorithm specific arguments
     env: str = "Pong"
     """the Atari 100k game (any case; ALE/Pong-v5 too): Alien Amidar Assault Asterix BankHeist BattleZone
     Boxing Breakout ChopperCommand CrazyClimber DemonAttack Freeway Frostbite Gopher Hero Jamesbond Kangaroo
     Krull KungFuMaster MsPacman Pong PrivateEye Qbert RoadRunner Seaquest UpNDown"""
-    plsm: bool = True  # PLSM:
+    plsm: bool = True  # PLSM: the flag
     """PLSM dynamics (query net + residual transition + beta*||h||^2); --no-plsm is the original SPR"""
-    beta: float = 5.0  # PLSM:
+    beta: float = 5.0  # PLSM: the weight of the penalty
     """weight of the PLSM term beta * mean(h^2) (not multiplied by the SPR weight)"""
-    query_channels: int = 64  # PLSM:
+    query_channels: int = 64  # PLSM: the size of the query
     """channels of the PLSM query h (C x 7 x 7)"""
     total_timesteps: int = 100_000
     """agent steps of training (4 frames each; Atari 100k = 400k frames)"""
@@ -108,10 +103,7 @@ class Args:
     n_step: int = 10
     """n-step return length"""
     n_step_done: Literal["reference", "any"] = "reference"
-    """which done ends the bootstrap of the n-step target. 'reference' is what SPR's published runs computed (rlpyt at
-    SPR's pinned commit stores done_n = d_t, and SPR's sanitize_batch swaps the bootstrap frame s_{t+n} for s_{t+j}
-    after a first done at t+j, j <= --jumps): gamma^n Z is still bootstrapped through a done at t+1..t+n-1. 'any' is
-    the textbook rule done_n = any(d_t..d_{t+n-1}). The n-step return is cut at the first done either way"""
+    """the done that ends the n-step bootstrap: SPR's runs' d_t (reference) or any(d_t..d_{t+n-1}) (docs: item 6)"""
     pri_alpha: float = 0.5
     """prioritized replay exponent alpha"""
     pri_beta0: float = 0.4
@@ -145,22 +137,18 @@ class Args:
     eval_envs: int = 25
     """evaluation environments run side by side (one episode each), batched through the network"""
     eval_max_steps: int = 27_000
-    """agent steps at which an evaluation episode is cut (the reference's 27k = 108k frames); an evaluation with an
-    episode cut below that is marked truncated (summary.json eval_truncated) and gets no human_normalized_score"""
+    """agent steps at which an evaluation episode is cut (27k = 108k frames; below it the evaluation has no HNS)"""
     eval_epsilon: float = 0.001
     """epsilon of evaluation actions (noisy nets off)"""
     bf16: bool = False
-    """autocast the update's convolutions and matmuls to bfloat16 (a CPU's AMX units, a GPU's tensor cores); master
-    weights, Adam's state, the C51 log-softmax and projection, the TD targets, the priorities and the SPR cosine loss
-    stay fp32, and so do acting and evaluation (at batch 1 to 25 the weight casts cost more than bfloat16 saves). The
-    paper's precision, the default, is fp32"""
+    """autocast the update's convolutions and matmuls to bfloat16 (the rest, acting and evaluation stay fp32)"""
 
 
 # The valid range of every numeric flag, "[" / "]" closed and "(" / ")" open ends; every float must also be finite.
 # check_args enforces it, and docs/spr_plsm.md lists it (tests/test_flags.py checks both against this table).
 BOUNDS = {
     "seed": "[0, 4294967295]",  # numpy's seeds are < 2^32 (the eval envs' seed + 10000 + i goes to gymnasium: any size)
-    "beta": "[0, inf)", "query_channels": "[1, inf)",  # PLSM:
+    "beta": "[0, inf)", "query_channels": "[1, inf)",  # PLSM: the penalty's weight and the query's size
     "n_atoms": "[2, inf)",  # C51's support needs two atoms for a spacing
     "pri_alpha": "[0, 1]",  # PER's range: 0 is uniform, 1 proportional to the priority
     "v_min": "(-inf, inf)", "v_max": "(-inf, inf)",  # v_min < v_max is a cross-field check
@@ -182,21 +170,24 @@ GAMES = {
     "MsPacman": (307.3, 6951.6), "Pong": (-20.7, 14.6), "PrivateEye": (24.9, 69571.3), "Qbert": (163.9, 13455.0),
     "RoadRunner": (11.5, 7845.0), "Seaquest": (68.4, 42054.7), "UpNDown": (533.4, 11693.2),
 }  # fmt: skip
-# Arguments a resumed run must share with its checkpoint (everything that shapes the model, the data or the numbers)
-FREE_ARGS = ("exp_name", "cuda", "track", "wandb_project_name", "wandb_entity", "capture_video", "run_dir", "save_model",
-             "eval_only", "checkpoint", "checkpoint_freq", "checkpoint_buffer", "resume", "skip_nonfinite",
-             "log_freq", "progress_interval")  # fmt: skip
-# The training loop's own state, saved in checkpoint.pt beside the environment's
+# arguments a resumed run may change; any other difference is refused, since it would change the run
+RESUME_MAY_CHANGE = (
+    "exp_name cuda track wandb_project_name wandb_entity capture_video run_dir save_model eval_only checkpoint "
+    "checkpoint_freq checkpoint_buffer resume skip_nonfinite log_freq progress_interval"
+).split()
+# what --eval-only reads from the command line; everything else (the model's shape and game) comes from the checkpoint
+EVAL_FROM_CLI = RESUME_MAY_CHANGE + "seed torch_deterministic eval_episodes eval_envs eval_max_steps eval_epsilon bf16".split()
+MODEL_KEYS = ("args", "model", "num_actions", "global_step")  # what --eval-only reads; checkpoint.pt holds them too
+STATE_KEYS = ("args", "model", "target_q", "spr_target", "optimizer", "rng", "env", "global_step")  # what --resume reads
+# the training loop's own state, saved in checkpoint.pt beside the environment's
 LOOP_KEYS = ("stack", "lives", "life_pos", "ep_return", "ep_length", "last_return", "skipped", "updates", "sums", "count")
-SHAPING_ARGS = ("env", "plsm", "query_channels", "n_atoms", "v_min", "v_max", "hidden_size", "noisy_std")
+SCRIPT = Path(__file__).name
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # the stops that say how to resume
 EPS = 1e-6
 STEP_BYTES = 84 * 84 + 1 + 8 + 4 + 4 + 8  # one replay step: frame, pos, action, reward, done, priority
 
 
-def fail(message: str):
-    raise SystemExit(f"spr_plsm.py: error: {message}")
-
-
+# ---------------------------------------------------------------- environment
 def game_name(env: str) -> str | None:
     """The canonical game name for Pong, pong, ALE/Pong-v5, ...; None if it is not one of the 26."""
     key = env.removeprefix("ALE/").removesuffix("-v5").replace("_", "").lower()
@@ -208,92 +199,22 @@ def human_normalized_score(game: str, score: float) -> float:
     return (score - random_score) / (human_score - random_score)
 
 
-def out_of_bounds(args: Args) -> list[str]:
-    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
-    problems = []
-    for name, interval in BOUNDS.items():
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        value = getattr(args, name)
-        above = low < value if interval[0] == "(" else low <= value
-        below = value < high if interval[-1] == ")" else value <= high
-        if not (above and below and math.isfinite(value)):
-            kind = "a finite number" if isinstance(value, float) else "an integer"
-            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
-    return problems
-
-
-def memory_estimate(args: Args) -> tuple[int, int]:
-    """Bytes of the model's training state (weights, gradients and Adam's two moments: 4 x the parameters, plus the Q and
-    SPR target networks) at the most actions a game has (18), and of the replay buffer. The model is built on the meta
-    device: nothing is allocated and no RNG draws."""
-    with torch.random.fork_rng(devices=[]), torch.device("meta"):
-        model = SPRModel(18, args)
-    weights = sum(p.numel() for p in model.parameters())
-    targets = 2 * sum(t.numel() for t in model.qnet.state_dict().values())
-    return 4 * (4 * weights + targets), min(args.buffer_size, args.total_timesteps) * STEP_BYTES
-
-
-def check_args(args: Args) -> None:
-    """Stop with one clear line on bad input, before any work is done (and before the run dir is created)."""
-    problems = out_of_bounds(args)
-    if problems:  # the checks below assume every value is in range
-        fail("; ".join(problems))
-    if not args.eval_only and game_name(args.env) is None:
-        keys = {g.lower(): g for g in GAMES}
-        close = difflib.get_close_matches(args.env.lower().replace("_", ""), keys, n=3, cutoff=0.6)
-        hint = f"; did you mean {' or '.join(keys[k] for k in close)}?" if close else ""
-        every = "every choice: python spr_plsm.py --help, docs/spr_plsm.md#usage"
-        problems.append(f"--env {args.env} is not an Atari 100k game{hint} ({every})")
-    if args.n_step_done not in ("reference", "any"):
-        problems.append(f"--n-step-done must be reference or any, got {args.n_step_done}")
-    if not args.v_min < args.v_max or not math.isfinite(args.v_max - args.v_min):
-        problems.append(f"C51 needs --v-min < --v-max, a finite span apart, got {args.v_min}, {args.v_max}")
-    if not args.eval_only:  # the first update needs --learning-starts steps in the replay, and one sampleable index
-        least = args.n_step + args.jumps + 6  # ReplayBuffer.valid_mask never samples the 3 oldest nor the n + K + 2 newest
-        need, capacity = max(least, args.learning_starts), min(args.buffer_size, args.total_timesteps)
-        why = "--n-step + --jumps + 6, the replay's first sampleable step"
-        if args.learning_starts >= least:
-            why = f"the replay must hold the --learning-starts {args.learning_starts} steps before the first update"
-            why += f"; or --learning-starts at most {capacity}" if capacity >= least else ""
-        for name in ("total_timesteps", "buffer_size"):
-            if getattr(args, name) < need:
-                problems.append(f"--{name.replace('_', '-')} must be at least {need} ({why}), got {getattr(args, name)}")
-        memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-        model_bytes, buffer_bytes = memory_estimate(args)
-        if model_bytes + buffer_bytes > memory:
-            problems.append(f"training needs about {(model_bytes + buffer_bytes) / 2**30:.1f} GiB (the replay buffer of "
-                            f"{capacity} steps {buffer_bytes / 2**30:.1f}, the model with Adam and its targets "
-                            f"{model_bytes / 2**30:.1f}), more than this machine's {memory / 2**30:.1f} GiB; lower "
-                            "--buffer-size (or --hidden-size, --query-channels)")  # fmt: skip
-    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
-        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and args.checkpoint is None:
-        problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
-    if args.checkpoint is not None and not args.eval_only:
-        problems.append("--checkpoint is read only with --eval-only (to continue a run: --resume --run-dir RUN)")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
-    if problems:
-        fail("; ".join(problems))
-
-
-# ---------------------------------------------------------------- environment
 def make_env(game: str, render: bool = False) -> gym.Env:
     """ALE v5 without sticky actions, 4-frame skip with a 2-frame max-pool, 84x84 grayscale, up to 30 no-ops.
     Life loss and reward clipping are applied by the training loop, so evaluation sees full games and raw scores."""
     gym.register_envs(ale_py)
-    env = gym.make(f"ALE/{game}-v5", frameskip=1, repeat_action_probability=0.0, full_action_space=False,
-                   render_mode="rgb_array" if render else None)  # fmt: skip
-    return gym.wrappers.AtariPreprocessing(env, noop_max=30, frame_skip=4, screen_size=84, terminal_on_life_loss=False,
-                                           grayscale_obs=True, scale_obs=False)  # fmt: skip
+    mode = "rgb_array" if render else None
+    env = gym.make(f"ALE/{game}-v5", frameskip=1, repeat_action_probability=0.0, full_action_space=False, render_mode=mode)
+    return gym.wrappers.AtariPreprocessing(
+        env, noop_max=30, frame_skip=4, screen_size=84, terminal_on_life_loss=False, grayscale_obs=True, scale_obs=False
+    )
 
 
 def env_state(env: gym.Env) -> dict:
     """Everything that decides the environment's future: ALE state with its RNG, lives, and the numpy generators."""
-    u = env.unwrapped
-    return {"ale": u.ale.cloneState(include_rng=True), "lives": env.lives, "game_over": env.game_over,
-            "np_random": u.np_random.bit_generator.state,
-            "action_space": env.action_space.np_random.bit_generator.state}  # fmt: skip
+    u, ale = env.unwrapped, env.unwrapped.ale.cloneState(include_rng=True)
+    rngs = {"np_random": u.np_random.bit_generator.state, "action_space": env.action_space.np_random.bit_generator.state}
+    return {"ale": ale, "lives": env.lives, "game_over": env.game_over, **rngs}
 
 
 def set_env_state(env: gym.Env, state: dict) -> None:
@@ -309,9 +230,12 @@ def push_frame(stack: np.ndarray, frame: np.ndarray | None) -> np.ndarray:
     return np.zeros_like(stack) if frame is None else np.concatenate([stack[1:], frame[None]])
 
 
+# ---------------------------------------------------------------- replay
 class ReplayBuffer:
     """Prioritized replay of single frames (rlpyt's frame buffer): obs_t is rebuilt from frames t-3..t, zeroed before
     the start of its life. Stores a_t, sign-clipped r_t, and d_t (life loss, game over or time limit) per step."""
+
+    ARRAYS = ("frames", "pos", "actions", "rewards", "dones", "priorities")
 
     def __init__(self, capacity: int, alpha: float):
         self.capacity, self.alpha = capacity, alpha
@@ -349,10 +273,9 @@ class ReplayBuffer:
         return {**self.batch(idx, n_step, jumps, gamma, n_step_done), "weights": weights / weights.max()}
 
     def batch(self, idx: np.ndarray, n_step: int, jumps: int, gamma: float, n_step_done: str = "reference") -> dict:
-        """obs_t..t+K, a_t..t+K, d_t..t+K, the n-step return (cut after the first done, the done's reward kept), and the
-        bootstrap: with 'reference' (SPR's runs) done_n = d_t and the bootstrap obs is s_{t+j} for a first done at t+j
-        with j <= K (sanitize_batch copies that obs over every later one), else s_{t+n}, which after a done at
-        t+K+1..t+n-1 is the next life's; with 'any', done_n = any(d_t..d_{t+n-1}) and the bootstrap obs s_{t+n}."""
+        """obs_t..t+K, a_t..t+K, d_t..t+K, the n-step return (cut after the first done, its reward kept), done_n and the
+        bootstrap obs: 'reference' d_t and s_{t+min(j, n)} for a first done at t+j, j <= K (sanitize_batch), else s_{t+n};
+        'any' any(d_t..d_{t+n-1}) and s_{t+n} (docs/spr_plsm.md, item 6)."""
         steps = (idx[:, None] + np.arange(max(n_step, jumps + 1))) % self.capacity
         r, d = self.rewards[steps[:, :n_step]], self.dones[steps[:, :n_step]]
         alive = np.cumprod(np.concatenate([np.ones((len(idx), 1)), 1 - d[:, :-1]], 1), 1)  # no done before t+j
@@ -361,22 +284,21 @@ class ReplayBuffer:
             done_n, boot = 1 - alive[:, -1] * (1 - d[:, -1]), np.full(len(idx), n_step)
         else:  # sanitize_batch looks for the first done in d_t..d_{t+K}; it overwrites obs j+1.., so s_{t+n} if j >= n
             done_n, boot = d[:, 0], np.where(dones.any(1), np.minimum(dones.argmax(1), n_step), n_step)
-        return {"idx": idx, "obs": self.stacks(steps[:, : jumps + 1]), "next_obs": self.stacks((idx + boot) % self.capacity),
-                "actions": self.actions[steps[:, : jumps + 1]], "dones": dones,
-                "returns": (alive * gamma ** np.arange(n_step) * r).sum(1), "done_n": done_n}  # fmt: skip
+        obs, next_obs = self.stacks(steps[:, : jumps + 1]), self.stacks((idx + boot) % self.capacity)
+        returns = (alive * gamma ** np.arange(n_step) * r).sum(1)
+        actions = self.actions[steps[:, : jumps + 1]]
+        return dict(idx=idx, obs=obs, next_obs=next_obs, actions=actions, dones=dones, returns=returns, done_n=done_n)
 
     def update_priorities(self, idx: np.ndarray, priorities: np.ndarray) -> None:
         idx, first = np.unique(idx, return_index=True)  # an index drawn twice keeps its first priority, as rlpyt's
         self.priorities[idx] = priorities[first] ** self.alpha  # update_batch_priorities (np.unique return_index)
 
     def state_dict(self) -> dict:
-        n = self.size
-        arrays = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in ("frames", "pos", "actions", "rewards", "dones",
-                                                                            "priorities")}  # fmt: skip
-        return {**arrays, "cursor": self.cursor, "size": n}
+        arrays = {k: torch.from_numpy(getattr(self, k)[: self.size].copy()) for k in self.ARRAYS}
+        return {**arrays, "cursor": self.cursor, "size": self.size}
 
     def load_state_dict(self, state: dict) -> None:
-        for k in ("frames", "pos", "actions", "rewards", "dones", "priorities"):
+        for k in self.ARRAYS:
             getattr(self, k)[: state["size"]] = state[k].numpy()
         self.cursor, self.size = state["cursor"], state["size"]
 
@@ -390,11 +312,8 @@ def renormalize(x: torch.Tensor) -> torch.Tensor:
 
 
 def augment(x: torch.Tensor) -> torch.Tensor:
-    """Random shift (replicate-pad 4, random 84x84 crop) then intensity x * (1 + 0.05 clip(N(0,1), -2, 2)), one draw per
-    image (models.py shift + Intensity), in one call for the whole update's images. The crop is one gather from the
-    uint8 frames (replicate padding is a clamped index) and the intensity and the 1/255 one multiply: a quarter of an
-    fp32 update went to the padded float copies and the per-image crops (profile in docs/spr_plsm.md). Under --bf16
-    the images come out in bfloat16, the dtype the encoder's convolutions take them in, which saves a cast."""
+    """Random shift (replicate-pad 4, random 84x84 crop: one gather from the uint8 frames) then intensity x * (1 + 0.05
+    clip(N(0,1), -2, 2)), one draw per image (models.py shift + Intensity); in bfloat16 under --bf16, as the convs take it."""
     n, c, h, w = x.shape
     kind = x.device.type
     dtype = torch.get_autocast_dtype(kind) if torch.is_autocast_enabled(kind) else torch.float32
@@ -480,8 +399,8 @@ class QNetwork(nn.Module):
 
     def __init__(self, num_actions: int, args: Args):
         super().__init__()
-        self.encoder = nn.Sequential(nn.Conv2d(4, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(),
-                                     nn.Conv2d(64, 64, 3, 1), nn.ReLU())  # fmt: skip
+        convs = (nn.Conv2d(4, 32, 8, 4), nn.ReLU(), nn.Conv2d(32, 64, 4, 2), nn.ReLU(), nn.Conv2d(64, 64, 3, 1), nn.ReLU())
+        self.encoder = nn.Sequential(*convs)
         self.head = DuelingC51Head(64 * 7 * 7, num_actions, args.n_atoms, args.hidden_size, args.noisy_std)
 
     def latent(self, x: torch.Tensor) -> torch.Tensor:
@@ -494,17 +413,16 @@ class QNetwork(nn.Module):
 
 def conv_block(inp: int, out: int, hidden: int = 64) -> nn.Sequential:
     """Conv3x3 -> ReLU -> BatchNorm -> Conv3x3, the reference TransitionModel with 0 residual blocks."""
-    conv = lambda i, o: nn.Conv2d(i, o, 3, padding=1)
+    conv = lambda i, o: nn.Conv2d(i, o, 3, padding=1)  # noqa: E731
     return nn.Sequential(conv(inp, hidden), nn.ReLU(), nn.BatchNorm2d(hidden), conv(hidden, out))
 
 
 class TransitionModel(nn.Module):
-    """SPR: z' = renorm(relu(T([z, onehot(a)]))), non-residual (--residual-tm 0). The action one-hot is broadcast
-    over the 7x7 map (models.py TransitionModel)."""
+    """SPR: z' = renorm(relu(T([z, onehot(a)]))), non-residual (--residual-tm 0), a's one-hot broadcast over 7x7."""
 
-    def __init__(self, num_actions: int, plsm: bool, query_channels: int, channels: int = 64):
+    def __init__(self, num_actions: int, plsm: bool, query_channels: int, channels: int = 64):  # PLSM: its arguments
         super().__init__()
-        self.num_actions, self.plsm = num_actions, plsm
+        self.num_actions, self.plsm = num_actions, plsm  # PLSM: which transition
         self.query = conv_block(channels + num_actions, query_channels) if plsm else None  # PLSM: h = f(z, a)
         self.network = conv_block((query_channels if plsm else channels) + num_actions, channels)  # PLSM: d(h, a)
 
@@ -521,11 +439,34 @@ class SPRModel(nn.Module):
     def __init__(self, num_actions: int, args: Args):
         super().__init__()
         self.qnet = QNetwork(num_actions, args)
-        self.transition = TransitionModel(num_actions, args.plsm, args.query_channels)
+        self.transition = TransitionModel(num_actions, args.plsm, args.query_channels)  # PLSM: its transition
         self.predictor = nn.Linear(2 * args.hidden_size, 2 * args.hidden_size)  # --final-classifier linear
 
 
-# ---------------------------------------------------------------- losses
+def training_bytes(args: Args) -> tuple[int, int]:
+    """Bytes of the training state (weights, gradients, Adam's two moments and the 2 target nets) at 18 actions, the most
+    a game has, and of the replay buffer; built on the meta device: nothing is allocated and no RNG draws."""
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+        model = SPRModel(18, args)
+    weights = sum(p.numel() for p in model.parameters())
+    targets = 2 * sum(t.numel() for t in model.qnet.state_dict().values())
+    return 4 * (4 * weights + targets), min(args.buffer_size, args.total_timesteps) * STEP_BYTES
+
+
+def check_memory(args: Args) -> None:
+    """Stop in one line if the replay buffer and the model's training state (training_bytes) exceed the memory."""
+    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    model_bytes, buffer_bytes = training_bytes(args)
+    if not args.eval_only and model_bytes + buffer_bytes > memory:
+        parts = f"the replay buffer of {min(args.buffer_size, args.total_timesteps)} steps {buffer_bytes / 2**30:.1f}"
+        parts += f", the model with Adam and its targets {model_bytes / 2**30:.1f}"
+        fail(
+            f"training needs about {(model_bytes + buffer_bytes) / 2**30:.1f} GiB ({parts}), more than this machine's "
+            f"{memory / 2**30:.1f} GiB; lower --buffer-size (or --hidden-size, --query-channels)"
+        )
+
+
+# ---------------------------------------------------------------- losses and the update
 def project_distribution(next_p, returns, done_n, gamma_n: float, support: torch.Tensor) -> torch.Tensor:
     """C51 projection of r^(n) + gamma^n z onto the support (algos.py dist_rl_loss): [B, P'] -> [B, P]."""
     delta_z = (support[-1] - support[0]) / (len(support) - 1)
@@ -543,7 +484,7 @@ def rollout(transition: TransitionModel, z: torch.Tensor, actions: torch.Tensor)
     """K predicted latents z_{t+1..t+K} from z_t and a_t..a_{t+K-1}: [B, K, C, 7, 7], and the queries h (PLSM)."""
     latents, queries = [], []
     for j in range(actions.shape[1]):
-        z, h = transition(z, actions[:, j])
+        z, h = transition(z, actions[:, j])  # PLSM: h, the query (None in SPR)
         latents.append(z)
         queries.append(h)  # PLSM: keep the queries for beta * ||h||^2
     return torch.stack(latents, 1), None if queries[0] is None else torch.stack(queries, 1)  # PLSM: h
@@ -569,7 +510,7 @@ def compute_losses(model: SPRModel, target_q: QNetwork, spr_target: QNetwork, ba
     tp = target_p.clamp(EPS, 1)
     kl = (tp * (tp.log() - log_p.detach())).sum(-1).clamp(EPS, 1 / EPS)
 
-    latents, h = rollout(model.transition, z0, batch["actions"][:, :K])
+    latents, h = rollout(model.transition, z0, batch["actions"][:, :K])  # PLSM: h, the queries
     preds = model.predictor(model.qnet.head.project(latents.flatten(0, 1))).to(latents.dtype).view(B, K, -1)
     nonterminal = 1 - torch.sign(torch.cumsum(batch["dones"], 1))[:, 1 : K + 1]  # cut at the first done (life loss)
     spr_k = spr_loss(preds, targets) * nonterminal  # [B, K]
@@ -578,7 +519,7 @@ def compute_losses(model: SPRModel, target_q: QNetwork, spr_target: QNetwork, ba
     if h is not None:  # PLSM: beta * mean over C x 7 x 7, over K (masked as SPR) and over the batch (IS-weighted)
         terms["plsm_reg"] = args.beta * ((h.pow(2).mean((2, 3, 4)) * nonterminal).mean(1) * w).mean()  # PLSM: the term
     stats = {"z_norm": z0.detach().flatten(1).norm(dim=1).mean()}
-    if h is not None:  # PLSM:
+    if h is not None:  # PLSM: log the query's norm
         stats["h_norm"] = h.detach().flatten(2).norm(dim=-1).mean()  # PLSM: how much the query still carries
     per_step = {f"spr_step{k + 1}": v for k, v in enumerate(spr_k.detach().mean(0))}
     return terms, stats, per_step, kl
@@ -600,6 +541,15 @@ def target_pairs(model: SPRModel, target_q: QNetwork, spr_target: QNetwork) -> t
     q_pairs = (list(target_q.state_dict().values()), list(online.values()))
     names = [k for k in online if k.startswith("encoder.") or k.endswith(("hidden.weight_mu", "hidden.bias_mu"))]
     return q_pairs, ([spr_target.state_dict()[k] for k in names], [online[k] for k in names])
+
+
+def make_learner(model: SPRModel) -> dict:
+    """The Q target and the SPR target, copies of the online Q network without gradients, and their copy pairs."""
+    target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
+    for p in (*target_q.parameters(), *spr_target.parameters()):
+        p.requires_grad_(False)
+    q_pairs, spr_pairs = target_pairs(model, target_q, spr_target)
+    return {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
 
 
 def autocast(args: Args, device: torch.device) -> torch.autocast:
@@ -634,55 +584,11 @@ def update(model: SPRModel, learner: dict, optimizer, np_batch: dict, args: Args
     return host[: len(kl)], values
 
 
-# ---------------------------------------------------------------- evaluation, checkpoints, outputs
-class Progress:
-    """Progress lines on the terminal at most every `interval` seconds, each phase with an ETA from its measured rate."""
-
-    def __init__(self, interval: float):
-        self.interval, self.last = interval, time.time()
-
-    def due(self, force: bool = False) -> bool:
-        now = time.time()
-        if force or now - self.last >= self.interval:
-            self.last = now
-            return True
-        return False
-
-
-def machine(device: torch.device) -> dict:
-    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all match."""
-    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
-    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
-    return {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
-            "torch": torch.__version__, "gpu": gpu}  # fmt: skip
-
-
-def eta(done: float, total: float, since: float) -> str:
-    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
-    if done <= 0:
-        return "?"
-    left = int(max(total - done, 0) * (time.time() - since) / done)
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
-
-
-def run_eta(args: Args, global_step: int, learn_since: tuple | None) -> str:
-    """The run's time left: its remaining training steps at the rate since this process's first update ('?' before
-    it; intermediate evaluations and checkpoint writes are inside that rate, the final evaluation is not)"""
-    if learn_since is None:
-        return "?"
-    return eta(global_step - learn_since[0], args.total_timesteps - learn_since[0], learn_since[1])
-
-
+# ---------------------------------------------------------------- evaluation
 @torch.no_grad()
-def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, device, video: Path | None = None,
-             progress: Progress | None = None, run_left: str | None = None) -> tuple[list, int]:  # fmt: skip
-    """Full games, raw scores, noise off, epsilon 0.001, cut at --eval-max-steps; one episode per environment, seeded
-    by the episode index, so the numbers do not depend on the training state of the RNGs. Returns the scores and the
-    number of episodes cut at --eval-max-steps (ALE ends every game at 27k agent steps). run_left: the run's ETA for
-    the progress lines (None: this evaluation is the rest of the run)."""
+def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, device, video=None, progress=None, run_left=None):
+    """Full games, raw scores, noise off, epsilon 0.001, one episode per env seeded by its index (not by the training
+    RNGs); returns the scores and how many were cut at --eval-max-steps. run_left: the run's ETA (None: this is the rest)."""
     returns, cut, began, batches = [], 0, time.time(), -(-episodes // args.eval_envs)
     for start in range(0, episodes, args.eval_envs):
         n = min(args.eval_envs, episodes - start)
@@ -692,12 +598,10 @@ def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, devi
         stacks = [push_frame(np.zeros((4, 84, 84), np.uint8), f) for f in first]
         score, alive, frames = np.zeros(n), np.ones(n, bool), []
         for t in range(args.eval_max_steps):
-            if progress is not None and progress.due():  # 25 games side by side run for minutes on a CPU
-                done = start // args.eval_envs * args.eval_max_steps + t  # as if every game ran to the cut
-                left = eta(done, batches * args.eval_max_steps, began)
-                print(f"  eval episodes {start + 1}-{start + n}/{episodes}, step {t}/{args.eval_max_steps}, "
-                      f"{alive.sum()} playing, eval ETA at most {left}, run ETA {run_left or 'at most ' + left}",
-                      flush=True)  # fmt: skip
+            if progress is not None and progress.due():  # an evaluation is a long phase too
+                left = eta(start // args.eval_envs * args.eval_max_steps + t, batches * args.eval_max_steps, began)
+                where = f"episodes {start + 1}-{start + n}/{episodes}, step {t}/{args.eval_max_steps}, {alive.sum()} playing"
+                print(f"  eval {where}, eval ETA at most {left}, run ETA {run_left or 'at most ' + left}", flush=True)
             active = np.flatnonzero(alive)
             obs = torch.from_numpy(np.stack([stacks[i] for i in active])).to(device).float() / 255.0
             greedy = q_values(qnet(obs, noise=False), support).argmax(-1).cpu().numpy()
@@ -728,14 +632,88 @@ def evaluate(qnet: QNetwork, game: str, args: Args, episodes: int, support, devi
 
 def eval_line(global_step: int, returns: list, cut: int, args: Args) -> str:
     """The printed evaluation, marked when episodes were cut short: `eval global_step=N: return M +- SD over E episodes`"""
-    n = len(returns)
-    mark = f" ({cut} of {n} episodes cut at --eval-max-steps {args.eval_max_steps})" if cut else ""
-    return f"eval global_step={global_step}: return {np.mean(returns):.2f} +- {np.std(returns):.2f} over {n} episodes{mark}"
+    n, mark = len(returns), f" ({cut} of {len(returns)} episodes cut at --eval-max-steps {args.eval_max_steps})" if cut else ""
+    return f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {n} episodes{mark}"
+
+
+def eval_checkpoint(args: Args) -> tuple[dict, SPRModel]:
+    """--eval-only: the model in --checkpoint, with every argument but EVAL_FROM_CLI (so its shape and game) from it."""
+    path, ckpt = args.checkpoint, read_checkpoint(args.checkpoint, "--checkpoint", MODEL_KEYS)
+    for k in set(ckpt["args"]) - set(EVAL_FROM_CLI):
+        setattr(args, k, ckpt["args"][k])
+    if problems := out_of_bounds(args) + ([] if game_name(args.env) else [f"--env {args.env} is not a game here"]):
+        fail(f"--checkpoint {path}: holds arguments that no run of {SCRIPT} accepts: {'; '.join(problems)}")
+    if ckpt["num_actions"] != (num_actions := int(make_env(game_name(args.env)).action_space.n)):
+        fail(f"--checkpoint {path}: has {ckpt['num_actions']} actions, {game_name(args.env)} {num_actions}")
+    model = SPRModel(num_actions, args)
+    try:
+        model.load_state_dict(ckpt["model"])
+    except (RuntimeError, TypeError, AttributeError) as err:  # missing, extra or reshaped tensors
+        fail(f"--checkpoint {path}: its weights do not fit the model its args describe ({type(err).__name__})")
+    if first_nonfinite({"model": model}):
+        fail(f"--checkpoint {path}: holds non-finite weights")
+    return ckpt, model
+
+
+# ----------------------------------------------------------------------------------------------------------------------
+# Run plumbing: argument checks, checkpoints and resume, RNG state, progress, the machine record, outputs
+# ----------------------------------------------------------------------------------------------------------------------
+
+
+def fail(message: str):
+    raise SystemExit(f"{SCRIPT}: error: {message}")
+
+
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
+    problems = []
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        value = getattr(args, name)
+        above = low < value if interval[0] == "(" else low <= value
+        below = value < high if interval[-1] == ")" else value <= high
+        if not (above and below and math.isfinite(value)):
+            kind = "a finite number" if isinstance(value, float) else "an integer"
+            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
+def check_args(args: Args) -> None:
+    """Stop with one clear line on bad input, before any work is done (and before the run dir is created)."""
+    if problems := out_of_bounds(args):  # the checks below assume every value is in range
+        fail("; ".join(problems))
+    if not args.eval_only and game_name(args.env) is None:
+        keys = {g.lower(): g for g in GAMES}
+        close = difflib.get_close_matches(args.env.lower().replace("_", ""), keys, n=3, cutoff=0.6)
+        hint = f"; did you mean {' or '.join(keys[k] for k in close)}?" if close else ""
+        every = f"every choice: python {SCRIPT} --help, docs/spr_plsm.md#usage"
+        problems.append(f"--env {args.env} is not an Atari 100k game{hint} ({every})")
+    if not args.v_min < args.v_max or not math.isfinite(args.v_max - args.v_min):
+        problems.append(f"C51 needs --v-min < --v-max, a finite span apart, got {args.v_min}, {args.v_max}")
+    least, capacity = args.n_step + args.jumps + 6, min(args.buffer_size, args.total_timesteps)
+    need, why = max(least, args.learning_starts), "--n-step + --jumps + 6, the replay's first sampleable step"
+    if args.learning_starts >= least:
+        why = f"the replay must hold the --learning-starts {args.learning_starts} steps before the first update"
+        why += f"; or --learning-starts at most {capacity}" if capacity >= least else ""
+    for name in ("total_timesteps", "buffer_size"):  # the first update needs its data
+        if getattr(args, name) < need and not args.eval_only:
+            problems.append(f"--{name.replace('_', '-')} must be at least {need} ({why}), got {getattr(args, name)}")
+    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
+        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
+    if args.eval_only and args.checkpoint is None:
+        problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
+    if args.checkpoint is not None and not args.eval_only:
+        problems.append("--checkpoint is read only with --eval-only (to continue a run: --resume --run-dir RUN)")
+    if args.track and importlib.util.find_spec("wandb") is None:
+        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
+    if problems:
+        fail("; ".join(problems))
+    check_memory(args)
 
 
 def read_checkpoint(path, flag: str, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
-    the problem."""
+    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, the path and the
+    problem."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
@@ -743,111 +721,31 @@ def read_checkpoint(path, flag: str, keys: tuple) -> dict:
     except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
         fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
     made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
-    if made_by not in (None, "spr_plsm.py"):
-        fail(f"{flag} {path}: made by {made_by}, not spr_plsm.py")
-    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
-    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
-        fail(f"{flag} {path}: not a checkpoint of this version of spr_plsm.py (made by another script or an older version)")
+    if made_by not in (None, SCRIPT):
+        fail(f"{flag} {path}: made by {made_by}, not {SCRIPT}")
+    saved = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved, dict) or any(k not in ckpt for k in keys) or set(saved) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of {SCRIPT} (made by another script or an older version)")
     return ckpt
 
 
-def eval_checkpoint(args: Args) -> tuple[dict, SPRModel]:
-    """--eval-only: the model in --checkpoint (a model.pt or a run's checkpoint.pt), whose shape and game it sets in
-    args, checked against its game; or one line saying why it cannot be evaluated."""
-    path = args.checkpoint
-    ckpt = read_checkpoint(path, "--checkpoint", ("args", "model", "num_actions", "global_step"))
-    for k in SHAPING_ARGS:
-        setattr(args, k, ckpt["args"][k])
-    if problems := out_of_bounds(args) + ([] if game_name(args.env) else [f"--env {args.env} is not a game here"]):
-        fail(f"--checkpoint {path}: holds arguments that no run of spr_plsm.py accepts: {'; '.join(problems)}")
-    game = game_name(args.env)
-    env = make_env(game)
-    num_actions = int(env.action_space.n)
-    env.close()
-    if ckpt["num_actions"] != num_actions:
-        fail(f"--checkpoint {path}: has {ckpt['num_actions']} actions, {game} {num_actions}")
-    model = SPRModel(num_actions, args)
-    try:
-        model.load_state_dict(ckpt["model"])
-    except (RuntimeError, TypeError, AttributeError) as err:  # missing, extra or reshaped tensors
-        fail(f"--checkpoint {path}: its weights do not fit the model its args describe ({type(err).__name__})")
-    if not finite_parameters(model):
-        fail(f"--checkpoint {path}: holds non-finite weights")
-    return ckpt, model
-
-
-class ProgressFile:
-    """The file torch.save writes to, in 16 MiB pieces with a progress line when one is due (766 MiB at 100k steps).
-    Ctrl-C / SIGTERM in a write is kept in `stopped` and the rest is not written (torch.save, interrupted inside its
-    own write, would end in its own error), for save_checkpoint to raise once torch.save has returned."""
-
-    def __init__(self, file, total: int, progress: Progress, run_left: str):
-        self.file, self.total, self.progress, self.run_left = file, total, progress, run_left
-        self.written, self.began, self.stopped = 0, time.time(), None
-
-    def write(self, data) -> int:
-        view = memoryview(data).cast("B")
-        if self.stopped is not None:  # interrupted: let torch.save run to its end without writing the rest
-            return len(view)
-        try:
-            for i in range(0, len(view), 2**24):
-                before, self.written = self.written, self.written + self.file.write(view[i : i + 2**24])
-                if self.written // 2**24 > before // 2**24 and self.progress.due():  # at most one line per 16 MiB
-                    print(f"  writing checkpoint.pt: {self.written / 2**20:.0f} of about {self.total / 2**20:.0f} MiB, "
-                          f"ETA {eta(self.written, self.total, self.began)}, run ETA {self.run_left}", flush=True)  # fmt: skip
-        except SystemExit as stop:  # raised by stop_on_signals
-            self.stopped = stop
-        return len(view)
-
-    def flush(self) -> None:
-        self.file.flush()
-
-
-def tensor_bytes(obj) -> int:
-    obj = list(obj.values()) if isinstance(obj, dict) else obj
-    return obj.nbytes if isinstance(obj, torch.Tensor) else sum(map(tensor_bytes, obj)) if isinstance(obj, list | tuple) else 0
-
-
-def write_atomically(path: Path, write, flag: str) -> None:
-    """write(f) into a temporary file, then rename it over path: a kill during the write leaves the previous file
-    intact, and an interrupted or failed write removes its temporary file. (torch.save into a file object raises the
-    OSError of a failed write; into a path, a RuntimeError that does not say why.)"""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            write(f)
-        os.replace(tmp, path)
-    except OSError as err:  # a full disk, a run dir made read-only mid-run
-        fail(f"{flag} {path}: cannot write it ({err.strerror or err})")
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def save_checkpoint(path: Path, state: dict, progress: Progress, run_left: str = "?") -> None:
-    """checkpoint.pt, atomically, with progress lines: a Ctrl-C / SIGTERM in the write stops the run once torch.save has
-    returned, and removes the temporary file."""
-
-    def write(f) -> None:
-        out = ProgressFile(f, tensor_bytes(state), progress, run_left)
-        torch.save({"script": "spr_plsm.py", **state}, out)
-        if out.stopped is not None:
-            raise out.stopped
-
-    write_atomically(path, write, "--checkpoint-freq")
-
-
-def to_bytes_tensor(obj) -> torch.Tensor:
-    return torch.frombuffer(bytearray(pickle.dumps(obj)), dtype=torch.uint8)
+def check_resume(saved: dict, args: Args) -> None:
+    """A resume continues the same run: only RESUME_MAY_CHANGE may differ from the checkpoint's arguments."""
+    changed = [
+        f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}"
+        for k, v in saved.items()
+        if k not in RESUME_MAY_CHANGE and getattr(args, k) != v
+    ]
+    if changed:
+        fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
 
 
 def rng_state() -> dict:
     """Every global RNG the run draws from, in types that torch.load(weights_only=True) accepts."""
     kind, keys, pos, has_gauss, cached = np.random.get_state()
-    state = {"python": random.getstate(), "numpy": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached],
-             "torch": torch.get_rng_state()}  # fmt: skip
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
+    numpy = [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached]
+    cuda = {"cuda": torch.cuda.get_rng_state_all()} if torch.cuda.is_available() else {}
+    return {"python": random.getstate(), "numpy": numpy, "torch": torch.get_rng_state(), **cuda}
 
 
 def set_rng_state(state: dict) -> None:
@@ -859,20 +757,97 @@ def set_rng_state(state: dict) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+def training_state(args, parts: dict, env, loop: tuple, global_step: int, eval_curve: list, train_time: float) -> dict:
+    """What checkpoint.pt holds: each part's state_dict() (the buffer only with --checkpoint-buffer), the RNGs, and the
+    env's and the loop's state (LOOP_KEYS), pickled into a byte tensor: ALE's state is no tensor."""
+    blob = torch.frombuffer(bytearray(pickle.dumps({"env": env_state(env), **dict(zip(LOOP_KEYS, loop))})), dtype=torch.uint8)
+    state = dict(args=asdict(args), rng=rng_state(), env=blob, num_actions=parts["model"].qnet.head.num_actions)
+    state |= dict(global_step=global_step, eval_curve=eval_curve, train_time=train_time)
+    return state | {k: p.state_dict() for k, p in parts.items() if k != "buffer" or args.checkpoint_buffer}
+
+
+def restore(ckpt: dict, parts: dict, env) -> tuple:
+    """Load a training_state() into the run's parts, RNGs and env; returns the loop's state (LOOP_KEYS) and counters."""
+    for k in parts.keys() & ckpt.keys():  # the buffer only with --checkpoint-buffer
+        parts[k].load_state_dict(ckpt[k])
+    set_rng_state(ckpt["rng"])
+    loop = pickle.loads(ckpt["env"].numpy().tobytes())
+    set_env_state(env, loop["env"])
+    return tuple(loop[k] for k in LOOP_KEYS), (ckpt["global_step"], ckpt["train_time"], ckpt["eval_curve"])
+
+
+def first_nonfinite(modules: dict) -> str | None:
+    """The name of the first parameter with a NaN or an inf, e.g. model.qnet.encoder.0.weight; None if all are finite."""
+    bad = (f"{m}.{n}" for m, module in modules.items() for n, p in module.named_parameters() if not p.isfinite().all())
+    return next(bad, None)
+
+
+def stop_nonfinite(what: str, update: int, global_step: int, run_dir: Path):
+    kept = "checkpoint.pt holds the last good state" if (run_dir / "checkpoint.pt").is_file() else "no checkpoint was written"
+    fail(f"non-finite {what} at update {update} (global_step={global_step}); {kept}")
+
+
+class ProgressFile:
+    """The file torch.save writes to, in 16 MiB pieces with a progress line when one is due (the buffer makes it large)."""
+
+    def __init__(self, file, name: str, total: int, progress, run_left: str):
+        self.file, self.name, self.total, self.progress, self.run_left = file, name, total, progress, run_left
+        self.written, self.began = 0, time.time()
+
+    def write(self, data) -> int:
+        view = memoryview(data).cast("B")
+        for i in range(0, len(view), 2**24):
+            before, self.written = self.written, self.written + self.file.write(view[i : i + 2**24])
+            if self.written // 2**24 > before // 2**24 and self.progress.due():  # at most one line per 16 MiB
+                line = f"  writing {self.name}: {self.written / 2**20:.0f} of about {self.total / 2**20:.0f} MiB"
+                print(f"{line}, ETA {eta(self.written, self.total, self.began)}, run ETA {self.run_left}", flush=True)
+        return len(view)
+
+    def flush(self) -> None:  # torch.save's zip writer calls it
+        self.file.flush()
+
+
+def tensor_bytes(obj) -> int:
+    obj = list(obj.values()) if isinstance(obj, dict) else obj
+    return obj.nbytes if isinstance(obj, torch.Tensor) else sum(map(tensor_bytes, obj)) if isinstance(obj, list | tuple) else 0
+
+
+def atomic_write(path: Path, write) -> None:
+    """write(tmp), then rename it to path: a kill mid-write leaves the previous file intact, and an interrupted write
+    removes its temporary file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as err:
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror})")
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_checkpoint(path: Path, state: dict, progress: "Progress", run_left: str = "?") -> None:
+    """torch.save via ProgressFile; a Ctrl-C or SIGTERM in it (torch would fail) is held, then raised before the rename."""
+
+    def write(tmp: Path) -> None:
+        held = []
+        handlers = [signal.signal(s, lambda signum, _: held.append(signum)) for s in STOP_SIGNALS]
+        try:
+            with open(tmp, "wb") as f:
+                torch.save({"script": SCRIPT, **state}, ProgressFile(f, path.name, tensor_bytes(state), progress, run_left))
+        finally:
+            for s, handler in zip(STOP_SIGNALS, handlers):
+                signal.signal(s, handler)
+        if held:
+            signal.raise_signal(held[0])
+
+    atomic_write(path, write)
+
+
 def write_json(path: Path, obj: dict) -> None:
-    write_atomically(path, lambda f: f.write(json.dumps(obj, indent=2).encode()), "--run-dir")
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2)))
 
 
-def finite_parameters(model: nn.Module) -> bool:
-    return bool(torch.stack([torch.isfinite(p).all() for p in model.parameters()]).all())
-
-
-def stop_nonfinite(what: str, checkpoint: Path, args: Args):
-    kept = f"{checkpoint} holds the last good state" if checkpoint.is_file() else "no checkpoint was written yet"
-    fail(f"{what}; {kept} (--checkpoint-freq {args.checkpoint_freq})")
-
-
-def prepare_run_dir(run_dir: Path, args: Args) -> None:
+def make_run_dir(run_dir: Path, args: Args) -> None:
     """Create --run-dir and check that this run can write its files there, or stop with one line (leaving nothing)."""
     if run_dir.exists() and not run_dir.is_dir():
         fail(f"--run-dir {run_dir}: is a file, not a directory")
@@ -887,52 +862,100 @@ def prepare_run_dir(run_dir: Path, args: Args) -> None:
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        for d in created:
-            if d.is_dir():
-                d.rmdir()
+        for d in filter(Path.is_dir, created):
+            d.rmdir()
         fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
 def stop_on_signals(run_dir: Path) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
-    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
-    temporary file and renamed, and an interrupted write removes its temporary file."""
+    """Ctrl-C (SIGINT) and SIGTERM end the run with exit status 128 + the signal (130, 143) and one line naming the
+    checkpoint to resume from; atomic_write and save_checkpoint leave nothing half-written."""
 
     def stop(signum, frame):
         ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
         if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
             argv += ["--run-dir", str(run_dir)]
-        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
-               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
-        print(f"spr_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        how = (
+            f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
+            if ckpt.is_file()
+            else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
+        )
+        print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
         sys.exit(128 + signum)
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    for s in STOP_SIGNALS:
+        signal.signal(s, stop)
+
+
+class Progress:
+    """A progress line at most every `interval` seconds (due()); eta() is a phase's time left at its measured rate."""
+
+    def __init__(self, interval: float):
+        self.interval, self.last = interval, time.time()
+
+    def due(self, force: bool = False) -> bool:
+        if due := force or time.time() - self.last >= self.interval:
+            self.last = time.time()
+        return due
+
+
+def hms(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "?"
+    left = int(max(seconds, 0))
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
+def eta(done: float, total: float, since: float) -> str:
+    """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
+    return hms((total - done) * (time.time() - since) / done if done > 0 else None)
+
+
+def run_eta(args: Args, global_step: int, learn_since: tuple | None) -> str:
+    """The run's time left at the rate since this process's first update ('?' before it; the final evaluation not in)."""
+    return eta(global_step - learn_since[0], args.total_timesteps - learn_since[0], learn_since[1]) if learn_since else "?"
+
+
+def machine(device: torch.device, bf16: bool) -> dict:
+    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all
+    match. Printed first, with a warning where --bf16 would be emulated."""
+    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
+    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
+    info = {
+        "cpu": cpu or "unknown",
+        "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "gpu": gpu,
+    }
+    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
+    if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
+        print(
+            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
+            "than fp32 (measured in the docs)"
+        )
+    return info
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
-    if args.eval_only:  # the model's shape comes from the checkpoint, not the command line; checked before the run dir
-        ckpt, loaded = eval_checkpoint(args)
+    ckpt, loaded = eval_checkpoint(args) if args.eval_only else (None, None)  # the checkpoint sets the model's args
     game = game_name(args.env)
     run_dir = Path(args.run_dir or f"runs/{game}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    prepare_run_dir(run_dir, args)
+    make_run_dir(run_dir, args)
     stop_on_signals(run_dir)
-    resumed = None
-    if args.resume:
-        keys = ("args", "model", "optimizer", "rng", "env", "global_step")
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", keys)
-        changed = [f"--{k.replace('_', '-')} {resumed['args'].get(k)} -> {v}" for k, v in asdict(args).items()
-                   if k not in FREE_ARGS and resumed["args"].get(k) != v]  # fmt: skip
-        if changed:
-            fail(f"--resume with arguments that differ from the checkpoint's: {'; '.join(changed)}")
+    resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS) if args.resume else None
+    if resumed:
+        check_resume(resumed["args"], args)
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
+        wandb_args = dict(sync_tensorboard=True, config=vars(args), name=run_dir.name, save_code=True)
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, **wandb_args)
     writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
 
@@ -942,53 +965,30 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    machine_info = machine(device)
-    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
-    if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
-        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-              "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
+    machine_info = machine(device, args.bf16)
 
     env = make_env(game)
     num_actions = int(env.action_space.n)
     model = (loaded if args.eval_only else SPRModel(num_actions, args)).to(device)
     support = torch.linspace(args.v_min, args.v_max, args.n_atoms, device=device)
-    print(f"{'SPR+PLSM' if args.plsm else 'SPR'} on {game}: {num_actions} actions, device {device}, run dir {run_dir}")
-
-    global_step, start_time, wall_before, eval_curve = 0, time.time(), 0.0, []
+    name = "SPR+PLSM" if args.plsm else "SPR"  # PLSM: the name
+    print(f"{name} on {game}: {num_actions} actions, device {device}, run dir {run_dir}")
+    global_step, start_time, wall_before, eval_curve = ckpt["global_step"] if ckpt else 0, time.time(), 0.0, []
     progress = Progress(args.progress_interval)
-    if args.eval_only:
-        global_step = ckpt["global_step"]
-    else:
-        target_q, spr_target = copy.deepcopy(model.qnet), copy.deepcopy(model.qnet)
-        for p in (*target_q.parameters(), *spr_target.parameters()):
-            p.requires_grad_(False)
-        q_pairs, spr_pairs = target_pairs(model, target_q, spr_target)
-        # fused Adam: one kernel over all parameters, the same algorithm
+    if not args.eval_only:
+        learner = make_learner(model)
         optimizer = torch.optim.Adam(model.parameters(), lr=args.learning_rate, eps=args.adam_eps, fused=True)
-        learner = {"target_q": target_q, "spr_target": spr_target, "q_pairs": q_pairs, "spr_pairs": spr_pairs}
         buffer = ReplayBuffer(min(args.buffer_size, args.total_timesteps), args.pri_alpha)
-
+        parts = dict(model=model, optimizer=optimizer, buffer=buffer, **{k: learner[k] for k in ("target_q", "spr_target")})
         env.action_space.seed(args.seed)
         frame, info = env.reset(seed=args.seed)
-        stack, lives = push_frame(np.zeros((4, 84, 84), np.uint8), frame), info["lives"]
-        life_pos, ep_return, ep_length, last_return, skipped, updates = 0, 0.0, 0, float("nan"), 0, 0
-        sums, count = {}, 0
-        if resumed:
-            model.load_state_dict(resumed["model"])
-            target_q.load_state_dict(resumed["target_q"])
-            spr_target.load_state_dict(resumed["spr_target"])
-            optimizer.load_state_dict(resumed["optimizer"])
-            if "buffer" in resumed:
-                buffer.load_state_dict(resumed["buffer"])
-            set_rng_state(resumed["rng"])
-            loop = pickle.loads(resumed["env"].numpy().tobytes())
-            set_env_state(env, loop["env"])
-            stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count = map(loop.get, LOOP_KEYS)
-            global_step, wall_before, eval_curve = resumed["global_step"], resumed["train_time"], resumed["eval_curve"]
-            print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}"
-                  + ("" if "buffer" in resumed else " with an empty replay buffer (--no-checkpoint-buffer)"))  # fmt: skip
-        step_base, checkpoint_path = global_step, run_dir / "checkpoint.pt"
-        learn_since = None  # (agent step, time) of this process's first update: the rate the run's ETA comes from
+        loop = (push_frame(np.zeros((4, 84, 84), np.uint8), frame), info["lives"], 0, 0.0, 0, math.nan, 0, 0, {}, 0)
+        if resumed:  # every part's, RNG's and the env's state, the loop's (LOOP_KEYS) and the counters
+            loop, (global_step, wall_before, eval_curve) = restore(resumed, parts, env)
+            empty = "" if "buffer" in resumed else " with an empty replay buffer (--no-checkpoint-buffer)"
+            print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}{empty}")
+        stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count = loop
+        step_base, learn_since = global_step, None  # learn_since: (step, time) of this process's first update, for the ETA
         period = (global_step, updates, skipped)  # since the last evaluation: a period of nothing but skipped updates
 
         while global_step < args.total_timesteps:
@@ -1018,48 +1018,48 @@ if __name__ == "__main__":
             if ready and buffer.valid_mask(args.n_step, args.jumps).any():
                 learn_since = learn_since or (global_step - 1, time.time())
                 prog = (global_step - args.learning_starts) / max(1, args.pri_beta_steps - args.learning_starts)
-                prog = min(1.0, max(0.0, prog))
-                beta_is = args.pri_beta0 + (1 - args.pri_beta0) * prog
+                beta_is = args.pri_beta0 + (1 - args.pri_beta0) * min(1.0, max(0.0, prog))  # annealed linearly to 1
                 for _ in range(args.updates_per_step):
                     np_batch = buffer.sample(args.batch_size, beta_is, args.n_step, args.jumps, args.gamma, args.n_step_done)
                     kl, values = update(model, learner, optimizer, np_batch, args, support, device)
-                    if kl is None:
-                        if not finite_parameters(model):  # the previous Adam step: no later batch can be finite
+                    if kl is None:  # nothing was stepped
+                        if bad := first_nonfinite({"model": model}):  # the previous step's: no later batch can be finite
                             helps = " (--skip-nonfinite cannot help)" if args.skip_nonfinite else ""
-                            stop_nonfinite(f"non-finite parameters at global_step {global_step}{helps}", checkpoint_path, args)
+                            stop_nonfinite(f"parameter {bad}{helps}", updates + skipped, global_step, run_dir)
                         if not args.skip_nonfinite:
                             term = next(k for k, v in values.items() if not math.isfinite(v))
-                            stop_nonfinite(f"non-finite loss term {term} at global_step {global_step}", checkpoint_path, args)
+                            stop_nonfinite(f"loss term {term}", updates + skipped + 1, global_step, run_dir)
                         skipped += 1
                         writer.add_scalar("charts/skipped_updates", skipped, global_step)  # rare: logged when it happens
                         continue
                     buffer.update_priorities(np_batch["idx"], kl)
-                    updates += 1
-                    sums = {k: v + sums.get(k, 0.0) for k, v in values.items()}
-                    count += 1
+                    updates, sums, count = updates + 1, {k: v + sums.get(k, 0.0) for k, v in values.items()}, count + 1
 
-            sps = int((global_step - step_base) / (time.time() - start_time))
-            if progress.due(force=global_step == args.total_timesteps):  # checked every step: 100 steps take minutes
+            sps = (global_step - step_base) / (time.time() - start_time)
+            if progress.due(force=global_step == args.total_timesteps):  # checked every step: a training step is slow
                 when = f"run ETA {run_eta(args, global_step, learn_since)}"
-                if learn_since is None:  # the random prefill runs 1000x faster than training: its own ETA
+                if learn_since is None:  # the random prefill is far faster than training: its own ETA
                     left = max(args.learning_starts - global_step, args.learning_starts - buffer.size)
                     prefill = eta(global_step - step_base, global_step - step_base + left, start_time)
                     when = f"ETA {prefill} for the random prefill, {when}"
-                terms_str = "".join(f" {k}={v / count:.4f}" for k, v in sums.items() if "step" not in k)
-                shown = "-" if math.isnan(last_return) else last_return  # no game has ended yet
-                print(f"global_step={global_step} SPS={sps} episodic_return={shown}{terms_str}, {when}", flush=True)
+                terms = "".join(f" {k}={v / count:.4f}" for k, v in sums.items() if "step" not in k)
+                shown = "-" if math.isnan(last_return) else last_return  # no game has ended yet; SPS < 10 with a decimal
+                line = f"global_step={global_step} SPS={sps:.{int(sps < 10)}f} episodic_return={shown}{terms}"
+                print(f"{line}, {when}", flush=True)
             if global_step % args.log_freq == 0 or global_step == args.total_timesteps:
-                writer.add_scalar("charts/SPS", sps, global_step)
+                writer.add_scalar("charts/SPS", int(sps), global_step)
                 for k, v in sums.items():
                     writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v / count, global_step)
                 sums, count = {}, 0
             evaluating = args.eval_freq and global_step % args.eval_freq == 0 or global_step == args.total_timesteps
             checkpointing = args.checkpoint_freq and global_step % args.checkpoint_freq == 0
-            if (evaluating or checkpointing) and not finite_parameters(model):  # no later loss checks the last step
-                stop_nonfinite(f"non-finite parameters at global_step {global_step}", checkpoint_path, args)
+            if (evaluating or checkpointing) and (bad := first_nonfinite({"model": model})):  # the last step's parameters
+                stop_nonfinite(f"parameter {bad}", updates + skipped, global_step, run_dir)
             if evaluating and updates == period[1] and skipped > period[2]:  # --skip-nonfinite skipped the whole period
-                stop_nonfinite(f"--skip-nonfinite skipped all {skipped - period[2]} updates from global_step {period[0]} "
-                               f"to {global_step}: the loss is not finite on any batch", checkpoint_path, args)  # fmt: skip
+                what = (
+                    f"loss in all {skipped - period[2]} updates from global_step {period[0]} (--skip-nonfinite skipped them)"
+                )
+                stop_nonfinite(what, updates + skipped, global_step, run_dir)
             period = (global_step, updates, skipped) if evaluating else period
             if evaluating and global_step < args.total_timesteps:
                 left = run_eta(args, global_step, learn_since)
@@ -1068,19 +1068,12 @@ if __name__ == "__main__":
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
                 print(eval_line(global_step, returns, cut, args), flush=True)
             if checkpointing and global_step < args.total_timesteps:
-                values = (stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count)
-                loop = {"env": env_state(env), **dict(zip(LOOP_KEYS, values))}
-                state = {"args": asdict(args), "model": model.state_dict(), "target_q": target_q.state_dict(),
-                         "spr_target": spr_target.state_dict(), "optimizer": optimizer.state_dict(), "rng": rng_state(),
-                         "env": to_bytes_tensor(loop), "global_step": global_step, "eval_curve": eval_curve,
-                         "train_time": wall_before + time.time() - start_time, "num_actions": num_actions}  # fmt: skip
-                if args.checkpoint_buffer:
-                    state["buffer"] = buffer.state_dict()
-                save_checkpoint(checkpoint_path, state, progress, run_eta(args, global_step, learn_since))
+                loop = (stack, lives, life_pos, ep_return, ep_length, last_return, skipped, updates, sums, count)
+                state = training_state(args, parts, env, loop, global_step, eval_curve, wall_before + time.time() - start_time)
+                save_checkpoint(run_dir / "checkpoint.pt", state, progress, run_eta(args, global_step, learn_since))
         if args.save_model:
-            state = {"script": "spr_plsm.py", "args": asdict(args), "model": model.state_dict(), "num_actions": num_actions,
-                     "global_step": global_step}  # fmt: skip
-            write_atomically(run_dir / "model.pt", lambda f: torch.save(state, f), "--save-model")
+            state = {"args": asdict(args), "model": model.state_dict(), "num_actions": num_actions, "global_step": global_step}
+            save_checkpoint(run_dir / "model.pt", state, progress)
             print(f"model saved to {run_dir / 'model.pt'}")
     env.close()
     train_time = time.time() - start_time
@@ -1088,19 +1081,15 @@ if __name__ == "__main__":
     print(f"evaluating over {args.eval_episodes} episodes (cut at {args.eval_max_steps} steps)", flush=True)
     video = run_dir / "videos" / "eval.mp4" if args.capture_video else None
     returns, cut = evaluate(model.qnet, game, args, args.eval_episodes, support, device, video, progress)
-    mean_return = float(np.mean(returns))
-    eval_curve.append([global_step, mean_return])
-    writer.add_scalar("eval/episodic_return", mean_return, global_step)
-    hns = None if cut else human_normalized_score(game, mean_return)  # an HNS only for the protocol's complete games
+    eval_curve.append([global_step, float(np.mean(returns))])
+    writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
+    hns = None if cut else human_normalized_score(game, eval_curve[-1][1])  # an HNS only for the protocol's complete games
     print(f"{eval_line(global_step, returns, cut, args)}, {game} HNS {'-' if hns is None else f'{hns:.3f}'}", flush=True)
-    summary = {
-        "script": "spr_plsm.py", "env": game, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
-        "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
-        "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
-        "args": asdict(args), "machine": machine_info, "eval_return_mean": mean_return,
-        "eval_return_std": float(np.std(returns)),
-        "eval_returns": returns, "eval_curve": eval_curve, "eval_truncated": cut, "human_normalized_score": hns,
-    }  # fmt: skip
+    sps = 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time
+    summary = dict(script=SCRIPT, env=game, seed=args.seed, plsm=args.plsm, beta=args.beta, global_step=global_step)
+    summary |= dict(wall_time_s=wall_before + time.time() - start_time, sps=sps, args=asdict(args), machine=machine_info)
+    summary |= dict(eval_return_mean=eval_curve[-1][1], eval_return_std=float(np.std(returns)), eval_returns=returns)
+    summary |= dict(eval_curve=eval_curve, eval_truncated=cut, human_normalized_score=hns)
     write_json(run_dir / "summary.json", summary)
     print(f"wrote {run_dir / 'summary.json'}")
     writer.close()

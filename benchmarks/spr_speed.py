@@ -56,8 +56,12 @@ def peaks(device, repeats: int) -> dict:
 
         return run
 
-    calls = {("matmul", "fp32"): lambda: a @ b, ("matmul", "bf16"): bf16(lambda: a @ b),
-             ("conv", "fp32"): lambda: conv(x), ("conv", "bf16"): bf16(lambda: conv(x))}  # fmt: skip
+    calls = {
+        ("matmul", "fp32"): lambda: a @ b,
+        ("matmul", "bf16"): bf16(lambda: a @ b),
+        ("conv", "fp32"): lambda: conv(x),
+        ("conv", "bf16"): bf16(lambda: conv(x)),
+    }
     return {k: flops[k[0]] / statistics.median(v) for k, v in interleaved(calls, repeats, device).items()}
 
 
@@ -65,8 +69,13 @@ def filled_buffer(size: int = 5000) -> S.ReplayBuffer:
     rng = np.random.default_rng(0)
     buf = S.ReplayBuffer(size, 0.5)
     for t in range(size):
-        buf.add(rng.integers(0, 256, (84, 84), dtype=np.uint8), t % 200, rng.integers(6), float(rng.integers(-1, 2)),
-                float(t % 200 == 199))  # fmt: skip
+        buf.add(
+            rng.integers(0, 256, (84, 84), dtype=np.uint8),
+            t % 200,
+            rng.integers(6),
+            float(rng.integers(-1, 2)),
+            float(t % 200 == 199),
+        )
     return buf
 
 
@@ -130,14 +139,21 @@ def profile(buf, device, updates: int = 5, rows: int = 15) -> None:
                 one_update()
         sort = "self_cuda_time_total" if device.type == "cuda" else "self_cpu_time_total"
         print(f"\n== {device.type} SPR+PLSM {'bf16' if bf16 else 'fp32'}: {updates} updates, top ops by self time")
-        print(prof.key_averages(group_by_input_shape=True).table(sort_by=sort, row_limit=rows, max_name_column_width=28,
-                                                                 max_shapes_column_width=60))  # fmt: skip
+        print(
+            prof.key_averages(group_by_input_shape=True).table(
+                sort_by=sort, row_limit=rows, max_name_column_width=28, max_shapes_column_width=60
+            )
+        )
 
 
 def bench(device, repeats: int, env_ms: float, channels_last: bool) -> None:
     buf = filled_buffer()
-    variants = [(plsm, bf16, cl) for plsm in (True, False) for cl in ((False, True) if channels_last else (False,))
-                for bf16 in (False, True)]  # fmt: skip
+    variants = [
+        (plsm, bf16, cl)
+        for plsm in (True, False)
+        for cl in ((False, True) if channels_last else (False,))
+        for bf16 in (False, True)
+    ]
     updates, acts = {}, {}
     for v in variants:
         updates[v], act = update_call(buf, *v, device)
@@ -147,9 +163,11 @@ def bench(device, repeats: int, env_ms: float, channels_last: bool) -> None:
     flops = {plsm: update_flops(buf, plsm, device) for plsm in (True, False)}
     times = interleaved(updates, repeats, device)
     act_ms = {k: 1000 * statistics.median(v) + env_ms for k, v in interleaved(acts, 5 * repeats, device).items()}
-    print(f"\n{device.type}: peaks (medians of {repeats}, interleaved): matmul 2048^2 fp32 {pk['matmul', 'fp32'] / 1e9:.0f} / "
-          f"bf16 {pk['matmul', 'bf16'] / 1e9:.0f} GFLOP/s; conv 3x3 64->64 at 128x16x16 fp32 {pk['conv', 'fp32'] / 1e9:.0f} "
-          f"/ bf16 {pk['conv', 'bf16'] / 1e9:.0f} GFLOP/s")  # fmt: skip
+    print(
+        f"\n{device.type}: peaks (medians of {repeats}, interleaved): matmul 2048^2 fp32 {pk['matmul', 'fp32'] / 1e9:.0f} / "
+        f"bf16 {pk['matmul', 'bf16'] / 1e9:.0f} GFLOP/s; conv 3x3 64->64 at 128x16x16 fp32 {pk['conv', 'fp32'] / 1e9:.0f} "
+        f"/ bf16 {pk['conv', 'bf16'] / 1e9:.0f} GFLOP/s"
+    )
     print(
         f"updates: medians of {repeats} interleaved rounds after 2 warm-up ones; acting: of {5 * repeats}; "
         f"ALE 4-frame step {env_ms:.2f} ms; acting step (forward at batch 1 + ALE step), fp32 as spr_plsm.py acts under "
@@ -171,10 +189,12 @@ def bench(device, repeats: int, env_ms: float, channels_last: bool) -> None:
         step_ms = act + 2000 * med  # 2 updates per agent step
         base = times[(plsm, False, cl)]
         ratio = f"{statistics.median(base) / med:.2f}x, {statistics.median([a / b for a, b in zip(base, ts)]):.2f}x"
-        print(f"| {'SPR+PLSM' if plsm else 'SPR'} | {prec} | {'channels_last' if cl else 'contiguous'} | "
-              f"{1000 * med:.1f} ({1000 * p10:.1f}-{1000 * p90:.1f}) | {flops[plsm] / 1e9:.1f} | {rate / 1e9:.0f} "
-              f"({100 * rate / pk['matmul', prec]:.0f}% / {100 * rate / pk['conv', prec]:.0f}%) | {act:.1f} | "
-              f"{1000 / step_ms:.2f} | {100_000 * step_ms / 1000 / 3600:.1f} | {ratio} |")  # fmt: skip
+        print(
+            f"| {'SPR+PLSM' if plsm else 'SPR'} | {prec} | {'channels_last' if cl else 'contiguous'} | "
+            f"{1000 * med:.1f} ({1000 * p10:.1f}-{1000 * p90:.1f}) | {flops[plsm] / 1e9:.1f} | {rate / 1e9:.0f} "
+            f"({100 * rate / pk['matmul', prec]:.0f}% / {100 * rate / pk['conv', prec]:.0f}%) | {act:.1f} | "
+            f"{1000 / step_ms:.2f} | {100_000 * step_ms / 1000 / 3600:.1f} | {ratio} |"
+        )
 
 
 def bench_env(iters: int = 300) -> float:
@@ -204,9 +224,14 @@ def bench_checkpoint() -> None:
     buf.size = buf.capacity
     for with_buffer in (True, False):
         # the targets are copies, as in the script: the same tensors would be stored once (torch.save shares storage)
-        state = {"args": vars(args), "model": model.state_dict(), "target_q": copy.deepcopy(model.qnet).state_dict(),
-                 "spr_target": copy.deepcopy(model.qnet).state_dict(), "optimizer": optimizer.state_dict(),
-                 "rng": S.rng_state()}  # fmt: skip
+        state = {
+            "args": vars(args),
+            "model": model.state_dict(),
+            "target_q": copy.deepcopy(model.qnet).state_dict(),
+            "spr_target": copy.deepcopy(model.qnet).state_dict(),
+            "optimizer": optimizer.state_dict(),
+            "rng": S.rng_state(),
+        }
         if with_buffer:
             state["buffer"] = buf.state_dict()
         with tempfile.TemporaryDirectory() as d:
@@ -214,8 +239,10 @@ def bench_checkpoint() -> None:
             t = time.perf_counter()
             S.save_checkpoint(path, state, S.Progress(10.0))
             secs = time.perf_counter() - t
-            print(f"checkpoint {'with' if with_buffer else 'without'} the 100k buffer: {path.stat().st_size / 2**20:.1f} MiB, "
-                  f"written in {secs:.2f} s")  # fmt: skip
+            print(
+                f"checkpoint {'with' if with_buffer else 'without'} the 100k buffer: {path.stat().st_size / 2**20:.1f} MiB, "
+                f"written in {secs:.2f} s"
+            )
 
 
 def random_stream(game: str, steps: int, seed: int) -> tuple[S.ReplayBuffer, int]:
@@ -253,10 +280,12 @@ def compare_n_step_done(game: str = "Breakout", steps: int = 3000, seed: int = 1
     steps_d = buf.dones[(idx[:, None] + np.arange(args.n_step)) % buf.capacity]
     first = np.where(steps_d.any(1), steps_d.argmax(1), -1)
     near, far = differ & (first <= args.jumps), differ & (first > args.jumps)
-    print(f"\n== --n-step-done on {steps} random {game} steps (seed {seed}): {int(buf.dones[:steps].sum())} dones "
-          f"({games} games over); {differ.sum()} of {len(idx)} indices ({100 * differ.mean():.1f}%) differ: "
-          f"{near.sum()} bootstrap from s_(t+j), first done at t+1..t+{args.jumps}; {far.sum()} from the next life's "
-          f"s_(t+{args.n_step}), first done at t+{args.jumps + 1}..t+{args.n_step - 1}")  # fmt: skip
+    print(
+        f"\n== --n-step-done on {steps} random {game} steps (seed {seed}): {int(buf.dones[:steps].sum())} dones "
+        f"({games} games over); {differ.sum()} of {len(idx)} indices ({100 * differ.mean():.1f}%) differ: "
+        f"{near.sum()} bootstrap from s_(t+j), first done at t+1..t+{args.jumps}; {far.sum()} from the next life's "
+        f"s_(t+{args.n_step}), first done at t+{args.jumps + 1}..t+{args.n_step - 1}"
+    )
     np.random.seed(seed)
     batch_idx = buf.sample(args.batch_size, 0.4, args.n_step, args.jumps, args.gamma)["idx"]
     torch.manual_seed(seed)
@@ -285,9 +314,11 @@ def compare_n_step_done(game: str = "Breakout", steps: int = 3000, seed: int = 1
     )
     terms = {k: float(v) for k, v in out["reference"][0].items()}
     elements = args.query_channels * 7 * 7
-    print(f"loss terms at init on this batch: td (C51) {terms['td']:.3f}, spr (5 mean_k(2-2cos)) {terms['spr']:.3f}, "
-          f"plsm_reg (beta mean over {elements} elements of h^2) {terms['plsm_reg']:.3f}; a sum over the elements "
-          f"instead would be {elements * terms['plsm_reg']:.0f}")  # fmt: skip
+    print(
+        f"loss terms at init on this batch: td (C51) {terms['td']:.3f}, spr (5 mean_k(2-2cos)) {terms['spr']:.3f}, "
+        f"plsm_reg (beta mean over {elements} elements of h^2) {terms['plsm_reg']:.3f}; a sum over the elements "
+        f"instead would be {elements * terms['plsm_reg']:.0f}"
+    )
 
 
 if __name__ == "__main__":

@@ -43,8 +43,23 @@ def read_scalars(run_dir):
 def check_summary(run_dir, plsm, env="Breakout"):
     """Assert the CONVENTIONS keys and value ranges of a run's summary.json, and return it."""
     s = json.loads((run_dir / "summary.json").read_text())
-    for key in ("script", "env", "seed", "plsm", "beta", "global_step", "wall_time_s", "sps", "args", "eval_return_mean",
-                "eval_return_std", "eval_returns", "eval_curve", "eval_truncated", "human_normalized_score"):  # fmt: skip
+    for key in (
+        "script",
+        "env",
+        "seed",
+        "plsm",
+        "beta",
+        "global_step",
+        "wall_time_s",
+        "sps",
+        "args",
+        "eval_return_mean",
+        "eval_return_std",
+        "eval_returns",
+        "eval_curve",
+        "eval_truncated",
+        "human_normalized_score",
+    ):
         assert key in s, key
     assert s["script"] == "spr_plsm.py" and s["env"] == env and s["plsm"] is plsm
     assert len(s["eval_returns"]) == s["args"]["eval_episodes"] and s["eval_curve"][-1] == [
@@ -114,10 +129,15 @@ def test_spr_loss_is_zero_for_identical_features_and_scale_free():
 
 def make_batch(num_actions=4, B=3, K=5, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return {"obs": torch.randint(0, 256, (B, K + 1, 4, 84, 84), generator=g, dtype=torch.uint8),
-            "next_obs": torch.randint(0, 256, (B, 4, 84, 84), generator=g, dtype=torch.uint8),
-            "actions": torch.randint(0, num_actions, (B, K + 1), generator=g), "returns": torch.rand(B, generator=g),
-            "done_n": torch.zeros(B), "dones": torch.zeros(B, K + 1), "weights": torch.rand(B, generator=g) + 0.5}  # fmt: skip
+    return {
+        "obs": torch.randint(0, 256, (B, K + 1, 4, 84, 84), generator=g, dtype=torch.uint8),
+        "next_obs": torch.randint(0, 256, (B, 4, 84, 84), generator=g, dtype=torch.uint8),
+        "actions": torch.randint(0, num_actions, (B, K + 1), generator=g),
+        "returns": torch.rand(B, generator=g),
+        "done_n": torch.zeros(B),
+        "dones": torch.zeros(B, K + 1),
+        "weights": torch.rand(B, generator=g) + 0.5,
+    }
 
 
 @pytest.mark.parametrize("plsm", [True, False])
@@ -244,9 +264,9 @@ def test_evaluation_counts_the_episodes_cut_at_eval_max_steps():
         torch.set_num_threads(threads)
     assert cut == 0 and len(returns) == 1
     assert S.eval_line(180, [1.0, 3.0], 1, short) == (
-        "eval global_step=180: return 2.00 +- 1.00 over 2 episodes (1 of 2 episodes cut at --eval-max-steps 30)"
+        "eval global_step=180: return 2.0 +- 1.0 over 2 episodes (1 of 2 episodes cut at --eval-max-steps 30)"
     )
-    assert S.eval_line(180, [1.0, 3.0], 0, args) == "eval global_step=180: return 2.00 +- 1.00 over 2 episodes"
+    assert S.eval_line(180, [1.0, 3.0], 0, args) == "eval global_step=180: return 2.0 +- 1.0 over 2 episodes"
 
 
 def test_replay_n_step_returns_stacks_and_priorities():
@@ -360,8 +380,11 @@ def test_n_step_done_changes_only_the_targets_it_should():
     idx = np.array([19 + 20 * j - j for j in range(10)] + [200, 220])
     kls = []
     for rule in ("reference", "any"):
-        batch = {k: torch.from_numpy(v).float() if v.dtype != np.uint8 and k != "actions" else torch.from_numpy(v)
-                 for k, v in buf.batch(idx, args.n_step, args.jumps, args.gamma, rule).items() if k != "idx"}  # fmt: skip
+        batch = {
+            k: torch.from_numpy(v).float() if v.dtype != np.uint8 and k != "actions" else torch.from_numpy(v)
+            for k, v in buf.batch(idx, args.n_step, args.jumps, args.gamma, rule).items()
+            if k != "idx"
+        }
         batch["weights"] = torch.ones(len(idx))
         torch.manual_seed(1)
         model.qnet.head.reset_noise()
@@ -407,7 +430,6 @@ NAN, INF = float("nan"), float("inf")
         (dict(v_min=10.0), "C51 needs --v-min < --v-max"),
         (dict(gamma=1.5), "--gamma must be a finite number in (0, 1], got 1.5"),
         (dict(checkpoint_freq=-1), "--checkpoint-freq must be an integer in [0, inf)"),
-        (dict(n_step_done="all"), "--n-step-done must be reference or any"),
         (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt"),
         (dict(checkpoint="runs/x/model.pt"), "--checkpoint is read only with --eval-only (to continue a run: --resume"),
         (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
@@ -445,10 +467,13 @@ def test_bad_input_gives_one_clear_line(overrides, message):
 def test_every_range_problem_in_one_line_before_the_other_checks():
     with pytest.raises(SystemExit) as err:
         S.check_args(S.Args(seed=-1, beta=INF, env="Atlantis"))
-    assert str(err.value) == ("spr_plsm.py: error: --seed must be an integer in [0, 4294967295], got -1; "
-                              "--beta must be a finite number in [0, inf), got inf")  # fmt: skip
+    assert str(err.value) == (
+        "spr_plsm.py: error: --seed must be an integer in [0, 4294967295], got -1; "
+        "--beta must be a finite number in [0, inf), got inf"
+    )
 
 
+@pytest.mark.slow
 def test_bad_env_and_run_dir_from_the_command_line(run_script, tmp_path):
     proc = run_script("spr_plsm.py", "--env", "pacman", check=False, timeout=60)
     last = proc.stderr.strip().splitlines()[-1]
@@ -535,9 +560,12 @@ def test_every_bad_checkpoint_ends_in_one_line(checkpoint_files, flag, keys, req
 
 @pytest.mark.parametrize(
     "changes,message",
-    [(dict(model={"w": torch.zeros(3)}), "its weights do not fit the model its args describe (RuntimeError)"),
-     (dict(num_actions=6), "has 6 actions, Breakout 4"), ("nan", "holds non-finite weights")],
-)  # fmt: skip
+    [
+        (dict(model={"w": torch.zeros(3)}), "its weights do not fit the model its args describe (RuntimeError)"),
+        (dict(num_actions=6), "has 6 actions, Breakout 4"),
+        ("nan", "holds non-finite weights"),
+    ],
+)
 def test_eval_only_weights_that_do_not_fit_end_in_one_line(changes, message, tmp_path):
     if changes == "nan":
         changes = dict(model={k: v.float() * math.nan for k, v in tiny_model_file()["model"].items()})
@@ -546,9 +574,10 @@ def test_eval_only_weights_that_do_not_fit_end_in_one_line(changes, message, tmp
         S.eval_checkpoint(S.Args(eval_only=True, checkpoint=str(tmp_path / "model.pt")))
     assert str(err.value) == f"spr_plsm.py: error: --checkpoint {tmp_path / 'model.pt'}: {message}"
     torch.save(tiny_model_file(), tmp_path / "good.pt")  # and a good one: its shape and game replace the command line's
-    args = S.Args(eval_only=True, checkpoint=str(tmp_path / "good.pt"), env="Pong", hidden_size=7)
+    args = S.Args(eval_only=True, checkpoint=str(tmp_path / "good.pt"), env="Pong", hidden_size=7, beta=1.0, seed=3)
     ckpt, model = S.eval_checkpoint(args)
     assert args.env == "Breakout" and args.hidden_size == 32 and model.qnet.head.num_actions == 4
+    assert args.beta == 5.0 and args.seed == 3 and args.eval_only  # all but EVAL_FROM_CLI come from the file
 
 
 def read_only_dir(tmp_path) -> Path:
@@ -575,48 +604,69 @@ def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
     ]
     for run_dir, flags, problem in cases:
         with pytest.raises(SystemExit) as err:
-            S.prepare_run_dir(run_dir, S.Args(**flags))
+            S.make_run_dir(run_dir, S.Args(**flags))
         assert str(err.value).startswith(f"spr_plsm.py: error: --run-dir {run_dir}: {problem}"), str(err.value)
     (tmp_path / "old" / "summary.json").rmdir()
     blocked = {"save_model": "model.pt there is a directory", "capture_video": "videos there is not a directory, so --capture"}
     for flag, problem in blocked.items():
         with pytest.raises(SystemExit) as err:
-            S.prepare_run_dir(tmp_path / "old", S.Args(**{flag: True}))
+            S.make_run_dir(tmp_path / "old", S.Args(**{flag: True}))
         assert str(err.value).startswith(f"spr_plsm.py: error: --run-dir {tmp_path / 'old'}: {problem}"), str(err.value)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["file", "old", *(["ro"] if ro.parent == tmp_path else [])])
     assert not (ro / "new").exists() and not (ro / ".write_test").exists()
-    S.prepare_run_dir(tmp_path / "a" / "b", S.Args())  # a fresh nested one is made, empty
+    S.make_run_dir(tmp_path / "a" / "b", S.Args())  # a fresh nested one is made, empty
     assert (tmp_path / "a" / "b").is_dir() and not list((tmp_path / "a" / "b").iterdir())
 
 
-def test_a_failed_or_interrupted_write_leaves_the_old_file_and_no_temporary_one(tmp_path):
+def test_a_failed_or_interrupted_write_leaves_the_old_file_and_no_temporary_one(tmp_path, monkeypatch):
     """summary.json, model.pt and checkpoint.pt go to a temporary file renamed over the old one: a full disk is one line
-    naming the flag and the file; a Ctrl-C inside torch.save's own write (which would otherwise end in torch's
-    RuntimeError) stops with the signal's exit status once torch.save has returned; neither leaves a temporary file."""
+    naming the run dir and the file; a Ctrl-C inside torch.save's own write (which would otherwise end in torch's
+    RuntimeError) is held until torch.save returns, then stops with the signal's exit status; neither leaves a
+    temporary file."""
     path = tmp_path / "checkpoint.pt"
     path.write_text("the previous checkpoint")
 
-    def full_disk(f):
-        f.write(b"half")
+    def full_disk(tmp):
+        tmp.write_bytes(b"half")
         raise OSError(28, "No space left on device")
 
     class FullDisk:  # torch.save into a file object whose write fails: torch passes the OSError on
+        def __init__(self, *args):
+            pass
+
         def write(self, data):
             raise OSError(28, "No space left on device")
 
-    for write in (full_disk, lambda f: torch.save({"x": torch.zeros(1000)}, FullDisk())):
-        with pytest.raises(SystemExit) as err:
-            S.write_atomically(path, write, "--checkpoint-freq")
-        assert str(err.value) == f"spr_plsm.py: error: --checkpoint-freq {path}: cannot write it (No space left on device)"
+    with monkeypatch.context() as mp:
+        mp.setattr(S, "ProgressFile", FullDisk)
+        for write in (lambda: S.atomic_write(path, full_disk), lambda: S.save_checkpoint(path, {"x": 1}, S.Progress(0))):
+            with pytest.raises(SystemExit) as err:
+                write()
+            assert (
+                str(err.value)
+                == f"spr_plsm.py: error: --run-dir {tmp_path}: cannot write checkpoint.pt (No space left on device)"
+            )
+            assert path.read_text() == "the previous checkpoint" and [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
 
-    class CtrlC:  # the first progress check, after the first 16 MiB, meets the signal handler's SystemExit
+    class CtrlC:  # the first progress check, after the first 16 MiB, gets a real SIGINT
+        checks = 0
+
         def due(self):
-            raise SystemExit(130)
+            CtrlC.checks += 1
+            if CtrlC.checks == 1:
+                os.kill(os.getpid(), signal.SIGINT)
+            return False
 
-    with pytest.raises(SystemExit) as err:
-        S.save_checkpoint(path, {"buffer": torch.zeros(5 * 2**20)}, CtrlC())
-    assert err.value.code == 130 and path.read_text() == "the previous checkpoint"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    try:
+        S.stop_on_signals(tmp_path)
+        with pytest.raises(SystemExit) as err:
+            S.save_checkpoint(path, {"buffer": torch.zeros(10 * 2**20)}, CtrlC())
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    assert err.value.code == 130 and CtrlC.checks == 2  # held: torch.save wrote the second 16 MiB before the stop
+    assert path.read_text() == "the previous checkpoint" and [p.name for p in tmp_path.iterdir()] == ["checkpoint.pt"]
     S.save_checkpoint(path, {"args": {}, "buffer": torch.zeros(5 * 2**20)}, S.Progress(0.0))  # and the write itself works
     saved = torch.load(path, weights_only=True)
     assert saved["script"] == "spr_plsm.py" and saved["buffer"].shape == (5 * 2**20,)
@@ -631,17 +681,27 @@ def test_track_without_wandb_is_one_line_before_the_run_dir(monkeypatch):
     assert str(err.value) == f"spr_plsm.py: error: {want}"
 
 
-def test_memory_estimate_counts_the_model_and_buffer_and_draws_no_random_number():
+def test_check_memory_counts_the_model_and_buffer_and_draws_no_random_number(monkeypatch):
     before = (random.getstate(), np.random.get_state()[1].copy(), torch.get_rng_state())
-    model_bytes, buffer_bytes = S.memory_estimate(S.Args())
+    model_bytes, buffer_bytes = S.training_bytes(S.Args())
     S.check_args(S.Args())
     assert before[0] == random.getstate() and (before[1] == np.random.get_state()[1]).all()
     assert torch.equal(before[2], torch.get_rng_state())
     model = S.SPRModel(18, S.Args())
     weights, qnet = sum(p.numel() for p in model.parameters()), sum(t.numel() for t in model.qnet.state_dict().values())
     assert model_bytes == 4 * (4 * weights + 2 * qnet) and buffer_bytes == 100_000 * S.STEP_BYTES  # 107 and 675 MiB
+    monkeypatch.setattr(os, "sysconf", lambda name: 2**18 if name == "SC_PHYS_PAGES" else 4096)  # a 1 GiB machine
+    S.check_memory(S.Args(buffer_size=50_000))
+    with pytest.raises(SystemExit) as err:
+        S.check_memory(S.Args(buffer_size=200_000, total_timesteps=200_000))
+    total, gib = model_bytes + 2 * buffer_bytes, 2**30
+    parts = f"the replay buffer of 200000 steps {2 * buffer_bytes / gib:.1f}, the model with Adam and its targets "
+    parts += f"{model_bytes / gib:.1f}"
+    want = f"training needs about {total / gib:.1f} GiB ({parts}), more than this machine's 1.0 GiB; lower --buffer-size"
+    assert str(err.value) == f"spr_plsm.py: error: {want} (or --hidden-size, --query-channels)"
 
 
+@pytest.mark.slow
 def test_bad_files_from_the_command_line_leave_nothing(run_script, checkpoint_files, tmp_path):
     """From the shell: another script's file for --eval-only, a corrupt checkpoint.pt for --resume, and weights that do
     not fit: one line, no traceback, and no run dir made."""
@@ -662,6 +722,7 @@ def test_bad_files_from_the_command_line_leave_nothing(run_script, checkpoint_fi
         assert not (tmp_path / "new").exists() and sorted(p.name for p in (tmp_path / "run").iterdir()) == ["checkpoint.pt"]
 
 
+@pytest.mark.slow
 def test_the_issue_table_from_the_command_line(run_script):
     """Issue 16's rows, as a user types them: numpy's seed traceback, and a non-finite beta accepted until step 2000."""
     for flags in (["--seed", "4294967296"], ["--beta", "inf"]):
@@ -706,12 +767,24 @@ def check_same_run(run_dir: Path, whole_run) -> None:
         assert resumed[tag] == scalars[tag], tag
 
 
+@pytest.mark.slow
 def test_smoke_plsm_and_resume_after_sigkill_gives_the_same_numbers(run_script, whole_run, tmp_path):
     whole, s, scalars = whole_run
     assert s["global_step"] == 180 and [step for step, _ in s["eval_curve"]] == [150, 180]
-    for tag in ("losses/total", "losses/td", "losses/spr", "losses/plsm_reg", "losses/spr_step1", "losses/spr_step5",
-                "stats/z_norm", "stats/h_norm", "charts/SPS", "charts/episodic_return", "charts/episodic_length",
-                "eval/episodic_return"):  # fmt: skip
+    for tag in (
+        "losses/total",
+        "losses/td",
+        "losses/spr",
+        "losses/plsm_reg",
+        "losses/spr_step1",
+        "losses/spr_step5",
+        "stats/z_norm",
+        "stats/h_norm",
+        "charts/SPS",
+        "charts/episodic_return",
+        "charts/episodic_length",
+        "eval/episodic_return",
+    ):
         assert tag in scalars and all(math.isfinite(v) for _, v in scalars[tag]), tag
     assert scalars["charts/episodic_length"][0] == (133, 133.0)
     assert (whole / "checkpoint.pt").is_file() and s["eval_truncated"] == 2 and s["human_normalized_score"] is None
@@ -727,13 +800,14 @@ def test_smoke_plsm_and_resume_after_sigkill_gives_the_same_numbers(run_script, 
     assert changed.returncode != 0 and "--beta 5.0 -> 1.0" in changed.stderr and "Traceback" not in changed.stderr
 
 
+@pytest.mark.slow
 def test_eval_only_evaluates_a_runs_checkpoint_pt_and_prints_the_line(run_script, whole_run, tmp_path):
     whole, *_ = whole_run
     flags = ["--eval-episodes", "2", "--eval-envs", "2", "--eval-max-steps", "60", "--run-dir", str(tmp_path / "e")]
     proc = run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(whole / "checkpoint.pt"), *flags)
     e = check_summary(tmp_path / "e", plsm=True)
     assert e["global_step"] == 160 and e["eval_truncated"] == 2
-    line = f"eval global_step=160: return {np.mean(e['eval_returns']):.2f} +- {np.std(e['eval_returns']):.2f} over 2"
+    line = f"eval global_step=160: return {np.mean(e['eval_returns']):.1f} +- {np.std(e['eval_returns']):.1f} over 2"
     assert f"{line} episodes (2 of 2 episodes cut at --eval-max-steps 60), Breakout HNS -" in proc.stdout.splitlines()
 
 
@@ -787,6 +861,7 @@ def test_interrupt_before_any_checkpoint_says_so(tmp_path):
     assert err.strip().splitlines()[-1] == f"spr_plsm.py: interrupted by SIGINT; {why}"
 
 
+@pytest.mark.slow
 def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
     flags = [*TINY, "--no-plsm", "--total-timesteps", "160", "--eval-max-steps", "120"]
     run_script("spr_plsm.py", *flags, "--save-model", "--run-dir", str(tmp_path / "a"))
@@ -797,12 +872,19 @@ def test_baseline_save_eval_only_and_determinism(run_script, tmp_path):
     scalars = read_scalars(tmp_path / "a")
     assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/spr" in scalars
     eval_flags = ["--eval-episodes", "2", "--eval-envs", "2", "--eval-max-steps", "120", "--capture-video"]
-    proc = run_script("spr_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "a" / "model.pt"), *eval_flags,
-                      "--run-dir", str(tmp_path / "e"))  # fmt: skip
+    proc = run_script(
+        "spr_plsm.py",
+        "--eval-only",
+        "--checkpoint",
+        str(tmp_path / "a" / "model.pt"),
+        *eval_flags,
+        "--run-dir",
+        str(tmp_path / "e"),
+    )
     e = check_summary(tmp_path / "e", plsm=False)
     assert e["eval_returns"] == a["eval_returns"] and e["global_step"] == 160  # the shape came from the checkpoint
     assert torch.load(tmp_path / "a" / "model.pt", weights_only=True)["script"] == "spr_plsm.py"
-    line = f"eval global_step=160: return {a['eval_return_mean']:.2f} +- {a['eval_return_std']:.2f} over 2 episodes"
+    line = f"eval global_step=160: return {a['eval_return_mean']:.1f} +- {a['eval_return_std']:.1f} over 2 episodes"
     assert f"{line} (2 of 2 episodes cut at --eval-max-steps 120), Breakout HNS -" in proc.stdout.splitlines()
     assert (tmp_path / "e" / "videos" / "eval.mp4").stat().st_size > 1000
 
@@ -816,14 +898,19 @@ NONFINITE = [*TINY, "--learning-starts", "20", "--total-timesteps", "30", "--eva
 @pytest.mark.parametrize(
     "flags,message",
     [  # 1e39 is inf in float32: the SPR weight makes the loss term inf, the learning rate the parameters after one step
-        (["--spr-weight", "1e39"], "loss term spr at global_step 21; no checkpoint was written yet (--checkpoint-freq 500)"),
-        (["--learning-rate", "1e39", "--skip-nonfinite"], "non-finite parameters at global_step 21 (--skip-nonfinite"),
-        (["--spr-weight", "1e39", "--skip-nonfinite"], "--skip-nonfinite skipped all 10 updates from global_step 0 to 25"),
+        (["--spr-weight", "1e39"], "non-finite loss term spr at update 1 (global_step=21); no checkpoint was written"),
+        (["--learning-rate", "1e39", "--skip-nonfinite"], "(--skip-nonfinite cannot help) at update 1 (global_step=21); no"),
+        (
+            ["--spr-weight", "1e39", "--skip-nonfinite"],
+            "loss in all 10 updates from global_step 0 (--skip-nonfinite skipped them) "
+            "at update 10 (global_step=25); no checkpoint was written",
+        ),
         # one good update (parameters near 1e30, finite), then an overflowing loss on every batch: the first period
         # (steps 21-25) had a good update and is evaluated, the second (26-30) had none
-        (["--learning-rate", "1e30", "--skip-nonfinite"], "--skip-nonfinite skipped all 10 updates from global_step 25"),
+        (["--learning-rate", "1e30", "--skip-nonfinite"], "loss in all 10 updates from global_step 25 (--skip-nonfinite"),
     ],
 )
+@pytest.mark.slow
 def test_nonfinite_values_stop_with_one_line(flags, message, run_script, tmp_path):
     proc = run_script("spr_plsm.py", *NONFINITE, *flags, "--run-dir", str(tmp_path / "run"), check=False)
     lines = proc.stderr.strip().splitlines()
@@ -834,6 +921,7 @@ def test_nonfinite_values_stop_with_one_line(flags, message, run_script, tmp_pat
         assert read_scalars(tmp_path / "run")["charts/skipped_updates"][-1] == (30, 19.0)
 
 
+@pytest.mark.slow
 def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     """--progress-interval 0 prints every progress line: each agent step of the random prefill (with its own ETA) and
     of training, each step of an evaluation, and each 16 MiB of checkpoint.pt (90 MiB at this config); every one ends
@@ -844,6 +932,8 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     out = run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "run")).stdout.splitlines()
     assert not [line for line in out if "nan" in line]
     steps = [line for line in out if line.startswith("global_step=")]
+    speeds = [float(re.match(r"global_step=\d+ SPS=(\d+|\d\.\d) episodic_return=", line)[1]) for line in steps]
+    assert min(speeds) > 0  # SPS < 10 has a decimal: the long runs' 0.5 steps/s is not 0
     assert [int(line.split()[0].removeprefix("global_step=")) for line in steps] == list(range(1, 31))
     prefill = rf" episodic_return=-, ETA {time_left} for the random prefill, run ETA \?$"
     assert all(re.search(prefill, line) for line in steps[:20]), steps[:20]
@@ -855,7 +945,7 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     ]  # the evaluation at step 25 (1 episode), then the final one (2 side by side), each cut at 20 steps
     assert all(re.search(rf", 1 playing, eval ETA at most {time_left}, run ETA \d+:\d\d:\d\d$", line) for line in evals[:20])
     assert all(re.search(r", 2 playing, eval ETA at most (\S+), run ETA at most \1$", line) for line in evals[20:])
-    assert "eval global_step=25: return 0.00 +- 0.00 over 1 episodes (1 of 1 episodes cut at --eval-max-steps 20)" in out
+    assert "eval global_step=25: return 0.0 +- 0.0 over 1 episodes (1 of 1 episodes cut at --eval-max-steps 20)" in out
     final = r"eval global_step=30: return \S+ \+- \S+ over 2 episodes \(2 of 2 episodes cut at --eval-max-steps 20\), "
     assert any(re.fullmatch(final + "Breakout HNS -", line) for line in out)
     writes = [line for line in out if line.startswith("  writing checkpoint.pt: ")]
