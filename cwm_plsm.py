@@ -7,6 +7,7 @@ Trained on offline transitions from ``datasets.py`` and scored, as c-swm, by Hit
 latent predictions ranked against every other eval sample's prediction.
 """
 
+import atexit
 import difflib
 import importlib.util
 import json
@@ -57,22 +58,17 @@ class Args:
     checkpoint: str | None = None
     """a model.pt (or a run's checkpoint.pt) of this script to evaluate with --eval-only"""
     checkpoint_freq: int = 1
-    """write the whole training state (model, Adam, RNGs, counters: 72 MiB at the default config) to
-    {run_dir}/checkpoint.pt every N epochs but the last, atomically (0: never). Ctrl-C and SIGTERM stop the run and fall
-    back to the last periodic checkpoint: at the default 1, a kill loses at most the epoch in progress, about 6 min on a
-    2-core CPU at the default config (100k transitions at 296/s), or the last epoch and the evaluation (2 min more)"""
+    """write the whole training state to {run_dir}/checkpoint.pt every N epochs but the last, atomically (0: never)"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt (the same seed then gives the same numbers)"""
     skip_nonfinite: bool = False
-    """skip a batch whose loss is not finite (counted in charts/skipped_batches) instead of stopping the run; this
-    checks every step, which costs a host sync per step on a GPU; a whole epoch skipped stops the run"""
+    """skip a batch whose loss is not finite (charts/skipped_batches) instead of stopping; a whole epoch skipped stops"""
     progress_interval: float = 10.0
     """seconds between progress lines on the terminal (training, evaluation); 0 prints them all"""
 
     # Data arguments
     env: Literal["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing", "movi", "heart", "wall"] = "shapes"
-    """the dataset; bouncing is an action-free stand-in for MOVi-E, movi reads exported MOVi-E frames; heart and wall
-    are the small worlds of the paper's latent pictures"""
+    """the dataset (docs/cwm_plsm.md#usage: bouncing is an action-free stand-in for MOVi-E)"""
     data_dir: str | None = None
     """dataset cache folder; default $PLSM_DATA_DIR, else ~/.cache/plsm"""
     data_seed: int = 1
@@ -96,8 +92,7 @@ class Args:
     learning_rate: float | None = None
     """Adam's learning rate; default 1e-3 (the paper's Table 2), 5e-4 for --arch slots (c-swm's train.py)"""
     bf16: bool = False
-    """autocast the training step's convolutions and matmuls to bfloat16 (a CPU's AMX units, a GPU's tensor cores);
-    weights, Adam's state, the loss terms and the whole evaluation stay float32"""
+    """autocast the training step's convolutions and matmuls to bfloat16; weights, Adam and the evaluation stay fp32"""
     encoder: Literal["cnn", "small"] = "cnn"
     """cnn: the paper's App. J.2 CNN + MLP; small: c-swm's 10x10 stride-10 object extractor + MLP (CPU scale)"""
     small_maps: int = 9
@@ -109,19 +104,15 @@ class Args:
     margin: float = 1.0
     """hinge margin lambda"""
     hinge: Literal["prediction", "state", "next"] | None = None
-    """what the negative is compared with: prediction (Eq. 9), state z_t (c-swm's code), next z_{t+1} (c-swm's paper);
-    default prediction, state for --arch slots (c-swm's train.py)"""
+    """the negative's anchor: prediction (Eq. 9; the default), state z_t (c-swm's code; --arch slots), next z_{t+1}"""
     keep: Literal["best", "final"] | None = None
-    """the model evaluated and saved: best = the model after the epoch of lowest mean training loss (c-swm's
-    train.py), final = the model after the last epoch; default final, best for --arch slots"""
+    """the model evaluated and saved: after the epoch of lowest training loss (best; --arch slots) or the last (final)"""
 
     # Model variants (the paper's App. B, C, G, H)
     arch: Literal["flat", "slots", "hybrid"] = "flat"
-    """flat: one latent vector (CWM / PLSM); slots: C-SWM's object slots and GNN (App. H); hybrid: a parsimonious
-    and a free half of z (App. G)"""
+    """flat: one latent vector (CWM / PLSM); slots: C-SWM's object slots and GNN (App. H); hybrid: App. G"""
     bottleneck: Literal["l2", "topk", "z-l2"] = "l2"
-    """PLSM's bottleneck: l2 = beta ||h||^2 (the paper); topk = keep h's --topk largest entries, no penalty; z-l2 =
-    no query network, beta ||z||^2 instead (both App. C ablations)"""
+    """PLSM's bottleneck: l2 = beta ||h||^2 (the paper); topk = h's --topk largest entries; z-l2 = beta ||z||^2 (App. C)"""
     topk: int = 15
     """entries of h kept by --bottleneck topk (App. C: 15)"""
     dynamics_weight_decay: float = 0.0
@@ -133,23 +124,20 @@ class Args:
     hybrid_split: float = 0.5
     """--arch hybrid: the fraction of z that is parsimonious (z1, the first entries)"""
     extractor: Literal["auto", "small", "medium", "large"] = "auto"
-    """--arch slots: C-SWM's object extractor; auto = c-swm's choice: small for shapes, large for cubes, medium for
-    Atari, small otherwise"""
+    """--arch slots: C-SWM's object extractor; auto: small for shapes, large for cubes, medium for Atari, else small"""
     num_slots: int | None = None
-    """--arch slots: slots K; default: the objects (grid worlds), 3 (Atari, c-swm), 4 (dsprites, bouncing), 5"""
+    """--arch slots: slots K; default: the objects (grid worlds), 3 (Atari, c-swm), 4 (dsprites, bouncing)"""
     slot_dim: int | None = None
     """--arch slots: latent size per slot; default 2, and 4 for Atari (c-swm)"""
     copy_action: bool | None = None
-    """--arch slots: give every slot the whole action (c-swm's --copy-action), passed as --copy-action True / False;
-    default True except where the action names its object (grid worlds: a // 4, dsprites: a // 8), which needs one
-    slot per object"""
+    """--arch slots: every slot gets the whole action (--copy-action True / False); default True unless actions name objects"""
 
     # PLSM specific arguments
-    plsm: bool = True
+    plsm: bool = True  # PLSM: on by default; --no-plsm is the baseline
     """PLSM dynamics z' = z + d(f(z, a), a) with beta * ||h||^2; --no-plsm is the CWM baseline z' = z + d(z, a)"""
-    beta: float = 0.1
+    beta: float = 0.1  # PLSM: the weight of beta * ||h||^2
     """weight of the PLSM regulariser beta * ||h||^2"""
-    query_dim: int = 50
+    query_dim: int = 50  # PLSM: the size of h
     """|h|, the query network's output size"""
 
     # Evaluation arguments
@@ -158,11 +146,9 @@ class Args:
     eval_objects: tuple[int, ...] = ()
     """also score scenes with only k objects present (shapes / cubes; the paper: 1 to 7)"""
     eval_noise: tuple[float, ...] = ()
-    """also score eval images with Gaussian pixel noise of these sigmas, pixels in [0, 1] (the paper: 0.1 0.2 on
-    dsprites)"""
+    """also score eval images with Gaussian pixel noise of these sigmas, pixels in [0, 1] (the paper: 0.1 0.2, dsprites)"""
     eval_chunk: int = 512
-    """eval episodes encoded and rolled forward at once, and rows of the distance matrix ranked at once (memory:
-    about chunk x (eval episodes + slots^2 x hidden) floats)"""
+    """eval episodes encoded and rolled forward at once, and rows of the distance matrix ranked at once"""
     log_freq: int = 20
     """training steps between logged losses"""
 
@@ -171,7 +157,7 @@ class Args:
 # check_args enforces it, and docs/cwm_plsm.md lists it (tests/test_flags.py checks both against this table).
 BOUNDS = {
     "seed": "[0, 4294967295]", "data_seed": "[0, 4294967294]",  # numpy seeds are < 2^32; the eval set's adds 1
-    "beta": "[0, inf)",  # PLSM:
+    "beta": "[0, inf)",  # PLSM: the penalty's weight
     "margin": "(0, inf)",  # at 0 the hinge max(0, margin - d) is always 0: no negative term
     "num_objects": "[1, 24]", "eval_objects": "[1, 24]",  # objects on the 5x5 grid
     "eval_episodes": "[2, inf)",  # a ranking needs another sample to rank against
@@ -183,28 +169,33 @@ BOUNDS = {
     "dynamics_weight_decay": "[0, inf)", "z_l1": "[0, inf)", "z_l2": "[0, inf)", "num_slots": "[1, inf)",
     "slot_dim": "[1, inf)", "query_dim": "[1, inf)", "eval_chunk": "[1, inf)", "log_freq": "[1, inf)",
 }  # fmt: skip
+# what a --resume may change (the rest must equal the checkpoint's), and what --eval-only takes from the command line
+# (the model's shape comes from the file)
+RESUME_MAY_CHANGE = (
+    "exp_name torch_deterministic cuda track wandb_project_name wandb_entity run_dir save_model eval_only checkpoint "
+    "checkpoint_freq resume skip_nonfinite progress_interval data_dir eval_episodes epochs horizons eval_objects "
+    "eval_noise eval_chunk log_freq"
+).split()
+EVAL_FROM_CLI = [*RESUME_MAY_CHANGE] + (
+    "seed data_seed train_episodes batch_size learning_rate bf16 margin hinge keep beta dynamics_weight_decay z_l1 z_l2 "
+    "dsprites_path movi_dir"
+).split()
+MODEL_KEYS = EVAL_KEYS = ("args", "encoder", "transition", "obs_shape", "num_actions")  # model.pt; --eval-only reads it
+COUNTERS = ("epoch", "global_step", "step", "skipped", "best", "train_time")  # the training loop's state
+STATE_KEYS = (*MODEL_KEYS, "optimizer", "rng", *COUNTERS)  # checkpoint.pt (--checkpoint-freq), for --resume
 
 # (train episodes, train transitions per episode, eval episodes, default epochs); eval episodes have 10 transitions
 DATA_DEFAULTS = {"shapes": (1000, 100, 10000, 100), "cubes": (1000, 100, 10000, 100), "pong": (1000, 10, 100, 200),
                  "spaceinvaders": (1000, 10, 100, 200), "dsprites": (1000, 100, 10000, 100), "bouncing": (1000, 20, 1000, 100),
                  "movi": (None, 20, None, 100), "heart": (1000, 20, 1000, 100), "wall": (1000, 20, 1000, 100)}  # fmt: skip
-EVAL_LENGTH = 10
-ENVS = get_args(Args.__annotations__["env"])
 # (frame shape (C, H, W), frames stacked per observation, actions; None: 4 per object) of datasets.py's sets, for the
 # memory estimate made before generating them (tests/test_cwm.py checks it against the data)
 DATA_SHAPES = {"shapes": ((3, 50, 50), 1, None), "cubes": ((3, 50, 50), 1, None), "pong": ((3, 50, 50), 2, 6),
                "spaceinvaders": ((3, 50, 50), 2, 6), "dsprites": ((3, 64, 64), 1, 32), "bouncing": ((3, 64, 64), 4, 0),
                "movi": ((3, 64, 64), 4, 0), "heart": ((3, 48, 48), 1, 9), "wall": ((3, 40, 40), 1, 4)}  # fmt: skip
-EVAL_COST = 1.0  # an eval episode's time in training transitions, for the run's ETA before evaluation (paper CNN: 0.86)
-RESUME_ARGS = ("seed", "data_seed", "train_episodes", "batch_size", "learning_rate", "bf16", "margin", "hinge", "keep",
-               "beta", "dynamics_weight_decay", "z_l1", "z_l2", "dsprites_path", "movi_dir")  # fmt: skip
-MODEL_KEYS = ("args", "encoder", "transition", "obs_shape", "num_actions")  # model.pt (--save-model)
-STATE_KEYS = ("args", "encoder", "transition", "optimizer", "rng", "epoch", "global_step", "step", "skipped", "train_time")
-EVAL_KEYS = ("args", "encoder", "transition")  # what --eval-only needs, from a model.pt or a checkpoint.pt
-SHAPING_ARGS = ("env", "num_objects", "encoder", "small_maps", "hidden_dim", "latent_dim", "plsm", "query_dim", "arch",
-                "bottleneck", "topk", "hybrid_split", "extractor", "num_slots", "slot_dim", "copy_action")  # fmt: skip
-
-
+EVAL_LENGTH = 10
+ENVS = get_args(Args.__annotations__["env"])
+EVAL_COST = 1.0  # an eval episode's time in training transitions, for the run's ETA before evaluation (docs)
 # The training settings each --arch defaults to: the paper's Table 2 for the flat models; c-swm's train.py for
 # C-SWM, and for PLSM on C-SWM too, since App. H builds it on C-SWM (c-swm's hinge, lr, batch, kept model)
 ARCH_DEFAULTS = {
@@ -215,154 +206,29 @@ ARCH_DEFAULTS = {
 
 
 def resolve_defaults(args: Args) -> Args:
-    """Fill the per-architecture and per-dataset defaults, so that a saved model records concrete values; a value the
-    user passed is kept."""
-    for name, value in ARCH_DEFAULTS[args.arch].items():
-        if getattr(args, name) is None:
-            setattr(args, name, value)
-    atari = args.env in ("pong", "spaceinvaders")
+    """Fill the per-arch and per-dataset defaults where no value was passed, so that a saved model records them."""
+    atari, grid = args.env in ("pong", "spaceinvaders"), args.env in ("shapes", "cubes")
+    defaults = {**ARCH_DEFAULTS[args.arch], "num_slots": args.num_objects if grid else 3 if atari else 4}
+    defaults.update(slot_dim=4 if atari else 2, copy_action=not grid and args.env != "dsprites")
+    for name, value in defaults.items():
+        setattr(args, name, value if getattr(args, name) is None else getattr(args, name))
     if args.extractor == "auto":
         args.extractor = {"shapes": "small", "cubes": "large"}.get(args.env, "medium" if atari else "small")
-    if args.num_slots is None:
-        args.num_slots = args.num_objects if args.env in ("shapes", "cubes") else 3 if atari else 4
-    if args.slot_dim is None:
-        args.slot_dim = 4 if atari else 2
-    if args.copy_action is None:
-        args.copy_action = args.env not in ("shapes", "cubes", "dsprites")
     return args
 
 
 def model_name(args: Args) -> str:
     """The ``model`` of summary.json: cwm, plsm, cswm, cswm-plsm, hybrid, or an ablation's name."""
-    if args.arch == "slots":
-        return "cswm-plsm" if args.plsm else "cswm"
-    if args.arch == "hybrid":
-        return "hybrid"
-    if not args.plsm:
-        return "cwm" + ("-l1" if args.z_l1 else "") + ("-l2" if args.z_l2 else "")
-    name = {"l2": "plsm", "topk": "plsm-topk", "z-l2": "plsm-noquery"}[args.bottleneck]
-    return name + ("-wd" if args.dynamics_weight_decay else "") + ("-l1" if args.z_l1 else "") + ("-l2" if args.z_l2 else "")
+    if args.arch != "flat":
+        return {"slots": "cswm-plsm" if args.plsm else "cswm", "hybrid": "hybrid"}[args.arch]
+    name = {"l2": "plsm", "topk": "plsm-topk", "z-l2": "plsm-noquery"}[args.bottleneck] if args.plsm else "cwm"
+    name += "-wd" if args.plsm and args.dynamics_weight_decay else ""
+    return name + ("-l1" if args.z_l1 else "") + ("-l2" if args.z_l2 else "")
 
 
-def fail(message: str):
-    raise SystemExit(f"cwm_plsm.py: error: {message}")
-
-
-def out_of_bounds(args: Args) -> list[str]:
-    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
-    problems = []
-    for name, interval in BOUNDS.items():
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        values = getattr(args, name)
-        for value in values if isinstance(values, tuple) else (values,):
-            if value is None:  # not resolved yet: resolve_defaults fills it
-                continue
-            above = low < value if interval[0] == "(" else low <= value
-            below = value < high if interval[-1] == ")" else value <= high
-            if not (above and below and math.isfinite(value)):
-                kind = "a finite number" if isinstance(value, float) else "an integer"
-                problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
-    return problems
-
-
-def acted_objects(args: Args) -> int | None:
-    """The objects that the actions name (object a // 4 in the grid worlds, sprite a // 8 of dsprites' 4), or None."""
-    return args.num_objects if args.env in ("shapes", "cubes") else 4 if args.env == "dsprites" else None
-
-
-def check_env_flag(argv: list[str]) -> None:
-    """An --env outside the datasets in one line with the closest names (tyro's own refusal is a box of usage text).
-    Runs on the command line before tyro parses it."""
-    given = [a.split("=", 1)[1] for a in argv if a.startswith("--env=")] + [b for a, b in zip(argv, argv[1:]) if a == "--env"]
-    key = {e.lower().replace("_", "").replace("-", ""): e for e in ENVS}  # case, "_" and "-" do not count
-    for env in given:
-        if env not in ENVS:
-            close = difflib.get_close_matches(env.lower().replace("_", "").replace("-", ""), key, n=3, cutoff=0.6)
-            hint = f"; did you mean {' or '.join(key[c] for c in close)}?" if close else ""
-            fail(f"--env {env} is not a dataset of cwm_plsm.py{hint} (every choice: python cwm_plsm.py --help, "
-                 "docs/cwm_plsm.md#usage)")  # fmt: skip
-
-
-def not_a_directory(path: Path) -> Path | None:
-    """The first existing part of ``path`` (itself or a parent) if it is not a directory, else None."""
-    existing = next((p for p in (path, *path.parents) if p.exists()), None)
-    return existing if existing is not None and not existing.is_dir() else None
-
-
-def run_dir_problem(run_dir: Path) -> str | None:
-    """Why the run directory cannot be written, found before anything is created there (None: it can)."""
-    if blocker := not_a_directory(run_dir):
-        return f"{'it' if blocker == run_dir else blocker} is a file, not a directory"
-    existing = next(p for p in (run_dir, *run_dir.parents) if p.exists())
-    try:  # a probe in the nearest existing folder: the real errno (read-only file system, permission denied, ...)
-        os.rmdir(tempfile.mkdtemp(prefix=".plsm_write_test_", dir=existing))
-    except OSError as err:
-        return f"cannot create files in {existing} ({err.strerror or err})"
-    return None
-
-
-def check_args(args: Args) -> None:
-    """Stop with one clear line on bad input, before any work is done. Run before and after resolve_defaults."""
-    problems = out_of_bounds(args)
-    if problems:  # the checks below assume every value is in range
-        fail("; ".join(problems))
-    if not args.horizons:
-        problems.append("--horizons needs at least one horizon in [1, 10]")
-    if args.eval_objects and args.env not in ("shapes", "cubes"):
-        problems.append(f"--eval-objects needs --env shapes or cubes, got {args.env}")
-    if any(not 1 <= k <= args.num_objects for k in args.eval_objects):
-        problems.append(f"--eval-objects must be in [1, --num-objects={args.num_objects}], got {args.eval_objects}")
-    if args.dsprites_path is not None and not Path(args.dsprites_path).is_file():
-        why = "is a directory" if Path(args.dsprites_path).is_dir() else "does not exist"
-        problems.append(f"--dsprites-path {args.dsprites_path}: {why}; give dsprites_ndarray_*.npz, or omit it for "
-                        "procedural sprites")  # fmt: skip
-    if args.env == "movi" and args.movi_dir is None:
-        problems.append("--env movi needs --movi-dir with train/ and validation/ folders of exported MOVi-E frames; "
-                        "without MOVi-E, use --env bouncing, its action-free stand-in")  # fmt: skip
-    elif args.env == "movi" and not all(Path(args.movi_dir, split).is_dir() for split in ("train", "validation")):
-        why = "does not exist" if not Path(args.movi_dir).exists() else "is a file" if Path(args.movi_dir).is_file() else (
-            "lacks train/ or validation/"
-        )  # fmt: skip
-        problems.append(f"--movi-dir {args.movi_dir}: {why}; it needs train/ and validation/ folders of exported MOVi-E "
-                        "frames, train/<video>/<frame>.png")  # fmt: skip
-    data_dir = Path(args.data_dir) if args.data_dir else datasets.default_data_dir()
-    if blocker := not_a_directory(data_dir):  # an unwritable one is fine: datasets.py then keeps the data in memory
-        problems.append(f"--data-dir {data_dir}: {blocker} is a file, not a directory")
-    if args.topk > args.query_dim:
-        problems.append(f"--topk must be in [1, --query-dim={args.query_dim}], got {args.topk}")
-    if args.arch == "hybrid" and not args.plsm:
-        problems.append("--arch hybrid is PLSM on half of z; its baseline is --arch flat --no-plsm")
-    if args.arch == "hybrid" and not 0 < round(args.hybrid_split * args.latent_dim) < args.latent_dim:
-        low, high = 0.5 / args.latent_dim, 1 - 0.5 / args.latent_dim
-        problems.append(f"--hybrid-split must be in ({low:.4g}, {high:.4g}) with --latent-dim {args.latent_dim}, so that both "
-                        f"halves of z are non-empty, got {args.hybrid_split}")  # fmt: skip
-    if args.arch == "slots" and args.bottleneck != "l2":
-        problems.append("--bottleneck topk / z-l2 are flat-model ablations; use --arch flat")
-    objects = acted_objects(args)
-    if args.arch == "slots" and args.copy_action is False and objects is None:
-        problems.append(f"--copy-action False: the actions of {args.env} name no object; pass --copy-action True")
-    elif args.arch == "slots" and args.copy_action is False and args.num_slots not in (None, objects):
-        problems.append(f"--copy-action False gives slot k the actions of object k, so it needs one slot per object "
-                        f"({objects} in {args.env}), got --num-slots {args.num_slots}; pass --copy-action True")  # fmt: skip
-    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
-        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and args.checkpoint is None:
-        problems.append("--eval-only needs --checkpoint pointing to a model.pt (or a run's checkpoint.pt)")
-    if args.checkpoint is not None and not args.eval_only:
-        problems.append("--checkpoint is read only with --eval-only; to continue a run, pass --resume --run-dir DIR")
-    if args.eval_only and args.resume:
-        problems.append("--eval-only and --resume exclude each other")
-    if args.run_dir is not None and (why := run_dir_problem(Path(args.run_dir))):
-        problems.append(f"--run-dir {args.run_dir}: {why}")
-    if args.track and importlib.util.find_spec("wandb") is None:
-        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
-    if problems:
-        fail("; ".join(problems))
-
-
+# ENV LOGIC: the offline datasets of datasets.py
 def data_shape(args: Args) -> tuple[tuple, int, tuple, tuple]:
-    """(observation shape, actions, (training episodes, bytes each), (eval episodes, bytes each)) of the data ``args``
-    describe, from DATA_SHAPES and the episode counts, before any of it is generated."""
+    """(obs shape, actions, (train episodes, bytes each), (eval episodes, bytes each)) of the data, before it exists."""
     (c, h, w), stack, actions = DATA_SHAPES[args.env]
     train_n, train_len, eval_n, _ = DATA_DEFAULTS[args.env]
     train_n, eval_n = args.train_episodes or train_n, args.eval_episodes or eval_n
@@ -377,11 +243,10 @@ def load_split(args: Args, split: str, present_objects: int | None = None) -> da
     """The training or eval set of ``args.env``, from the cache or freshly generated; a bad data file or folder stops
     with one line naming its flag."""
     train_n, train_len, eval_n, _ = DATA_DEFAULTS[args.env]
-    if split == "train":
-        kw = dict(num_episodes=args.train_episodes or train_n, episode_length=train_len, seed=args.data_seed)
-    else:
-        kw = dict(num_episodes=args.eval_episodes or eval_n, episode_length=EVAL_LENGTH, seed=args.data_seed + 1)
-    kw["data_dir"] = args.data_dir
+    train = split == "train"
+    n = args.train_episodes if train else args.eval_episodes
+    kw = dict(num_episodes=n or (train_n if train else eval_n), episode_length=train_len if train else EVAL_LENGTH)
+    kw.update(seed=args.data_seed if train else args.data_seed + 1, data_dir=args.data_dir)
     try:
         if args.env in ("shapes", "cubes"):
             return getattr(datasets, args.env)(num_objects=args.num_objects, present_objects=present_objects, **kw)
@@ -391,13 +256,11 @@ def load_split(args: Args, split: str, present_objects: int | None = None) -> da
             return datasets.dsprites(dsprites_path=args.dsprites_path, **kw)
         if args.env in ("bouncing", "heart", "wall"):
             return getattr(datasets, args.env)(**kw)
-        data = datasets.movi(args.movi_dir, "train" if split == "train" else "validation", kw["episode_length"],
-                             data_dir=args.data_dir)  # fmt: skip
+        data = datasets.movi(args.movi_dir, "train" if train else "validation", kw["episode_length"], data_dir=args.data_dir)
     except (FileNotFoundError, ValueError) as err:  # datasets.py's messages about a file start with its path
         fail({"dsprites": f"--dsprites-path {err}", "movi": f"--movi-dir {err}"}.get(args.env, str(err)))
     except MemoryError as err:  # numpy's "Unable to allocate ..."
         fail(f"{err} (--train-episodes / --eval-episodes too large for this machine?)")
-    n = args.train_episodes if split == "train" else args.eval_episodes
     return datasets.Episodes(data.frames[:n], data.actions[:n], 0, data.stack) if n else data
 
 
@@ -415,8 +278,7 @@ def mlp(inp: int, out: int, hidden: int) -> nn.Sequential:
 
 
 def output_shape(cnn: nn.Module, obs_shape: tuple) -> torch.Size:
-    """The CNN's output shape for one observation, probed in eval mode: a train-mode probe would move BatchNorm's
-    running statistics away from their initial 0 / 1 before training starts."""
+    """The CNN's output shape for one observation, probed in eval mode: BatchNorm's statistics stay at their init."""
     with torch.no_grad():
         out = cnn.eval()(torch.zeros(1, *obs_shape))
     cnn.train()
@@ -424,8 +286,7 @@ def output_shape(cnn: nn.Module, obs_shape: tuple) -> torch.Size:
 
 
 def conv_input(obs: torch.Tensor, channels_last: bool) -> torch.Tensor:
-    """uint8 frames -> floats in [0, 1], channels_last (NHWC in memory) where that layout's convolutions were measured
-    faster (on the CPU; a GPU keeps NCHW); the values, and flatten's order after the CNN, are the same either way"""
+    """uint8 frames -> floats in [0, 1], channels_last (NHWC) on the CPU where that is faster; the values are the same"""
     if channels_last and obs.device.type == "cpu":
         obs = obs.contiguous(memory_format=torch.channels_last)  # on the uint8 frames: a quarter of the bytes to move
     return obs.float() / 255.0
@@ -436,19 +297,15 @@ class Encoder(nn.Module):
 
     def __init__(self, obs_shape: tuple, kind: str, small_maps: int, hidden: int, latent_dim: int):
         super().__init__()
-        c = obs_shape[0]
-        if kind == "cnn":  # the paper's App. J.2 CNN
-            self.cnn = nn.Sequential(
-                nn.Conv2d(c, 32, 3, stride=2), nn.ReLU(),
-                nn.Conv2d(32, 32, 3), nn.ReLU(),
-                nn.Conv2d(32, 32, 3), nn.ReLU(),
-                nn.Conv2d(32, 32, 3), nn.ReLU(),
-            )  # fmt: skip
+        if kind == "cnn":  # the paper's App. J.2 CNN: four 3x3 convolutions of 32 maps, the first of stride 2
+            layers = [nn.Conv2d(obs_shape[0], 32, 3, stride=2), nn.ReLU()]
+            for _ in range(3):
+                layers += [nn.Conv2d(32, 32, 3), nn.ReLU()]
+            self.cnn = nn.Sequential(*layers)
         else:  # c-swm's small object extractor: one 10x10 patch per grid cell
-            self.cnn = object_extractor("small", c, small_maps)
-        n = output_shape(self.cnn, obs_shape).numel()
-        self.mlp = mlp(n, latent_dim, hidden)
-        self.channels_last = kind == "cnn"  # faster for the 3x3 CNN on the CPU, slower for the 10x10 patches (docs: Speed)
+            self.cnn = object_extractor("small", obs_shape[0], small_maps)
+        self.mlp = mlp(output_shape(self.cnn, obs_shape).numel(), latent_dim, hidden)
+        self.channels_last = kind == "cnn"  # faster for the 3x3 CNN on the CPU, slower for the 10x10 patches (docs)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.mlp(self.cnn(conv_input(obs, self.channels_last)).flatten(1))
@@ -476,12 +333,12 @@ class Transition(nn.Module):
     def __init__(self, latent_dim, num_actions, hidden, plsm, query_dim, bottleneck="l2", topk=15, hybrid_split=None):
         super().__init__()
         self.num_actions = num_actions  # 0 for action-free data: h = f(z), delta = d(h)
-        self.topk = topk if bottleneck == "topk" else None
-        self.query, self.free_dynamics = None, None
-        n1 = latent_dim if hybrid_split is None else round(hybrid_split * latent_dim)
+        self.topk = topk if bottleneck == "topk" else None  # PLSM: App. C's top-k bottleneck, or none
+        self.query, self.free_dynamics = None, None  # PLSM: the query network and the hybrid's free half, if any
+        n1 = latent_dim if hybrid_split is None else round(hybrid_split * latent_dim)  # PLSM: the hybrid's parsimonious z1
         if hybrid_split is not None:  # PLSM: the hybrid's unconstrained half, which never sees h
             self.free_dynamics = mlp(latent_dim + num_actions, latent_dim - n1, hidden)  # PLSM: d1(z1, z2, a)
-        if plsm and bottleneck != "z-l2":
+        if plsm and bottleneck != "z-l2":  # PLSM: the query network and the dynamics on h
             self.query = mlp(latent_dim + num_actions, query_dim, hidden)  # PLSM: query network h = f(z, a)
             self.dynamics = mlp(query_dim + num_actions, n1, hidden)  # PLSM: delta = d(h, a)
         else:
@@ -489,13 +346,13 @@ class Transition(nn.Module):
 
     def forward(self, z: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         za = torch.cat([z, one_hot(a, self.num_actions, z)], dim=-1)
-        if self.query is None:
+        if self.query is None:  # PLSM: the baseline's z + d(z, a) ends here
             return z + self.dynamics(za), None
         h = self.query(za)  # PLSM: h = f(z, a)
-        if self.topk is not None:
+        if self.topk is not None:  # PLSM: App. C's ablation
             h = keep_topk(h, self.topk)  # PLSM: App. C's alternative bottleneck
         delta = self.dynamics(torch.cat([h, za[:, z.shape[1] :]], dim=-1))  # PLSM: delta = d(h, a)
-        if self.free_dynamics is not None:
+        if self.free_dynamics is not None:  # PLSM: App. G's hybrid
             delta = torch.cat([delta, self.free_dynamics(za)], dim=-1)  # PLSM: hybrid, [z1 + d2(h, a), z2 + d1(z, a)]
         return z + delta, h
 
@@ -521,8 +378,7 @@ class SlotEncoder(nn.Module):
     def __init__(self, obs_shape: tuple, extractor: str, num_slots: int, slot_dim: int, hidden: int):
         super().__init__()
         self.cnn = object_extractor(extractor, obs_shape[0], num_slots)
-        hw = output_shape(self.cnn, obs_shape)[1:].numel()
-        self.mlp = mlp(hw, slot_dim, hidden)
+        self.mlp = mlp(output_shape(self.cnn, obs_shape)[1:].numel(), slot_dim, hidden)
         self.channels_last = extractor != "small"  # as in Encoder: faster for the medium and large extractors
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -534,7 +390,6 @@ class SlotTransition(nn.Module):
 
     C-SWM:  m_k = sum_{j != k} edge(z_k, z_j),  z_k' = z_k + node(z_k, m_k, a_k)
     PLSM:   h_k = f(z_k, m_k, a_k),              z_k' = z_k + d(h_k, a_k),  with beta * ||h||^2 over all slots
-    The query replaces the node MLP's input: it sees what the node MLP saw, and the update sees only h_k and a_k.
     a_k is slot k's part of the one-hot action (grid worlds: object a // 4), or the whole action with copy_action.
     With one slot there are no edges and the messages are zero (c-swm's code crashes there).
     """
@@ -546,7 +401,7 @@ class SlotTransition(nn.Module):
         self.edge = mlp(2 * slot_dim, hidden, hidden)
         node_in = slot_dim + hidden + self.slot_actions
         self.query = mlp(node_in, slot_dim, hidden) if plsm else None  # PLSM: h_k = f(z_k, m_k, a_k), |h_k| = |z_k|
-        if plsm:
+        if plsm:  # PLSM: the node update sees only h_k and a_k
             self.dynamics = mlp(slot_dim + self.slot_actions, slot_dim, hidden)  # PLSM: d(h_k, a_k) is the node update
         else:
             self.dynamics = mlp(node_in, slot_dim, hidden)  # C-SWM's node MLP on (z_k, m_k, a_k)
@@ -555,72 +410,22 @@ class SlotTransition(nn.Module):
         B, K, D = z.shape
         a = one_hot(a, self.num_actions, z)
         a = a[:, None].expand(B, K, -1) if self.copy_action else a.view(B, K, self.slot_actions)
-        # c-swm's edge list: the K (K - 1) ordered pairs (k, j != k), k-major, so that k's messages are contiguous; a
-        # K x K grid with the diagonal masked out would run the edge MLP on K pairs per sample for nothing
+        # c-swm's edge list: the K (K - 1) ordered pairs (k, j != k), k-major, so that k's messages are contiguous
         m = torch.arange(K - 1, device=z.device)
         k = torch.arange(K, device=z.device)[:, None]
         rows, cols = k.expand(K, K - 1).reshape(-1), (m + (m >= k)).reshape(-1)  # j = m, skipping m = k
         last = self.edge[-1]
         if K > 1:  # the edge MLP's last layer is affine: sum_j last(x_kj) = last(sum_j x_kj) + (K - 2) b, so the sum
-            # moves before it and that layer runs on K rows per sample, not K (K - 1): a third less edge work
+            # moves before it and that layer runs on K rows per sample, not K (K - 1)
             x = self.edge[:-1](torch.cat([z[:, rows], z[:, cols]], dim=-1)).view(B, K, K - 1, -1).sum(dim=2)
             messages = last(x) + (K - 2) * last.bias
         else:
             messages = z.new_zeros(B, K, last.out_features)
         x = torch.cat([z, messages, a], dim=-1)
-        if self.query is None:
+        if self.query is None:  # PLSM: C-SWM's node update ends here
             return z + self.dynamics(x), None
         h = self.query(x)  # PLSM: h_k = f(z_k, m_k, a_k)
         return z + self.dynamics(torch.cat([h, a], dim=-1)), h  # PLSM: z_k' = z_k + d(h_k, a_k)
-
-
-def contrastive_loss(z, z_next, z_pred, neg_idx, margin: float, hinge: str, energy_scale: float = 1.0) -> dict:
-    """Eq. 9's terms: ||z' - z_pred||^2 and max(0, margin - ||z_neg - anchor||^2).
-
-    The negatives are the batch's z_t under one random permutation ``neg_idx`` (as c-swm draws them). ``hinge``
-    picks the anchor: ``prediction`` (Eq. 9), ``state`` z_t (c-swm's code), ``next`` z_{t+1} (c-swm's paper).
-    Squared norms are summed over the latent (all slots) and averaged over the batch, times ``energy_scale``
-    (1 for flat latents; c-swm's 0.5 / sigma^2 / K with sigma = 0.5 for K slots).
-    """
-
-    def energy(x):
-        return energy_scale * x.pow(2).flatten(1).sum(-1)
-
-    anchor = {"prediction": z_pred, "state": z, "next": z_next}[hinge]
-    return {
-        "contrastive_pos": energy(z_pred - z_next).mean(),
-        "contrastive_neg": F.relu(margin - energy(z[neg_idx] - anchor)).mean(),
-    }
-
-
-def regularizers(z: torch.Tensor, h: torch.Tensor | None, args: Args) -> dict:
-    """The penalty terms: PLSM's beta ||h||^2 (or its ablations) and the latent-norm baselines on z."""
-    terms = {}
-    if args.plsm and h is not None and args.bottleneck == "l2":
-        terms["plsm_reg"] = args.beta * h.pow(2).flatten(1).sum(-1).mean()  # PLSM: information bottleneck on h
-    if args.plsm and args.bottleneck == "z-l2":
-        terms["plsm_reg"] = args.beta * z.pow(2).flatten(1).sum(-1).mean()  # PLSM: ablation, the penalty on z
-    if args.z_l1:
-        terms["z_l1"] = args.z_l1 * z.abs().flatten(1).sum(-1).mean()
-    if args.z_l2:
-        terms["z_l2"] = args.z_l2 * z.pow(2).flatten(1).sum(-1).mean()
-    return terms
-
-
-def step_losses(encoder, transition, obs, next_obs, actions, neg_idx, args: Args, energy_scale: float):
-    """One training batch's loss terms, as the training loop computes them: ``(terms, z, h)``.
-
-    The encoder runs on obs and then on next_obs, in two passes as c-swm's ``contrastive_loss`` does: in train mode
-    each BatchNorm normalises each with its own batch statistics and updates its running statistics twice.
-    """
-    dtype = next(encoder.parameters()).dtype
-    with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=args.bf16):  # the loss terms below stay fp32
-        z, z_next = encoder(obs).to(dtype), encoder(next_obs).to(dtype)
-        z_pred, h = transition(z, actions)
-    z_pred, h = z_pred.to(dtype), None if h is None else h.to(dtype)
-    terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
-    terms.update(regularizers(z, h, args))
-    return terms, z, h
 
 
 def xavier_conv_init(module: nn.Module) -> None:
@@ -632,39 +437,33 @@ def xavier_conv_init(module: nn.Module) -> None:
 
 def build_model(args: Args, obs_shape: tuple, num_actions: int, device: torch.device):
     """The encoder and transition model that ``args`` describe."""
-    if args.arch == "slots":
-        if not args.copy_action and (num_actions == 0 or num_actions % args.num_slots):
-            fail(f"{num_actions} actions do not split over {args.num_slots} slots; pass --copy-action True or set --num-slots")
+    if args.arch == "slots":  # check_args made sure that, without --copy-action, the actions split over the slots
         encoder = SlotEncoder(obs_shape, args.extractor, args.num_slots, args.slot_dim, args.hidden_dim)
         encoder.apply(xavier_conv_init)  # as c-swm's train.py
         transition = SlotTransition(args.slot_dim, num_actions, args.num_slots, args.hidden_dim, args.plsm, args.copy_action)
     else:
         encoder = Encoder(obs_shape, args.encoder, args.small_maps, args.hidden_dim, args.latent_dim)
         split = args.hybrid_split if args.arch == "hybrid" else None
-        transition = Transition(args.latent_dim, num_actions, args.hidden_dim, args.plsm, args.query_dim, args.bottleneck,
-                                args.topk, split)  # fmt: skip
+        dims = (args.latent_dim, num_actions, args.hidden_dim)
+        transition = Transition(*dims, args.plsm, args.query_dim, args.bottleneck, args.topk, split)
     return encoder.to(device), transition.to(device)
 
 
-def check_memory(args: Args, device: torch.device) -> str:
-    """Estimate the run's memory before any data or weights exist: the parameters with their gradients and Adam's two
-    moments (4 x 4 bytes each; 4 bytes with --eval-only) and the datasets in memory (the training set, the eval set,
-    and one more eval set with --eval-objects / --eval-noise). Where it exceeds the machine's memory (or a GPU's, which
-    holds the model and the training set) stop with one line naming the flag to lower; else return the estimate as a
-    line. The model is built on the meta device inside fork_rng, so no draw of the run's RNGs changes."""
+def check_memory(args: Args, device: torch.device) -> None:
+    """Stop with one line naming the flag to lower where the parameters (with gradients and Adam's moments in training)
+    and the datasets exceed the machine's memory (a GPU's: the model and the training set); else print the estimate."""
     obs_shape, num_actions, (train_n, train_each), (eval_n, eval_each) = data_shape(args)
-    with torch.random.fork_rng(devices=[]), torch.device("meta"):
+    with torch.random.fork_rng(devices=[]), torch.device("meta"):  # before any data or weights exist, and no RNG draw
         params = sum(
             p.numel() for m in build_model(args, obs_shape, num_actions, torch.device("meta")) for p in m.parameters()
         )
-    model = params * 4 * (1 if args.eval_only else 4)
-    train = 0 if args.eval_only else train_n * train_each
+    model, train = params * 4 * (1 if args.eval_only else 4), 0 if args.eval_only else train_n * train_each
     sets = 2 if args.eval_objects or args.eval_noise else 1  # the eval set, and one generalization set at a time
-    evals = eval_n * eval_each * sets
-    gib, host = 2.0**30, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    adam = "" if args.eval_only else " with gradients and Adam"
-    line = (f"{params / 1e6:.2f}M parameters, {model / gib:.2f} GiB{adam}; datasets {(train + evals) / gib:.2f} GiB in "
-            f"memory (train {train / gib:.2f}, eval {evals / gib:.2f})")  # fmt: skip
+    evals, gib, host = eval_n * eval_each * sets, 2.0**30, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    line = (
+        f"{params / 1e6:.2f}M parameters, {model / gib:.2f} GiB{'' if args.eval_only else ' with gradients and Adam'}; "
+        f"datasets {(train + evals) / gib:.2f} GiB in memory (train {train / gib:.2f}, eval {evals / gib:.2f})"
+    )
     gpu = torch.cuda.get_device_properties(device).total_memory if device.type == "cuda" else math.inf
     for where, have, need in (("this machine", host, model + train + evals), ("the GPU", gpu, model + train)):
         if need <= have:
@@ -678,7 +477,44 @@ def check_memory(args: Args, device: torch.device) -> str:
             fit = int((have - need + evals) // (eval_each * sets))
             lower = f"lower --eval-episodes (now {eval_n}" + (f"; at most {fit} fit)" if fit >= 2 else ")")
         fail(f"the run needs about {need / gib:.1f} GiB ({line}), more than {where} has ({have / gib:.1f} GiB): {lower}")
-    return f"memory: {line}; this machine has {host / gib:.1f} GiB"
+    print(f"memory: {line}; this machine has {host / gib:.1f} GiB")
+
+
+# Losses and the update
+def contrastive_loss(z, z_next, z_pred, neg_idx, margin: float, hinge: str, energy_scale: float = 1.0) -> dict:
+    """Eq. 9's terms: ||z' - z_pred||^2 and max(0, margin - ||z_neg - anchor||^2), negatives z_t[neg_idx] (c-swm's).
+    Squared norms are summed over the latent (all slots), averaged over the batch, times ``energy_scale`` (1 for flat
+    latents; c-swm's 0.5 / sigma^2 / K with sigma = 0.5 for K slots)."""
+    energy = lambda x: energy_scale * x.pow(2).flatten(1).sum(-1)
+    anchor = {"prediction": z_pred, "state": z, "next": z_next}[hinge]  # Eq. 9, c-swm's code, c-swm's paper
+    pos, neg = energy(z_pred - z_next).mean(), F.relu(margin - energy(z[neg_idx] - anchor)).mean()
+    return {"contrastive_pos": pos, "contrastive_neg": neg}
+
+
+def regularizers(z: torch.Tensor, h: torch.Tensor | None, args: Args) -> dict:
+    """The penalty terms: PLSM's beta ||h||^2 (or its ablations) and the latent-norm baselines on z."""
+    terms = {}
+    if args.plsm and h is not None and args.bottleneck == "l2":  # PLSM: the paper's penalty
+        terms["plsm_reg"] = args.beta * h.pow(2).flatten(1).sum(-1).mean()  # PLSM: information bottleneck on h
+    if args.plsm and args.bottleneck == "z-l2":  # PLSM: App. C's no-query ablation
+        terms["plsm_reg"] = args.beta * z.pow(2).flatten(1).sum(-1).mean()  # PLSM: ablation, the penalty on z
+    if args.z_l1:
+        terms["z_l1"] = args.z_l1 * z.abs().flatten(1).sum(-1).mean()
+    if args.z_l2:
+        terms["z_l2"] = args.z_l2 * z.pow(2).flatten(1).sum(-1).mean()
+    return terms
+
+
+def step_losses(encoder, transition, obs, next_obs, actions, neg_idx, args: Args, energy_scale: float):
+    """One training batch's loss terms: ``(terms, z, h)``. The encoder runs on obs and then on next_obs, in two passes
+    as c-swm's ``contrastive_loss`` does: in train mode each BatchNorm normalises each with its own batch statistics."""
+    dtype = next(encoder.parameters()).dtype
+    with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=args.bf16):  # the loss terms below stay fp32
+        z, z_next = encoder(obs).to(dtype), encoder(next_obs).to(dtype)
+        z_pred, h = transition(z, actions)
+    z_pred, h = z_pred.to(dtype), None if h is None else h.to(dtype)
+    terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
+    return {**terms, **regularizers(z, h, args)}, z, h
 
 
 def make_optimizer(encoder: nn.Module, transition: nn.Module, args: Args) -> torch.optim.Adam:
@@ -689,41 +525,32 @@ def make_optimizer(encoder: nn.Module, transition: nn.Module, args: Args) -> tor
     return torch.optim.Adam(groups, lr=args.learning_rate)
 
 
-def args_from_dict(saved: dict) -> Args:
-    """The Args a model.pt or summary.json recorded (JSON turns tuples into lists)."""
-    fields = Args.__dataclass_fields__
-    return Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in fields})
+def keep_best(best: dict | None, epoch: int, epoch_loss: float, encoder: nn.Module, transition: nn.Module) -> dict | None:
+    """c-swm's train.py rule: keep the model after an epoch whose mean training loss is below every earlier epoch's
+    (c-swm divides the same sum by the dataset's size, a constant). An epoch with no finite loss is never kept."""
+    if math.isfinite(epoch_loss) and (best is None or epoch_loss < best["loss"]):
+        copy = lambda m: {k: v.detach().clone() for k, v in m.state_dict().items()}  # no change with further training
+        return {"epoch": epoch, "loss": epoch_loss, "encoder": copy(encoder), "transition": copy(transition)}
+    return best
 
 
-def load_model(path: str | Path, device: torch.device, flag: str = "--checkpoint"):
-    """Rebuild the model saved by --save-model: (encoder, transition, checkpoint dict)."""
-    ckpt = read_checkpoint(path, flag, MODEL_KEYS)
-    encoder, transition = build_model(args_from_dict(ckpt["args"]), tuple(ckpt["obs_shape"]), ckpt["num_actions"], device)
-    load_weights(f"{flag} {path}", {"encoder": encoder, "transition": transition}, ckpt)
-    return encoder, transition, ckpt
-
-
+# Evaluation
 def squared_distances(target: torch.Tensor, pred: torch.Tensor) -> torch.Tensor:
     """c-swm's ``pairwise_distance_matrix`` entries for paired rows: sum_d (target - pred)^2, no square root."""
     return (target - pred).pow(2).sum(-1)
 
 
 def ranks(target: torch.Tensor, pred: torch.Tensor, chunk: int, progress=None, label: str = "") -> torch.Tensor:
-    """c-swm's rank of each target's own prediction among every sample's: #{j : d_ij < d_ii} with its squared
-    distances d, so ties go to the correct match; a NaN target or prediction gets the worst rank (a miss).
-
-    The rows are computed ``chunk`` at a time (chunk x samples floats, not c-swm's samples^2 x |z| broadcast). A
-    float32 ``cdist`` brackets the ranks fast, but its square root merges distinct squared distances into ties, so
-    every pair whose distance lies within its rounding error of the row's own is decided by the squared distance.
-    """
+    """c-swm's rank of each target's own prediction among every sample's, #{j : d_ij < d_ii} with squared distances
+    d (ties go to the match; NaN: the worst rank), ``chunk`` rows at a time. A float32 ``cdist`` brackets the ranks
+    fast; a pair within its rounding error of the row's own (its square root merges them into ties) is decided by
+    the squared distance."""
     own = squared_distances(target, pred)
     tol = 4 * target.shape[1] * torch.finfo(target.dtype).eps  # > twice cdist's and the squared sum's relative error
     out, start = [], time.time()
     for i in range(0, len(target), chunk):
         if i and progress is not None and progress.due():
-            left = seconds_left(i, len(target), start)
-            print(f"{label}: ranked {i}/{len(target)} rows, ETA {hms(left)} for them, run ETA {progress.run_eta(left)}",
-                  flush=True)  # fmt: skip
+            progress.report(f"{label}: ranked {i}/{len(target)} rows,", i, len(target), start)
         dist = torch.cdist(target[i : i + chunk], pred, compute_mode="donot_use_mm_for_euclid_dist")
         rows = torch.arange(len(dist), device=dist.device)
         own_dist = dist[rows, rows + i][:, None]
@@ -747,28 +574,18 @@ def ranking_metrics(target: torch.Tensor, pred: torch.Tensor, chunk: int, progre
 
 
 @torch.no_grad()
-def encode(encoder: nn.Module, obs: np.ndarray, device: torch.device, batch: int = 1000) -> torch.Tensor:
-    return torch.cat([encoder(torch.from_numpy(obs[i : i + batch]).to(device)) for i in range(0, len(obs), batch)])
-
-
-@torch.no_grad()
 def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chunk: int, progress=None, name="eval"):
-    """c-swm's evaluation: one sample per eval episode from step 0, rolled forward with the episode's actions.
-
-    ``chunk`` episodes are encoded and rolled forward at a time, so that memory does not grow with the eval set: the
-    slot GNN's edge MLP alone holds episodes x K^2 x hidden floats per layer (1.7 GB at 10,000 episodes and 9 slots).
-    BatchNorm uses its running statistics here, so the chunking does not change the latents.
-    """
+    """c-swm's evaluation: one sample per eval episode from step 0, rolled forward with the episode's actions,
+    ``chunk`` episodes at a time (memory does not grow with the eval set; BatchNorm's running statistics make the
+    chunks' latents those of one pass)."""
     encoder.eval(), transition.eval()
     horizons = sorted(set(horizons))
     preds, targets, start = {h: [] for h in horizons}, {h: [] for h in horizons}, time.time()
     for i in range(0, data.num_episodes, chunk):
         if i and progress is not None:
             progress.eval_rate = i / (time.time() - start)  # the run's ETA counts the sets to come at this rate
-            if progress.due():  # the cnn encoder: minutes for 10,000 episodes on a loaded CPU
-                left = seconds_left(i, data.num_episodes, start)
-                print(f"{name}: rolled out {i}/{data.num_episodes} episodes, ETA {hms(left)} for them, run ETA "
-                      f"{progress.run_eta(left)}", flush=True)  # fmt: skip
+            if progress.due():
+                progress.report(f"{name}: rolled out {i}/{data.num_episodes} episodes,", i, data.num_episodes, start)
         part = datasets.Episodes(data.frames[i : i + chunk], data.actions[i : i + chunk], data.num_actions, data.stack)
         pred = encoder(torch.from_numpy(part.observations(0)).to(device))
         actions = torch.from_numpy(part.actions).to(device)
@@ -778,181 +595,25 @@ def evaluate(encoder, transition, data: datasets.Episodes, horizons, device, chu
                 preds[t + 1].append(pred.flatten(1))
                 targets[t + 1].append(encoder(torch.from_numpy(part.observations(t + 1)).to(device)).flatten(1))
     encoder.train(), transition.train()
-    return {str(h): ranking_metrics(torch.cat(targets[h]), torch.cat(preds[h]), chunk, progress, f"{name} horizon {h}")
-            for h in horizons}  # fmt: skip
+    metrics = lambda h: ranking_metrics(torch.cat(targets[h]), torch.cat(preds[h]), chunk, progress, f"{name} horizon {h}")
+    return {str(h): metrics(h) for h in horizons}
 
 
-def read_checkpoint(path, flag: str, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
-    the problem."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
-        fail(f"{flag} {path}: cannot read it ({err.strerror})")
-    except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
-        fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
-    if made_by not in (None, "cwm_plsm.py"):
-        fail(f"{flag} {path}: made by {made_by}, not cwm_plsm.py")
-    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
-    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
-        fail(f"{flag} {path}: not a checkpoint of this version of cwm_plsm.py (made by another script or an older version)")
-    return ckpt
-
-
-def load_weights(what: str, modules: dict, ckpt: dict) -> None:
-    """load_state_dict for each named module, with one line (starting ``what``: the flag and the path) if the weights do
-    not fit the model or are not finite."""
-    for name, module in modules.items():
-        try:
-            module.load_state_dict(ckpt[name])
-        except (RuntimeError, ValueError, KeyError, TypeError) as err:
-            fail(f"{what}: its {name} does not fit the model its args describe ({str(err).splitlines()[0]})")
-    bad = [n for n in modules if n != "optimizer" for p in modules[n].parameters() if not torch.isfinite(p).all()]
-    if bad:
-        fail(f"{what}: non-finite weights in its {bad[0]}")
-
-
-def stop_if_nonfinite(means: dict, global_step: int, epoch: int, checkpoint: Path) -> None:
-    """Stop with one line naming the first non-finite loss term; the last good checkpoint stays on disk."""
-    bad = [k for k, v in means.items() if not math.isfinite(v)]
-    if bad:
-        term = next((k for k in bad if k != "total" and not k.endswith("_norm")), bad[0])
-        kept = f"{checkpoint} holds the last good state" if checkpoint.is_file() else (
-            "no checkpoint.pt was written yet (see --checkpoint-freq)"
-        )  # fmt: skip
-        fail(f"non-finite loss term {term} by global_step {global_step} (epoch {epoch}, checked every --log-freq "
-             f"steps); {kept}")  # fmt: skip
-
-
-def nonfinite_parameter(encoder: nn.Module, transition: nn.Module) -> str | None:
-    """The name of the first parameter with a NaN or infinite entry, or None (one host sync per parameter)."""
-    named = [*(("encoder." + k, p) for k, p in encoder.named_parameters()),
-             *(("transition." + k, p) for k, p in transition.named_parameters())]  # fmt: skip
-    return next((k for k, p in named if not torch.isfinite(p).all()), None)
-
-
-def atomic_write(path: Path, write, flag: str) -> None:
-    """``write(tmp)`` a temporary file, then rename it to ``path``: a kill during the write leaves the previous file
-    intact and no temporary file. A failed write (a full disk) stops the run with one line naming the flag and path."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except (OSError, RuntimeError) as err:  # torch.save reports a failed write as a RuntimeError
-        fail(f"{flag} {path}: cannot write it ({getattr(err, 'strerror', None) or str(err).splitlines()[0]})")
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
-def save_checkpoint(path: Path, state: dict, flag: str = "--checkpoint-freq") -> None:
-    """torch.save a checkpoint.pt or model.pt (tagged with this script's name) atomically (see atomic_write)."""
-    atomic_write(path, lambda tmp: torch.save({"script": "cwm_plsm.py", **state}, tmp), flag)
-
-
-def state_copy(module: nn.Module) -> dict:
-    """A detached copy of the module's state_dict (the kept model must not change with further training)."""
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
-
-
-def keep_best(best: dict | None, epoch: int, epoch_loss: float, encoder: nn.Module, transition: nn.Module) -> dict | None:
-    """c-swm's train.py rule: keep the model after an epoch whose mean training loss is below every earlier epoch's.
-
-    The mean is over the epoch's batches of each batch's loss before its update; c-swm divides the same sum by the
-    dataset's size, a constant, so the order of epochs is the same. An epoch with no finite loss is never kept.
-    """
-    if math.isfinite(epoch_loss) and (best is None or epoch_loss < best["loss"]):
-        return {"epoch": epoch, "loss": epoch_loss, "encoder": state_copy(encoder), "transition": state_copy(transition)}
-    return best
-
-
-def rng_state() -> dict:
-    """Every RNG the run draws from, in types that torch.load(weights_only=True) accepts."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    state = {"python": random.getstate(), "numpy": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached],
-             "torch": torch.get_rng_state()}  # fmt: skip
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
-
-
-def set_rng_state(state: dict) -> None:
-    random.setstate(state["python"])
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, keys.numpy(), pos, has_gauss, cached))
-    torch.set_rng_state(state["torch"])
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
-
-
-class Progress:
-    """Progress lines on the terminal at most every `interval` seconds. Each gives its phase's ETA from the phase's
-    measured rate, and the whole run's: the phase's, then the eval episodes not yet rolled out (``eval_left``) at
-    ``eval_rate``, measured once the evaluation runs and until then the training's (an eval episode counted as
-    EVAL_COST transitions). The rankings of the sets to come are not counted: in evaluation the run's ETA is a bit short."""
-
-    def __init__(self, interval: float, eval_left: int = 0):
-        self.interval, self.last = interval, time.time()
-        self.eval_left, self.eval_rate = eval_left, None  # eval episodes per second
-
-    def due(self, force: bool = False) -> bool:
-        now = time.time()
-        if force or now - self.last >= self.interval:
-            self.last = now
-            return True
-        return False
-
-    def run_eta(self, phase_left: float | None) -> str:
-        """The whole run's ETA, given the current phase's ``phase_left`` seconds (None: not measured yet)."""
-        if phase_left is None or (self.eval_left and not self.eval_rate):
-            return "?"
-        return hms(phase_left + (self.eval_left / self.eval_rate if self.eval_left else 0.0))
-
-
-def machine(device: torch.device) -> dict:
-    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all match."""
-    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
-    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
-    return {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
-            "torch": torch.__version__, "gpu": gpu}  # fmt: skip
-
-
-def seconds_left(done: float, total: float, since: float) -> float | None:
-    """The time left for `total` at the rate of `done` since `since` (a time.time()), or None before any is done."""
-    return max(total - done, 0) * (time.time() - since) / done if done > 0 else None
-
-
-def hms(seconds: float | None) -> str:
-    """seconds as h:mm:ss; "?" for None (not measured yet)"""
-    if seconds is None:
-        return "?"
-    left = int(seconds)
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
-
-
-def write_json(path: Path, obj: dict) -> None:
-    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2)), "--run-dir")
-
-
-def stop_on_signals(run_dir: Path) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
-    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
-    temporary file and renamed, and an interrupted write removes its temporary file."""
-
-    def stop(signum, frame):
-        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
-        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
-            argv += ["--run-dir", str(run_dir)]
-        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
-               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
-        print(f"cwm_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
-        sys.exit(128 + signum)
-
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+def eval_sets(args: Args, eval_data: datasets.Episodes, progress):
+    """(name, data) of every evaluation, each announced with the run's ETA: the eval set, --eval-objects, --eval-noise."""
+    sets = [("eval", f"on {eval_data.num_episodes} eval episodes, horizons {list(args.horizons)}", None)]
+    sets += [(f"eval_objects_{k}", f"with {k} of {args.num_objects} objects present", k) for k in args.eval_objects]
+    sets += [(f"eval_noise_{s}", f"with pixel noise sigma {s}", s) for s in args.eval_noise]
+    for name, what, x in sets:
+        print(f"evaluating {what}, run ETA {progress.run_eta(0.0)}", flush=True)
+        data = eval_data
+        if name.startswith("eval_objects"):
+            data = load_split(args, "eval", present_objects=x)
+        elif name.startswith("eval_noise"):
+            noisy = datasets.add_pixel_noise(eval_data.frames, x, seed=args.data_seed + 1)
+            data = datasets.Episodes(noisy, eval_data.actions, eval_data.num_actions, eval_data.stack)
+        progress.eval_left -= data.num_episodes  # from here: the episodes of the sets after the one in progress
+        yield name, data
 
 
 def plot_hits(path: Path, evals: dict) -> None:
@@ -969,32 +630,332 @@ def plot_hits(path: Path, evals: dict) -> None:
     ax.set(xlabel="prediction horizon (steps)", ylabel="Hits@1 (%)", ylim=(0, 101))
     ax.legend(fontsize=7)
     fig.tight_layout()
-    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"), "--run-dir")
+    atomic_write(path, lambda tmp: fig.savefig(tmp, dpi=120, format="png"))
     plt.close(fig)
 
 
-if __name__ == "__main__":
-    check_env_flag(sys.argv[1:])
-    args = tyro.cli(Args)
+# ----------------------------------------------------------------------------------------------------------------------
+# Run plumbing: argument checks, checkpoints and resume, RNG state, progress, the machine record, outputs
+# ----------------------------------------------------------------------------------------------------------------------
+SCRIPT = Path(__file__).name
+
+
+def fail(message: str):
+    raise SystemExit(f"{SCRIPT}: error: {message}")
+
+
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
+    problems = []
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        values = getattr(args, name)
+        for value in values if isinstance(values, tuple) else () if values is None else (values,):  # None: resolved later
+            above = low < value if interval[0] == "(" else low <= value
+            below = value < high if interval[-1] == ")" else value <= high
+            if not (above and below and math.isfinite(value)):
+                kind = "a finite number" if isinstance(value, float) else "an integer"
+                problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
+def check_env_flag(argv: list[str]) -> None:
+    """An --env outside the datasets in one line with the closest names (tyro's refusal is a box of usage text)."""
+    given = [a.split("=", 1)[1] for a in argv if a.startswith("--env=")] + [b for a, b in zip(argv, argv[1:]) if a == "--env"]
+    key = {e.lower().replace("_", "").replace("-", ""): e for e in ENVS}  # case, "_" and "-" do not count
+    for env in (e for e in given if e not in ENVS):
+        close = difflib.get_close_matches(env.lower().replace("_", "").replace("-", ""), key, n=3, cutoff=0.6)
+        hint = f"; did you mean {' or '.join(key[c] for c in close)}?" if close else ""
+        fail(f"--env {env} is not a dataset of {SCRIPT}{hint} (every choice: python {SCRIPT} --help, docs/cwm_plsm.md#usage)")
+
+
+def path_problem(path: Path, probe: bool = True) -> str | None:
+    """Why nothing can be created under ``path`` (None: it can): a file in the way, or (probe) a test folder's errno."""
+    existing = next(p for p in (path, *path.parents) if p.exists())
+    if not existing.is_dir():
+        return f"{'it' if existing == path else existing} is a file, not a directory"
+    try:
+        if probe:
+            os.rmdir(tempfile.mkdtemp(prefix=".plsm_write_test_", dir=existing))
+    except OSError as err:
+        return f"cannot create files in {existing} ({err.strerror or err})"
+
+
+def check_args(args: Args) -> None:
+    """Stop with one clear line on bad input, before any work is done. Run before and after resolve_defaults."""
+    if problems := out_of_bounds(args):  # the checks below assume every value is in range
+        fail("; ".join(problems))
+    grid, hybrid, slots = args.env in ("shapes", "cubes"), args.arch == "hybrid", args.arch == "slots"
+    # --copy-action False: the objects the actions name (grid worlds: a // 4, dsprites: a // 8; else none)
+    objects = (args.num_objects if grid else 4 if args.env == "dsprites" else 0) if args.copy_action is False else None
+    dsprites, movi = args.dsprites_path and Path(args.dsprites_path), args.movi_dir and Path(args.movi_dir)
+    dsprites_why = dsprites and not dsprites.is_file() and ("is a directory" if dsprites.is_dir() else "does not exist")
+    movi_why = args.env == "movi" and movi and not all((movi / split).is_dir() for split in ("train", "validation"))
+    movi_why = movi_why and (
+        "does not exist" if not movi.exists() else "is a file" if movi.is_file() else "lacks train/ or validation/"
+    )
+    data_dir = args.data_dir or datasets.default_data_dir()
+    data_why, run_why = path_problem(Path(data_dir), probe=False), args.run_dir and path_problem(Path(args.run_dir))
+    split_range = f"({0.5 / args.latent_dim:.4g}, {1 - 0.5 / args.latent_dim:.4g}) with --latent-dim {args.latent_dim}"
+    no_wandb = args.track and importlib.util.find_spec("wandb") is None
+    frames = "train/ and validation/ folders of exported MOVi-E frames, train/<video>/<frame>.png"
+    checks = [
+        (not args.horizons, "--horizons needs at least one horizon in [1, 10]"),
+        (args.eval_objects and not grid, f"--eval-objects needs --env shapes or cubes, got {args.env}"),
+        (
+            max(args.eval_objects, default=1) > args.num_objects,
+            f"--eval-objects must be in [1, --num-objects={args.num_objects}]",
+        ),
+        (
+            dsprites_why,
+            f"--dsprites-path {dsprites}: {dsprites_why}; give dsprites_ndarray_*.npz (or none: procedural sprites)",
+        ),
+        (args.env == "movi" and not movi, f"--env movi needs --movi-dir with {frames} (without MOVi-E: --env bouncing)"),
+        (movi_why, f"--movi-dir {movi}: {movi_why}; it needs {frames}"),
+        (data_why, f"--data-dir {data_dir}: {data_why}"),
+        (args.topk > args.query_dim, f"--topk must be in [1, --query-dim={args.query_dim}], got {args.topk}"),
+        (hybrid and not args.plsm, "--arch hybrid is PLSM on half of z; its baseline is --arch flat --no-plsm"),
+        (
+            hybrid and not 0 < round(args.hybrid_split * args.latent_dim) < args.latent_dim,
+            f"--hybrid-split must be in {split_range}, so that both halves of z are non-empty, got {args.hybrid_split}",
+        ),
+        (slots and args.bottleneck != "l2", "--bottleneck topk / z-l2 are flat-model ablations; use --arch flat"),
+        (slots and objects == 0, f"--copy-action False: the actions of {args.env} name no object; pass --copy-action True"),
+        (
+            slots and objects and args.num_slots not in (None, objects),
+            f"--copy-action False gives slot k the actions of object k, so it needs one slot per object ({objects} in "
+            f"{args.env}), got --num-slots {args.num_slots}; pass --copy-action True",
+        ),
+        (
+            args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()),
+            f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})",
+        ),
+        (args.eval_only and args.checkpoint is None, "--eval-only needs --checkpoint: a model.pt or a checkpoint.pt"),
+        (args.checkpoint and not args.eval_only, "--checkpoint is read only with --eval-only; to continue a run: --resume"),
+        (args.eval_only and args.resume, "--eval-only and --resume exclude each other"),
+        (run_why, f"--run-dir {args.run_dir}: {run_why}"),
+        (no_wandb, "--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')"),
+    ]
+    if problems := [message for bad, message in checks if bad]:
+        fail("; ".join(problems))
+
+
+def parse_args(argv: list[str]) -> tuple[Args, Path, dict | None]:
+    """The checked arguments with their defaults filled in, the run dir, and the checkpoint of --eval-only or --resume."""
+    check_env_flag(argv)
+    args, ckpt = tyro.cli(Args, args=argv), None
     check_args(args)
     if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
         ckpt = read_checkpoint(args.checkpoint, "--checkpoint", EVAL_KEYS)
-        for k in SHAPING_ARGS:
-            setattr(args, k, ckpt["args"][k])
+        args = Args(**{**ckpt["args"], **{k: getattr(args, k) for k in EVAL_FROM_CLI}})
     args = resolve_defaults(args)
     check_args(args)  # again, with the per-arch defaults (and a checkpoint's shape) filled in
-    epochs = args.epochs or DATA_DEFAULTS[args.env][3]
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    if args.run_dir is None and (why := run_dir_problem(run_dir)):  # check_args checked a --run-dir given
+    if args.run_dir is None and (why := path_problem(run_dir)):  # check_args checked a --run-dir given
         fail(f"--run-dir {run_dir} (the default): {why}")
-    resumed = None
     if args.resume:  # the training state, RNGs included, of the epoch the checkpoint closed
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS)
-        was = resumed["args"]
-        changed = [f"--{k.replace('_', '-')} {was.get(k)} -> {getattr(args, k)}" for k in (*SHAPING_ARGS, *RESUME_ARGS)
-                   if (list(v) if isinstance(v := getattr(args, k), tuple) else v) != was.get(k)]  # fmt: skip
-        if changed:
-            fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
+        ckpt = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS)
+        check_resume(ckpt["args"], args)
+    return args, run_dir, ckpt
+
+
+def read_checkpoint(path, flag: str, keys: tuple) -> dict:
+    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, path and problem."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
+        fail(f"{flag} {path}: cannot read it ({err.strerror})")
+    except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
+        fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
+    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
+    if made_by not in (None, SCRIPT):
+        fail(f"{flag} {path}: made by {made_by}, not {SCRIPT}")
+    saved = ckpt.get("args") if isinstance(ckpt, dict) else None
+    if not isinstance(saved, dict) or any(k not in ckpt for k in keys) or set(saved) != set(asdict(Args())):
+        fail(f"{flag} {path}: not a checkpoint of this version of {SCRIPT} (made by another script or an older version)")
+    return ckpt
+
+
+def check_resume(saved: dict, args: Args) -> None:
+    """A resume continues the same run: only RESUME_MAY_CHANGE may differ from the checkpoint's arguments."""
+    changed = [
+        f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}"
+        for k, v in saved.items()
+        if k not in RESUME_MAY_CHANGE and getattr(args, k) != v
+    ]
+    if changed:
+        fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
+
+
+def load_weights(what: str, modules: dict, ckpt: dict) -> None:
+    """load_state_dict each module, or one line (``what``: flag and path) where its weights do not fit or are not finite."""
+    for name, module in modules.items():
+        try:
+            module.load_state_dict(ckpt[name])
+        except (RuntimeError, ValueError, KeyError, TypeError) as err:
+            fail(f"{what}: its {name} does not fit the model its args describe ({str(err).splitlines()[0]})")
+    if bad := first_nonfinite({k: m for k, m in modules.items() if k != "optimizer"}):
+        fail(f"{what}: non-finite weights in its {bad}")
+
+
+def training_state(args: Args, encoder, transition, data: datasets.Episodes, optimizer=None, counters=(), **extra) -> dict:
+    """What model.pt holds (the model, its args and data shape, ``extra``); with the optimizer, what checkpoint.pt holds:
+    also Adam's state, every RNG and the loop's COUNTERS."""
+    state = {"args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(), **extra}
+    state.update(obs_shape=list(data.obs_shape), num_actions=data.num_actions, **dict(zip(COUNTERS, counters)))
+    return state if optimizer is None else {**state, "optimizer": optimizer.state_dict(), "rng": rng_state()}
+
+
+def restore(ckpt: dict | None, args: Args, encoder, transition, optimizer=None, data: datasets.Episodes | None = None):
+    """--resume: load the training state into the model, Adam and the RNGs and return its COUNTERS. --eval-only: load
+    the checkpoint's model (with --keep best, the model kept so far) and return (global_step, the kept epoch)."""
+    if ckpt is None:  # a fresh run
+        return 1, 0, 0, 0, None, 0.0
+    modules = {"encoder": encoder, "transition": transition}
+    if args.eval_only:
+        what, shape = f"--checkpoint {args.checkpoint}", (tuple(ckpt["obs_shape"]), ckpt["num_actions"])
+        if shape != (data.obs_shape, data.num_actions):
+            fail(
+                f"{what}: trained on obs {list(shape[0])} with {shape[1]} actions; this data has obs {list(data.obs_shape)} "
+                f"and {data.num_actions}"
+            )
+        load_weights(what, modules, ckpt.get("best") or ckpt)
+        return ckpt.get("global_step", 0), ckpt["best"]["epoch"] if ckpt.get("best") else ckpt.get("kept_epoch")
+    path = Path(args.run_dir, "checkpoint.pt")
+    load_weights(f"--resume {path}", {**modules, "optimizer": optimizer}, ckpt)
+    set_rng_state(ckpt["rng"])
+    print(f"resumed from {path} at global_step={ckpt['global_step']}")
+    return ckpt["epoch"] + 1, *(ckpt[k] for k in COUNTERS[1:])
+
+
+def first_nonfinite(modules: dict) -> str | None:
+    """The name of the first parameter with a NaN or infinite entry (e.g. "transition.dynamics.0.bias"), or None."""
+    return next((f"{m}.{n}" for m, mod in modules.items() for n, p in mod.named_parameters() if not p.isfinite().all()), None)
+
+
+def stop_nonfinite(what: str, update: int, global_step: int, run_dir: Path):
+    kept = "checkpoint.pt holds the last good state" if (run_dir / "checkpoint.pt").is_file() else "no checkpoint was written"
+    fail(f"non-finite {what} at update {update} (global_step={global_step}); {kept}")
+
+
+def atomic_write(path: Path, write) -> None:
+    """write(tmp), then rename it to path: a kill mid-write leaves the previous file, an interrupted write no tmp file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as err:  # torch.save reports a failed write (a full disk) as a RuntimeError
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({getattr(err, 'strerror', None) or err})")
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def save_checkpoint(path: Path, state: dict) -> None:
+    atomic_write(path, lambda tmp: torch.save({"script": SCRIPT, **state}, tmp))
+
+
+def write_json(path: Path, obj: dict) -> None:
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2)))
+
+
+def make_run_dir(run_dir: Path) -> None:
+    """Create the run dir once the data and the model exist: a bad input leaves nothing behind."""
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        fail(f"--run-dir {run_dir}: cannot create it ({err.strerror or err})")
+
+
+def stop_on_signals(run_dir: Path) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
+    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
+    temporary file and renamed, and an interrupted write removes its temporary file."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = (
+            f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
+            if ckpt.is_file()
+            else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
+        )
+        print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
+def rng_state() -> dict:
+    """Every RNG the run draws from (python, numpy, torch, cuda), in types that torch.load(weights_only=True) accepts."""
+    kind, keys, *rest = np.random.get_state()
+    state = {"python": random.getstate(), "numpy": [kind, torch.from_numpy(keys.copy()), *rest]}
+    cuda = {"cuda": torch.cuda.get_rng_state_all()} if torch.cuda.is_available() else {}
+    return {**state, "torch": torch.get_rng_state(), **cuda}
+
+
+def set_rng_state(state: dict) -> None:
+    random.setstate(state["python"])
+    kind, keys, *rest = state["numpy"]
+    np.random.set_state((kind, keys.numpy(), *rest))
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class Progress:
+    """A progress line at most every `interval` seconds (due()); report() gives the phase's time left at its measured
+    rate and the run's: the phase's, then the eval episodes not yet rolled out (eval_left) at eval_rate (measured once
+    the evaluation runs; until then the training's, an eval episode counted as EVAL_COST transitions)."""
+
+    def __init__(self, interval: float, eval_left: int = 0):
+        self.interval, self.last, self.eval_left, self.eval_rate = interval, time.time(), eval_left, None
+
+    def due(self, force: bool = False) -> bool:
+        if force or time.time() - self.last >= self.interval:
+            self.last = time.time()
+            return True
+        return False
+
+    def run_eta(self, phase_left: float | None) -> str:
+        """The whole run's ETA, given the current phase's ``phase_left`` seconds (None: not measured yet)."""
+        if phase_left is None or (self.eval_left and not self.eval_rate):
+            return "?"
+        return hms(phase_left + (self.eval_left / self.eval_rate if self.eval_left else 0.0))
+
+    def report(self, what: str, done: float, total: float, since: float, phase: str = "them") -> None:
+        left = max(total - done, 0) * (time.time() - since) / done if done > 0 else None
+        print(f"{what} ETA {hms(left)} for {phase}, run ETA {self.run_eta(left)}", flush=True)
+
+
+def hms(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "?"
+    left = int(max(seconds, 0))
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+
+
+def machine(device: torch.device, bf16: bool) -> dict:
+    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all
+    match. Printed first, with a warning where --bf16 would be emulated."""
+    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
+    info = {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]}
+    info |= {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads()}
+    info |= {"torch": torch.__version__, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
+    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
+    if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
+        print(
+            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
+            "than fp32 (measured in the docs)"
+        )
+    return info
+
+
+if __name__ == "__main__":
+    args, run_dir, ckpt = parse_args(sys.argv[1:])  # ckpt: the file of --eval-only or --resume
     stop_on_signals(run_dir)
 
     # TRY NOT TO MODIFY: seeding
@@ -1003,71 +964,44 @@ if __name__ == "__main__":
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    machine_info = machine(device)
-    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
-    if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
-        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-              "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
-    print(check_memory(args, device))  # before any data or weights exist
+    machine_info = machine(device, args.bf16)
+    check_memory(args, device)  # before any data or weights exist
 
     # nothing is created in the run dir until the data and the model exist: a bad input leaves nothing behind
-    print(f"loading the {'eval set' if args.eval_only else 'training and eval sets'} of {args.env} (generated on first use, "
-          f"then cached in {args.data_dir or datasets.default_data_dir()}), run ETA ?", flush=True)  # fmt: skip
+    sets, cache = "eval set" if args.eval_only else "training and eval sets", args.data_dir or datasets.default_data_dir()
+    print(f"loading the {sets} of {args.env} (generated on first use, then cached in {cache}), run ETA ?", flush=True)
     eval_data = load_split(args, "eval")
     train = None if args.eval_only else load_split(args, "train")
-    obs_shape, num_actions = eval_data.obs_shape, eval_data.num_actions
-    try:
-        encoder, transition = build_model(args, obs_shape, num_actions, device)
-    except (RuntimeError, MemoryError) as err:  # torch's allocator: a --hidden-dim or --latent-dim too large to fit
-        fail(f"cannot build the model: {str(err).splitlines()[0]}")
-    model = model_name(args)
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        fail(f"--run-dir {run_dir}: cannot create it ({err.strerror or err})")
+    obs_shape, num_actions, model = eval_data.obs_shape, eval_data.num_actions, model_name(args)
+    encoder, transition = build_model(args, obs_shape, num_actions, device)
+    make_run_dir(run_dir)
     print(f"{model} on {args.env}: obs {obs_shape}, {num_actions} actions, device {device}, run dir {run_dir}")
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
+        tracking = dict(sync_tensorboard=True, config=vars(args), name=run_dir.name, save_code=True)
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, **tracking)
     # a resumed run drops the killed run's events after the checkpoint, not those logged at its step (epoch's end)
-    writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
+    writer = SummaryWriter(str(run_dir), purge_step=ckpt["global_step"] + 1 if args.resume else None)
+    atexit.register(writer.close)  # the logs so far reach the disk also when the run stops with an error line
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    eval_sets = 1 + len(args.eval_objects) + len(args.eval_noise)
-    progress = Progress(args.progress_interval, eval_left=eval_sets * eval_data.num_episodes)
+    progress = Progress(args.progress_interval, (1 + len(args.eval_objects) + len(args.eval_noise)) * eval_data.num_episodes)
+    epochs, start_time, wall_before = args.epochs or DATA_DEFAULTS[args.env][3], time.time(), 0.0
 
-    global_step, start_time, best = 0, time.time(), None  # best: the kept model of --keep best
-    wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
     if args.eval_only:  # a model.pt, or a checkpoint.pt: its model, or with --keep best the model kept so far
-        if "obs_shape" in ckpt and (tuple(ckpt["obs_shape"]) != obs_shape or ckpt["num_actions"] != num_actions):
-            fail(f"--checkpoint {args.checkpoint}: trained on obs {ckpt['obs_shape']} with {ckpt['num_actions']} actions; "
-                 f"this data has obs {list(obs_shape)} and {num_actions}")  # fmt: skip
-        weights = ckpt["best"] if ckpt.get("best") else ckpt
-        load_weights(f"--checkpoint {args.checkpoint}", {"encoder": encoder, "transition": transition}, weights)
-        global_step = ckpt.get("global_step", 0)
-        kept_epoch = ckpt["best"]["epoch"] if ckpt.get("best") else ckpt.get("kept_epoch")
+        global_step, kept_epoch = restore(ckpt, args, encoder, transition, data=eval_data)
     else:
         optimizer = make_optimizer(encoder, transition, args)
-        start_epoch, step, skipped = 1, 0, 0
-        if resumed:
-            load_weights(f"--resume {run_dir / 'checkpoint.pt'}",
-                         {"encoder": encoder, "transition": transition, "optimizer": optimizer}, resumed)  # fmt: skip
-            set_rng_state(resumed["rng"])
-            start_epoch, global_step, step = resumed["epoch"] + 1, resumed["global_step"], resumed["step"]
-            skipped, best = resumed["skipped"], resumed.get("best")
-            print(f"resumed from {run_dir / 'checkpoint.pt'} after epoch {resumed['epoch']} (global_step={global_step})")
+        start_epoch, global_step, step, skipped, best, wall_before = restore(ckpt, args, encoder, transition, optimizer)
         step_base = global_step
         energy_scale = 2.0 / args.num_slots if args.arch == "slots" else 1.0  # c-swm: 0.5 / sigma^2, mean over slots
-        frames = torch.from_numpy(train.frames).to(device)  # uint8; shapes' 100k transitions are 0.76 GB
+        frames = torch.from_numpy(train.frames).to(device)  # uint8, on the device once
         actions = torch.from_numpy(train.actions).to(device)
-        E, T = train.actions.shape
-        n, stack = E * T, train.stack
+        (E, T), stack = train.actions.shape, train.stack
+        n, batches, means, done = E * T, math.ceil(E * T / args.batch_size), {}, 0
         print(f"training on {n} transitions ({E} episodes x {T}) for {epochs} epochs, batch {args.batch_size}")
-        means, batches, done = {}, math.ceil(n / args.batch_size), 0
         for epoch in range(start_epoch, epochs + 1):
-            order = torch.randperm(n, device=device)
-            sums, count = None, 0
+            order, sums, count = torch.randperm(n, device=device), None, 0
             epoch_sum, epoch_batches = torch.zeros((), device=device), 0
             for i in range(0, n, args.batch_size):
                 idx = order[i : i + args.batch_size]
@@ -1077,54 +1011,46 @@ if __name__ == "__main__":
                 terms, z, h = step_losses(encoder, transition, obs, next_obs, actions[e, t], neg_idx, args, energy_scale)
                 loss = sum(terms.values())
                 done, last = done + 1, i + args.batch_size >= n
-                if args.skip_nonfinite and not torch.isfinite(loss):
+                if args.skip_nonfinite and not torch.isfinite(loss):  # a host sync per step
                     skipped += 1
                     writer.add_scalar("charts/skipped_batches", skipped, global_step)  # rare: logged when it happens
                     continue
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
                 optimizer.step()
-                global_step += len(idx)
-                step += 1
+                global_step, step = global_step + len(idx), step + 1
                 epoch_sum, epoch_batches = epoch_sum + loss.detach(), epoch_batches + 1  # the loss before the update
 
-                terms = {"total": loss, **terms, "z_norm": z.detach().flatten(1).norm(dim=-1).mean()}
-                if h is not None:
+                terms = {**terms, "total": loss, "z_norm": z.detach().flatten(1).norm(dim=-1).mean()}
+                if h is not None:  # PLSM: a query exists
                     terms["h_norm"] = h.detach().flatten(1).norm(dim=-1).mean()  # PLSM: how much the query still carries
-                sums = {k: v.detach() + (sums[k] if sums else 0) for k, v in terms.items()}
-                count += 1
+                sums, count = {k: v.detach() + (sums[k] if sums else 0) for k, v in terms.items()}, count + 1
                 if step % args.log_freq == 0 or last:
-                    means = {k: (v / count).item() for k, v in sums.items()}  # one host sync per log interval
-                    sums, count = None, 0
-                    stop_if_nonfinite(means, global_step, epoch, run_dir / "checkpoint.pt")
+                    means, sums, count = {k: (v / count).item() for k, v in sums.items()}, None, 0  # one host sync
+                    if bad := next((k for k, v in means.items() if not math.isfinite(v)), None):
+                        stop_nonfinite(f"loss term {bad}", step, global_step, run_dir)
                     for k, v in means.items():
                         writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
                     writer.add_scalar("charts/SPS", int((global_step - step_base) / (time.time() - start_time)), global_step)
                 if progress.due(force=last):  # every epoch's end, and between log steps too (a cnn batch takes seconds)
                     rate = (global_step - step_base) / (time.time() - start_time)
                     progress.eval_rate = rate / EVAL_COST  # the evaluation's rate, until it is measured
-                    terms_str = "".join(f" {k}={v:.4f}" for k, v in means.items())  # the last logged interval's means
-                    left = seconds_left(done, batches * (epochs - start_epoch + 1), start_time)
-                    print(f"epoch {epoch}/{epochs} global_step={global_step} SPS={int(rate)}{terms_str} ETA {hms(left)} "
-                          f"for training, run ETA {progress.run_eta(left)}", flush=True)  # fmt: skip
+                    what = f"epoch {epoch}/{epochs} global_step={global_step} SPS={int(rate)}"
+                    what += "".join(f" {k}={v:.4f}" for k, v in means.items())  # the last logged interval's means
+                    progress.report(what, done, batches * (epochs - start_epoch + 1), start_time, "training")
             if args.skip_nonfinite and not epoch_batches:
-                writer.close()  # the skip counts logged so far reach the disk before the exit
-                fail(f"--skip-nonfinite skipped every batch of epoch {epoch} (the loss was never finite; {skipped} skipped "
-                     "in all): the run cannot train, so it stops")  # fmt: skip
-            if bad := nonfinite_parameter(encoder, transition):
-                writer.close()
-                fail(f"non-finite parameter {bad} after epoch {epoch} (global_step {global_step}); no model was saved")
+                fail(f"--skip-nonfinite skipped every batch of epoch {epoch} ({skipped} skipped in all): the run cannot train")
+            if bad := first_nonfinite({"encoder": encoder, "transition": transition}):
+                stop_nonfinite(f"parameter {bad}", step, global_step, run_dir)
             epoch_loss = (epoch_sum / epoch_batches).item() if epoch_batches else math.nan  # one host sync per epoch
             writer.add_scalar("charts/epoch_loss", epoch_loss, global_step)
             if args.keep == "best":
                 best = keep_best(best, epoch, epoch_loss, encoder, transition)
             if args.checkpoint_freq and epoch % args.checkpoint_freq == 0 and epoch < epochs:
-                save_checkpoint(run_dir / "checkpoint.pt", {
-                    "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
-                    "optimizer": optimizer.state_dict(), "rng": rng_state(), "epoch": epoch, "global_step": global_step,
-                    "step": step, "skipped": skipped, "train_time": wall_before + time.time() - start_time, "best": best,
-                    "obs_shape": list(obs_shape), "num_actions": num_actions,
-                })  # fmt: skip
+                counters = (epoch, global_step, step, skipped, best, wall_before + time.time() - start_time)
+                save_checkpoint(
+                    run_dir / "checkpoint.pt", training_state(args, encoder, transition, eval_data, optimizer, counters)
+                )
                 writer.flush()  # the logs up to the checkpoint reach the disk: a resumed run's logs then miss nothing
         if best is not None:  # evaluate and save the kept model, as c-swm's eval.py loads its model.pt
             encoder.load_state_dict(best["encoder"])
@@ -1132,46 +1058,26 @@ if __name__ == "__main__":
             print(f"kept the model after epoch {best['epoch']} (mean training loss {best['loss']:.6f})")
         kept_epoch = best["epoch"] if best else None
         if args.save_model:
-            save_checkpoint(run_dir / "model.pt", {
-                "args": asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
-                "obs_shape": list(obs_shape), "num_actions": num_actions, "global_step": global_step, "kept_epoch": kept_epoch,
-            }, "--save-model")  # fmt: skip
+            state = training_state(args, encoder, transition, eval_data, global_step=global_step, kept_epoch=kept_epoch)
+            save_checkpoint(run_dir / "model.pt", state)
             print(f"model saved to {run_dir / 'model.pt'}")
     train_time = time.time() - start_time
 
-    print(f"evaluating on {eval_data.num_episodes} eval episodes, horizons {list(args.horizons)}, run ETA "
-          f"{progress.run_eta(0.0)}", flush=True)  # fmt: skip
-    progress.eval_left -= eval_data.num_episodes  # from here: the episodes of the sets after the one in progress
-    evals = {"eval": evaluate(encoder, transition, eval_data, args.horizons, device, args.eval_chunk, progress)}
-    for k in args.eval_objects:
-        print(f"evaluating with {k} of {args.num_objects} objects present, run ETA {progress.run_eta(0.0)}", flush=True)
-        data = load_split(args, "eval", present_objects=k)
-        progress.eval_left -= data.num_episodes
-        evals[f"eval_objects_{k}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk, progress,
-                                              f"eval_objects_{k}")  # fmt: skip
-    for sigma in args.eval_noise:
-        print(f"evaluating with pixel noise sigma {sigma}, run ETA {progress.run_eta(0.0)}", flush=True)
-        noisy = datasets.add_pixel_noise(eval_data.frames, sigma, seed=args.data_seed + 1)
-        data = datasets.Episodes(noisy, eval_data.actions, eval_data.num_actions, eval_data.stack)
-        progress.eval_left -= data.num_episodes
-        evals[f"eval_noise_{sigma}"] = evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk, progress,
-                                                f"eval_noise_{sigma}")  # fmt: skip
+    evals = {
+        name: evaluate(encoder, transition, data, args.horizons, device, args.eval_chunk, progress, name)
+        for name, data in eval_sets(args, eval_data, progress)
+    }
     for h, res in evals["eval"].items():
         writer.add_scalar(f"eval/hits_at_1_h{h}", res["hits_at_1"], global_step)
         writer.add_scalar(f"eval/mrr_h{h}", res["mrr"], global_step)
-
     print(f"\n{'evaluation':<20} {'horizon':>7} {'Hits@1':>8} {'MRR':>8}")
     for name, res in evals.items():
         for h in sorted(res, key=int):
             print(f"{name:<20} {h:>7} {100 * res[h]['hits_at_1']:>7.2f}% {100 * res[h]['mrr']:>7.2f}%")
-    summary = {
-        "script": "cwm_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
-        "model": model, "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
-        "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
-        "kept_epoch": kept_epoch,
-        "args": asdict(args), "machine": machine_info, **evals,
-    }  # fmt: skip
-    write_json(run_dir / "summary.json", summary)
+    summary = {"script": SCRIPT, "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta, "model": model}
+    summary.update(global_step=global_step, wall_time_s=wall_before + time.time() - start_time)
+    summary.update(sps=0.0 if args.eval_only else (global_step - step_base) / train_time, kept_epoch=kept_epoch)
+    write_json(run_dir / "summary.json", {**summary, "args": asdict(args), "machine": machine_info, **evals})
     plot_hits(run_dir / "hits_at_1.png", evals)
     print(f"wrote {run_dir / 'summary.json'} and {run_dir / 'hits_at_1.png'}")
     writer.close()

@@ -26,6 +26,24 @@ import cwm_plsm as C  # noqa: E402
 import datasets as D  # noqa: E402
 
 
+def args_from_dict(saved: dict) -> C.Args:
+    """The Args a model.pt or summary.json recorded (JSON turns tuples into lists)."""
+    return C.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in saved.items() if k in C.Args.__dataclass_fields__})
+
+
+def load_model(path: str | Path, device: torch.device, flag: str = "--checkpoint"):
+    """Rebuild the model a cwm_plsm.py --save-model wrote: (encoder, transition, checkpoint dict), or one error line."""
+    ckpt = C.read_checkpoint(path, flag, C.MODEL_KEYS)
+    encoder, transition = C.build_model(args_from_dict(ckpt["args"]), tuple(ckpt["obs_shape"]), ckpt["num_actions"], device)
+    C.load_weights(f"{flag} {path}", {"encoder": encoder, "transition": transition}, ckpt)
+    return encoder, transition, ckpt
+
+
+@torch.no_grad()
+def encode(encoder, obs: np.ndarray, device: torch.device, batch: int = 1000) -> torch.Tensor:
+    return torch.cat([encoder(torch.from_numpy(obs[i : i + batch]).to(device)) for i in range(0, len(obs), batch)])
+
+
 def ridge_r2(X: np.ndarray, Y: np.ndarray, alpha: float = 1.0, seed: int = 0) -> np.ndarray:
     """R^2 per column of Y of a ridge regression from X, fitted on 80% of the rows and scored on the other 20%."""
     idx = np.random.default_rng(seed).permutation(len(X))
@@ -57,20 +75,20 @@ def pca2(x: np.ndarray) -> np.ndarray:
 def latents(encoder, transition, obs: np.ndarray, actions: np.ndarray):
     """z, h and the predicted change delta for a batch of observations and actions (cpu numpy)."""
     encoder.eval(), transition.eval()
-    z = C.encode(encoder, obs, torch.device("cpu"))
+    z = encode(encoder, obs, torch.device("cpu"))
     z_pred, h = transition(z, torch.from_numpy(actions))
     return z.numpy(), None if h is None else h.numpy(), (z_pred - z).numpy()
 
 
 def eval_data(ckpt: dict, episodes: int) -> D.Episodes:
-    args = C.args_from_dict(ckpt["args"])
+    args = args_from_dict(ckpt["args"])
     args.eval_episodes = episodes
     return C.load_split(args, "eval")
 
 
 def decode(checkpoint: str, episodes: int) -> dict:
     """fig:decode: R^2 of linear (ridge) decoders of dsprites' factors from z and from h."""
-    encoder, transition, ckpt = C.load_model(checkpoint, torch.device("cpu"))
+    encoder, transition, ckpt = load_model(checkpoint, torch.device("cpu"))
     if ckpt["args"]["env"] != "dsprites" or ckpt["args"]["arch"] != "flat" or not ckpt["args"]["plsm"]:
         raise SystemExit("decode needs a flat PLSM model trained on dsprites (--env dsprites --plsm)")
     data = eval_data(ckpt, episodes)
@@ -78,8 +96,10 @@ def decode(checkpoint: str, episodes: int) -> dict:
     z, h, _ = latents(encoder, transition, data.observations(0), a0)
     factors = data.factors[:, 0]  # (N, sprites, 4): x, y, scale, rotation levels
     n, sprites, _ = factors.shape
-    rows = {"z": ridge_r2(z, factors.reshape(n, -1)).reshape(sprites, 4).mean(0),
-            "h": ridge_r2(h, factors.reshape(n, -1)).reshape(sprites, 4).mean(0)}  # fmt: skip
+    rows = {
+        "z": ridge_r2(z, factors.reshape(n, -1)).reshape(sprites, 4).mean(0),
+        "h": ridge_r2(h, factors.reshape(n, -1)).reshape(sprites, 4).mean(0),
+    }
     acted, other = [], []
     for s in range(sprites):  # h computed for an action on sprite s, decoding sprite s vs the others
         m = a0 // 8 == s
@@ -97,7 +117,7 @@ def decode(checkpoint: str, episodes: int) -> dict:
 
 def norms(plsm_ckpt: str, cwm_ckpt: str, episodes: int) -> dict:
     """fig:norms: mean ||h|| of PLSM relative to mean ||z|| of the baseline, and the dynamics weights' norms."""
-    (pe, pt, pc), (ce, ct, _) = C.load_model(plsm_ckpt, torch.device("cpu")), C.load_model(cwm_ckpt, torch.device("cpu"))
+    (pe, pt, pc), (ce, ct, _) = load_model(plsm_ckpt, torch.device("cpu")), load_model(cwm_ckpt, torch.device("cpu"))
     data = eval_data(pc, episodes)
     obs, a0 = data.observations(0), data.actions[:, 0]
     _, h, _ = latents(pe, pt, obs, a0)
@@ -108,9 +128,12 @@ def norms(plsm_ckpt: str, cwm_ckpt: str, episodes: int) -> dict:
     def frobenius(transition):
         return [float(m.weight.norm()) for m in transition.dynamics if isinstance(m, torch.nn.Linear)]
 
-    out = {"h_norm_plsm": float(np.linalg.norm(h.reshape(len(h), -1), axis=1).mean()),
-           "z_norm_cwm": float(np.linalg.norm(z_cwm.reshape(len(z_cwm), -1), axis=1).mean()),
-           "dynamics_frobenius_plsm": frobenius(pt), "dynamics_frobenius_cwm": frobenius(ct)}  # fmt: skip
+    out = {
+        "h_norm_plsm": float(np.linalg.norm(h.reshape(len(h), -1), axis=1).mean()),
+        "z_norm_cwm": float(np.linalg.norm(z_cwm.reshape(len(z_cwm), -1), axis=1).mean()),
+        "dynamics_frobenius_plsm": frobenius(pt),
+        "dynamics_frobenius_cwm": frobenius(ct),
+    }
     out["h_over_z"] = out["h_norm_plsm"] / out["z_norm_cwm"]
     print(f"mean ||h|| (PLSM) / mean ||z|| (CWM) = {out['h_norm_plsm']:.4g} / {out['z_norm_cwm']:.4g} = {out['h_over_z']:.3g}")
     print("| dynamics layer | Frobenius norm, PLSM | Frobenius norm, CWM |\n|---|---|---|")
@@ -144,7 +167,7 @@ def latent_pictures(out: Path, flags: list[str], l1: float, l2: float) -> dict:
     fig, axes = plt.subplots(1, 2, figsize=(8, 4))
     for ax, (name, model_flags) in zip(axes, [("CWM", ["--no-plsm"]), ("PLSM", ["--plsm"])]):
         run = train(out, f"heart_{name.lower()}", ["--env", "heart", *model_flags, *flags])
-        encoder, transition, ckpt = C.load_model(run / "model.pt", torch.device("cpu"))
+        encoder, transition, ckpt = load_model(run / "model.pt", torch.device("cpu"))
         data = eval_data(ckpt, ckpt["args"]["eval_episodes"] or 1000)
         obs = np.concatenate([data.observations(t) for t in range(data.episode_length)])
         actions = data.actions.T.reshape(-1)
@@ -163,7 +186,7 @@ def latent_pictures(out: Path, flags: list[str], l1: float, l2: float) -> dict:
     fig, axes = plt.subplots(1, 4, figsize=(14, 3.6))
     for ax, (name, model_flags) in zip(axes, models):
         run = train(out, "wall_" + name.split()[0].lower(), ["--env", "wall", *model_flags, *flags])
-        encoder, transition, ckpt = C.load_model(run / "model.pt", torch.device("cpu"))
+        encoder, transition, ckpt = load_model(run / "model.pt", torch.device("cpu"))
         data = eval_data(ckpt, ckpt["args"]["eval_episodes"] or 1000)
         pos = data.factors[:, :, 0].reshape(-1, 2).astype(int)  # the dot's cell in every eval frame
         z, _, _ = latents(encoder, transition, data.frames.reshape(-1, *data.frames.shape[2:]), np.zeros(len(pos), int))
@@ -198,8 +221,11 @@ def generalization(out: Path, env: str, seeds: list[int], flags: list[str]) -> d
     summaries = {"plsm": [], "cwm": []}
     for m in summaries:
         for seed in seeds:
-            run = train(out, f"{env}_{m}_{seed}", ["--env", env, "--plsm" if m == "plsm" else "--no-plsm",
-                                                   "--seed", str(seed), *extra, *flags])  # fmt: skip
+            run = train(
+                out,
+                f"{env}_{m}_{seed}",
+                ["--env", env, "--plsm" if m == "plsm" else "--no-plsm", "--seed", str(seed), *extra, *flags],
+            )
             summaries[m].append(json.loads((run / "summary.json").read_text()))
     conditions = [k for k in summaries["plsm"][0] if k.startswith("eval")]
     fig, axes = plt.subplots(1, len(conditions), figsize=(2.6 * len(conditions), 2.8), sharey=True, squeeze=False)

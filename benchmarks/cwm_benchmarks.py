@@ -77,11 +77,14 @@ def bf16_rows(repeats: int) -> None:
     sys.path.insert(0, str(ROOT))
     import cwm_plsm as C
 
-    print(f"machine: {C.machine(torch.device('cpu'))}")
+    C.machine(torch.device("cpu"), bf16=True)  # prints the machine line (and the emulated-bf16 warning)
     print("| model | batch | fp32 step (ms) | bf16 step (ms) | transitions/s fp32 | bf16 | speedup |")
     print("|---|---|---|---|---|---|---|")
-    for name, kw in (("flat, paper CNN", dict(encoder="cnn")), ("flat, small extractor", dict(encoder="small")),
-                     ("cswm-plsm, 9 slots", dict(arch="slots"))):  # fmt: skip
+    for name, kw in (
+        ("flat, paper CNN", dict(encoder="cnn")),
+        ("flat, small extractor", dict(encoder="small")),
+        ("cswm-plsm, 9 slots", dict(arch="slots")),
+    ):
         steps = {}
         for bf16 in (False, True):
             torch.manual_seed(0)
@@ -107,8 +110,10 @@ def bf16_rows(repeats: int) -> None:
                 if i >= 2:
                     times[bf16].append(time.perf_counter() - t)
         fp32, bf = statistics.median(times[False]), statistics.median(times[True])
-        print(f"| {name} | {B} | {1e3 * fp32:.1f} | {1e3 * bf:.1f} | {B / fp32:.0f} | {B / bf:.0f} | {fp32 / bf:.2f}x |",
-              flush=True)  # fmt: skip
+        print(
+            f"| {name} | {B} | {1e3 * fp32:.1f} | {1e3 * bf:.1f} | {B / fp32:.0f} | {B / bf:.0f} | {fp32 / bf:.2f}x |",
+            flush=True,
+        )
 
 
 def layout_rows(repeats: int, models: list, batch: int | None) -> None:
@@ -124,9 +129,11 @@ def layout_rows(repeats: int, models: list, batch: int | None) -> None:
     sys.path.insert(0, str(ROOT))
     import cwm_plsm as C
 
-    print(f"machine: {C.machine(torch.device('cpu'))}")
-    print("| model | encoder | batch | NCHW step (ms) | channels_last step (ms) | speed-up | first-step loss NCHW, "
-          "channels_last |")  # fmt: skip
+    C.machine(torch.device("cpu"), bf16=False)  # prints the machine line
+    print(
+        "| model | encoder | batch | NCHW step (ms) | channels_last step (ms) | speed-up | first-step loss NCHW, "
+        "channels_last |"
+    )
     print("|---|---|---|---|---|---|---|")
     cases = {"flat": ("flat, shapes", dict(env="shapes"), (3, 50, 50), 20),
              "cubes": ("cswm-plsm, cubes", dict(env="cubes", arch="slots"), (3, 50, 50), 36),
@@ -158,8 +165,11 @@ def layout_rows(repeats: int, models: list, batch: int | None) -> None:
         calls = {layout: functools.partial(step, layout) for layout in (False, True)}
         med = medians(interleaved(calls, repeats, torch.device("cpu")))  # after 2 warm-up rounds
         nchw, cl = med[False], med[True]
-        print(f"| {name} | {args.encoder if args.arch != 'slots' else args.extractor} | {B} | {1e3 * nchw:.1f} | "
-              f"{1e3 * cl:.1f} | {nchw / cl:.2f}x | {first[0]:.6f}, {first[1]:.6f} |", flush=True)  # fmt: skip
+        print(
+            f"| {name} | {args.encoder if args.arch != 'slots' else args.extractor} | {B} | {1e3 * nchw:.1f} | "
+            f"{1e3 * cl:.1f} | {nchw / cl:.2f}x | {first[0]:.6f}, {first[1]:.6f} |",
+            flush=True,
+        )
 
 
 def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> None:
@@ -184,8 +194,13 @@ def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> Non
         def __init__(self, K, D, A, hidden=512):
             super().__init__()
             self.K, self.D, self.A = K, D, A
-            self.obj_extractor = nn.Sequential(nn.Conv2d(3, hidden // 16, 10, stride=10), nn.BatchNorm2d(hidden // 16),
-                                               nn.ReLU(), nn.Conv2d(hidden // 16, K, 1), nn.Sigmoid())  # fmt: skip
+            self.obj_extractor = nn.Sequential(
+                nn.Conv2d(3, hidden // 16, 10, stride=10),
+                nn.BatchNorm2d(hidden // 16),
+                nn.ReLU(),
+                nn.Conv2d(hidden // 16, K, 1),
+                nn.Sigmoid(),
+            )
             self.fc1, self.fc2 = nn.Linear(25, hidden), nn.Linear(hidden, hidden)
             self.ln, self.fc3 = nn.LayerNorm(hidden), nn.Linear(hidden, D)
             self.edge_mlp = C.mlp(2 * D, hidden, hidden)
@@ -248,8 +263,7 @@ def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> Non
             a @ b
         return 2 * n**3 * reps / (time.perf_counter() - t) / 1e9
 
-    machine = C.machine(torch.device("cpu"))
-    print(f"machine: {machine}")
+    C.machine(torch.device("cpu"), bf16=False)  # prints the machine line
     peak = peak_gflops(torch.float32)
     print(f"fp32 matmul peak of this run (1024^2 @ 1024^2): {peak:.0f} GFLOP/s")
     print(f"\nmedians of {repeats} interleaved steps after 2 warm-up rounds, batch {batch}, fp32")
@@ -315,10 +329,15 @@ def cswm_rows(repeats: int, slot_counts: list, batch: int, profile: bool) -> Non
         med = {name: statistics.median(ts) for name, ts in times.items()}
         for name in steps:
             rate = flops[name] / med[name]
-            print(f"| {K} | {name} | {1e3 * med[name]:.1f} | {flops[name]:.1f} | {rate:.0f} ({100 * rate / peak:.0f}%) | "
-                  f"{batch / med[name]:.0f} | {med['c-swm re-stated'] / med[name]:.2f}x |", flush=True)  # fmt: skip
-        print(f"first-step loss on the same weights and batch, K = {K}: cwm_plsm {losses['cwm_plsm slots --no-plsm']:.6f}, "
-              f"c-swm re-stated {losses['c-swm re-stated']:.6f}")  # fmt: skip
+            print(
+                f"| {K} | {name} | {1e3 * med[name]:.1f} | {flops[name]:.1f} | {rate:.0f} ({100 * rate / peak:.0f}%) | "
+                f"{batch / med[name]:.0f} | {med['c-swm re-stated'] / med[name]:.2f}x |",
+                flush=True,
+            )
+        print(
+            f"first-step loss on the same weights and batch, K = {K}: cwm_plsm {losses['cwm_plsm slots --no-plsm']:.6f}, "
+            f"c-swm re-stated {losses['c-swm re-stated']:.6f}"
+        )
 
 
 def python(code: str) -> list[float]:
@@ -336,8 +355,12 @@ if __name__ == "__main__":
         help="bf16, cswm, layout: timed steps per variant (medians), after 2 warm-ups; train --bf16-too: rounds",
     )
     p.add_argument("--slots", type=int, nargs="+", default=[5, 9], help="cswm: the slot counts K (objects) to time")
-    p.add_argument("--batch-size", type=int, default=None, help="cswm: the batch (default c-swm's 1024); layout: "
-                   "instead of each model's default batch")  # fmt: skip
+    p.add_argument(
+        "--batch-size",
+        type=int,
+        default=None,
+        help="cswm: the batch (default c-swm's 1024); layout: instead of each model's default batch",
+    )
     p.add_argument(
         "--models",
         nargs="+",
@@ -346,8 +369,11 @@ if __name__ == "__main__":
         help="layout: the models to time (flat: paper CNN on shapes; cubes: large extractor; pong: medium)",
     )
     p.add_argument("--profile", action="store_true", help="cswm: also print torch.profiler's top ops of each model")
-    p.add_argument("--bf16-too", action="store_true",
-                   help="train: also --bf16, the precisions' one-epoch runs taking turns --repeats times")  # fmt: skip
+    p.add_argument(
+        "--bf16-too",
+        action="store_true",
+        help="train: also --bf16, the precisions' one-epoch runs taking turns --repeats times",
+    )
     a = p.parse_args()
     import torch
 
@@ -379,9 +405,25 @@ if __name__ == "__main__":
                 for r in range(rounds):  # the precisions take turns, each run a fresh process on the cached data
                     for i, extra in enumerate(precisions):
                         run = Path(d) / f"{encoder}_{i}_{r}"
-                        cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), "--env", "shapes", "--encoder", encoder,
-                               "--train-episodes", str(episodes), "--eval-episodes", "100", "--epochs", "1",
-                               "--data-dir", d, "--run-dir", str(run), *extra]  # fmt: skip
+                        cmd = [
+                            sys.executable,
+                            str(ROOT / "cwm_plsm.py"),
+                            "--env",
+                            "shapes",
+                            "--encoder",
+                            encoder,
+                            "--train-episodes",
+                            str(episodes),
+                            "--eval-episodes",
+                            "100",
+                            "--epochs",
+                            "1",
+                            "--data-dir",
+                            d,
+                            "--run-dir",
+                            str(run),
+                            *extra,
+                        ]
                         subprocess.run(cmd, check=True, capture_output=True)
                         sps[i].append(json.loads((run / "summary.json").read_text())["sps"])
                 med = [statistics.median(v) for v in sps.values()]
@@ -402,8 +444,13 @@ if __name__ == "__main__":
         opt = C.make_optimizer(enc, tr, args)
         enc(torch.zeros(8, 3, 50, 50, dtype=torch.uint8)).pow(2).mean().backward()
         opt.step()  # so that Adam holds its moments
-        state = {"args": asdict(args), "encoder": enc.state_dict(), "transition": tr.state_dict(),
-                 "optimizer": opt.state_dict(), "rng": C.rng_state()}  # fmt: skip
+        state = {
+            "args": asdict(args),
+            "encoder": enc.state_dict(),
+            "transition": tr.state_dict(),
+            "optimizer": opt.state_dict(),
+            "rng": C.rng_state(),
+        }
         with tempfile.TemporaryDirectory() as d:
             path = Path(d) / "checkpoint.pt"
             t = time.perf_counter()
@@ -415,9 +462,19 @@ if __name__ == "__main__":
             "| RSS with data (GiB) | peak RSS (GiB) |\n|---|---|---|---|---|"
         )
         with tempfile.TemporaryDirectory() as d:  # generated first, so that every row's peak is its evaluation's
-            subprocess.run([sys.executable, "-c", f"import sys; sys.path.insert(0, {str(ROOT)!r}); import datasets; "
-                            f"datasets.shapes(10000, 10, seed=2, data_dir={d!r})"], check=True)  # fmt: skip
-            for arch, encoder, name in (("flat", "cnn", "flat, cnn"), ("flat", "small", "flat, small"),
-                                        ("slots", "cnn", "cswm-plsm: slots, 9 x 2, small extractor")):  # fmt: skip
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-c",
+                    f"import sys; sys.path.insert(0, {str(ROOT)!r}); import datasets; "
+                    f"datasets.shapes(10000, 10, seed=2, data_dir={d!r})",
+                ],
+                check=True,
+            )
+            for arch, encoder, name in (
+                ("flat", "cnn", "flat, cnn"),
+                ("flat", "small", "flat, small"),
+                ("slots", "cnn", "cswm-plsm: slots, 9 x 2, small extractor"),
+            ):
                 total, rank, rss0, rss = python(EVAL.format(root=str(ROOT), d=d, encoder=encoder, arch=arch))
                 print(f"| {name} | {total:.1f} | {rank:.1f} | {rss0:.2f} | {rss:.2f} |", flush=True)

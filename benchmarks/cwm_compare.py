@@ -65,8 +65,10 @@ def frames_figure(reference: Path, out: Path) -> list[str]:
         diff = np.abs(cubes.astype(int) - cubes_ref)
         n_cubes = int((diff.max(axis=-1) > 20).sum())
         cells = [divmod(int(np.nonzero(grid[0] == j)[0][0]), 5) for j in range(k)]
-        lines.append(f"state {i} (objects at {cells}): shapes {n_shapes} px differ; "
-                     f"cubes mean |diff| {diff.mean():.2f} / 255, {n_cubes} px by more than 20")  # fmt: skip
+        lines.append(
+            f"state {i} (objects at {cells}): shapes {n_shapes} px differ; "
+            f"cubes mean |diff| {diff.mean():.2f} / 255, {n_cubes} px by more than 20"
+        )
         titles = ["c-swm shapes", f"this repo ({n_shapes} px differ)", "c-swm cubes", f"this repo ({n_cubes} px off > 20/255)"]
         for ax, frame, title in zip(axes[i], (shapes_ref, shapes, cubes_ref, cubes), titles):
             ax.imshow(frame, interpolation="nearest")
@@ -129,8 +131,14 @@ if __name__ == "__main__":
                     if (run_dir / "summary.json").exists():
                         continue
                     flags = ["--env", env, *a.flags.split(), "--epochs", str(a.epochs), "--seed", str(seed)]
-                    cmd = [sys.executable, str(ROOT / "cwm_plsm.py"), *flags, "--run-dir", str(run_dir),
-                           "--plsm" if model == "plsm" else "--no-plsm"]  # fmt: skip
+                    cmd = [
+                        sys.executable,
+                        str(ROOT / "cwm_plsm.py"),
+                        *flags,
+                        "--run-dir",
+                        str(run_dir),
+                        "--plsm" if model == "plsm" else "--no-plsm",
+                    ]
                     print(" ".join(cmd[1:]), flush=True)
                     t = time.time()
                     subprocess.run(cmd, check=True, cwd=ROOT, stdout=subprocess.DEVNULL)

@@ -204,7 +204,7 @@ def test_slot_gnn():
         (dict(resume=True, run_dir="/no/such/run"), "--resume needs --run-dir holding a checkpoint.pt"),
         (dict(checkpoint_freq=-1), "--checkpoint-freq must be an integer in [0, inf)"),
         # issue 29: a path flag that would be ignored, and flags that exclude each other
-        (dict(checkpoint="model.pt"), "--checkpoint is read only with --eval-only; to continue a run, pass --resume"),
+        (dict(checkpoint="model.pt"), "--checkpoint is read only with --eval-only; to continue a run: --resume"),
         (dict(eval_only=True, checkpoint="model.pt", resume=True, run_dir="."), "--eval-only and --resume exclude"),
     ],
 )
@@ -226,11 +226,13 @@ def test_unknown_env_suggests_the_closest_dataset(argv, hint):
     env = argv[-1].split("=")[-1]
     with pytest.raises(SystemExit) as err:
         C.check_env_flag(argv)
-    assert str(err.value) == (f"cwm_plsm.py: error: --env {env} is not a dataset of cwm_plsm.py{hint} (every choice: "
-                              "python cwm_plsm.py --help, docs/cwm_plsm.md#usage)")  # fmt: skip
+    assert str(err.value) == (
+        f"cwm_plsm.py: error: --env {env} is not a dataset of cwm_plsm.py{hint} (every choice: "
+        "python cwm_plsm.py --help, docs/cwm_plsm.md#usage)"
+    )
     C.check_env_flag(["--env", "shapes", "--env=wall"])  # valid names pass
     docs = (ROOT / "docs" / "cwm_plsm.md").read_text()
-    assert all(f"`{e}`" in docs.split("## Usage")[1].split("## Outputs")[0] for e in C.ENVS)  # the docs list them
+    assert all(f"`{e}`" in docs.split("## Usage")[1].split("## Logged metrics")[0] for e in C.ENVS)  # the docs list them
 
 
 def test_bad_env_is_rejected_in_one_line(run_script):
@@ -244,8 +246,9 @@ def test_track_without_wandb_fails_before_the_run_dir(monkeypatch, tmp_path):
     monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "wandb" else real(name, *a))
     with pytest.raises(SystemExit) as err:
         C.check_args(C.resolve_defaults(C.Args(track=True, run_dir=str(tmp_path / "run"))))
-    assert str(err.value) == ("cwm_plsm.py: error: --track needs wandb, which is not installed: pip install wandb (or pip "
-                              "install -e '.[track]')")  # fmt: skip
+    assert str(err.value) == (
+        "cwm_plsm.py: error: --track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')"
+    )
     assert not (tmp_path / "run").exists()
 
 
@@ -265,8 +268,19 @@ def test_copy_action_from_the_command_line(run_script):
     assert tyro.cli(C.Args, args=["--copy-action", "False"]).copy_action is False
     assert tyro.cli(C.Args, args=[]).copy_action is None
     # parsed, then refused by check_args: the slot-count line, not a usage error
-    proc = run_script("cwm_plsm.py", "--arch", "slots", "--num-objects", "3", "--num-slots", "2", "--copy-action", "False",
-                      check=False, timeout=60)  # fmt: skip
+    proc = run_script(
+        "cwm_plsm.py",
+        "--arch",
+        "slots",
+        "--num-objects",
+        "3",
+        "--num-slots",
+        "2",
+        "--copy-action",
+        "False",
+        check=False,
+        timeout=60,
+    )
     last = proc.stderr.strip().splitlines()[-1]
     assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
     assert last.startswith("cwm_plsm.py: error: --copy-action False") and "pass --copy-action True" in last
@@ -284,7 +298,9 @@ def check_summary(run_dir, env, plsm, horizons=("1", "5", "10")):
     for key in ("script", "env", "seed", "plsm", "beta", "global_step", "wall_time_s", "sps", "args", "model", "eval"):
         assert key in summary
     assert summary["script"] == "cwm_plsm.py" and summary["env"] == env and summary["plsm"] is plsm
-    assert summary["model"] == C.model_name(C.args_from_dict(summary["args"]))
+    assert summary["model"] == C.model_name(
+        C.Args(**{k: tuple(v) if isinstance(v, list) else v for k, v in summary["args"].items()})
+    )
     assert sorted(summary["eval"]) == sorted(horizons)
     for res in summary["eval"].values():
         assert 0 <= res["hits_at_1"] <= res["mrr"] <= 1
@@ -293,6 +309,7 @@ def check_summary(run_dir, env, plsm, horizons=("1", "5", "10")):
     return summary
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env", ["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing"])
 def test_smoke_every_dataset(env, run_script, tmp_path):
     run_script("cwm_plsm.py", "--env", env, *TINY, "--run-dir", str(tmp_path))
@@ -314,6 +331,7 @@ def test_smoke_every_dataset(env, run_script, tmp_path):
         assert tag in scalars and all(math.isfinite(v) for v in scalars[tag]), tag
 
 
+@pytest.mark.slow
 def test_baseline_has_no_plsm_term(run_script, tmp_path):
     run_script("cwm_plsm.py", "--env", "shapes", "--no-plsm", *TINY, "--run-dir", str(tmp_path))
     check_summary(tmp_path, "shapes", plsm=False)
@@ -321,6 +339,7 @@ def test_baseline_has_no_plsm_term(run_script, tmp_path):
     assert "losses/plsm_reg" not in scalars and "stats/h_norm" not in scalars and "losses/contrastive_pos" in scalars
 
 
+@pytest.mark.slow
 def test_movi_from_exported_frames(run_script, tmp_path):
     from PIL import Image
 
@@ -350,19 +369,24 @@ VARIANTS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("model", sorted(VARIANTS))
 def test_smoke_every_variant(model, run_script, tmp_path):
     run_script("cwm_plsm.py", "--env", "shapes", *TINY, *VARIANTS[model], "--run-dir", str(tmp_path))
     summary = check_summary(tmp_path, "shapes", plsm="--no-plsm" not in VARIANTS[model])
     assert summary["model"] == model
     scalars = read_scalars(tmp_path)
-    expected = {"plsm_reg": model in ("cswm-plsm", "hybrid", "plsm-noquery", "plsm-wd"), "z_l1": model == "cwm-l1",
-                "z_l2": model == "cwm-l2"}  # fmt: skip
+    expected = {
+        "plsm_reg": model in ("cswm-plsm", "hybrid", "plsm-noquery", "plsm-wd"),
+        "z_l1": model == "cwm-l1",
+        "z_l2": model == "cwm-l2",
+    }
     for term, present in expected.items():
         assert (f"losses/{term}" in scalars) == present, term
     assert all(math.isfinite(v) for v in scalars["losses/total"])
 
 
+@pytest.mark.slow
 def test_slots_on_atari_with_one_object_grid(run_script, tmp_path):
     run_script("cwm_plsm.py", "--env", "pong", "--arch", "slots", *TINY, "--run-dir", str(tmp_path / "pong"))
     s = check_summary(tmp_path / "pong", "pong", plsm=True)
@@ -373,21 +397,43 @@ def test_slots_on_atari_with_one_object_grid(run_script, tmp_path):
     assert check_summary(tmp_path / "k1", "shapes", plsm=True)["args"]["num_slots"] == 1
 
 
+@pytest.mark.slow
 def test_save_eval_only_and_determinism(run_script, tmp_path):
     flags = ["--env", "shapes", *TINY, "--encoder", "small", "--hinge", "state"]
     run_script("cwm_plsm.py", *flags, "--save-model", "--run-dir", str(tmp_path / "a"))
     run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "b"))
     a, b = check_summary(tmp_path / "a", "shapes", True), check_summary(tmp_path / "b", "shapes", True)
     assert a["eval"] == b["eval"]  # the same seed on CPU gives the same numbers
-    run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "a" / "model.pt"), "--eval-episodes", "40",
-               "--run-dir", str(tmp_path / "e"))  # fmt: skip
+    run_script(
+        "cwm_plsm.py",
+        "--eval-only",
+        "--checkpoint",
+        str(tmp_path / "a" / "model.pt"),
+        "--eval-episodes",
+        "40",
+        "--run-dir",
+        str(tmp_path / "e"),
+    )
     e = check_summary(tmp_path / "e", "shapes", True)
     assert e["eval"] == a["eval"] and e["args"]["encoder"] == "small"  # the shape came from the checkpoint
 
 
+@pytest.mark.slow
 def test_generalization_evaluations(run_script, tmp_path):
-    run_script("cwm_plsm.py", "--env", "shapes", *TINY, "--eval-objects", "1", "3", "--horizons", "1", "5",
-               "--run-dir", str(tmp_path / "s"))  # fmt: skip
+    run_script(
+        "cwm_plsm.py",
+        "--env",
+        "shapes",
+        *TINY,
+        "--eval-objects",
+        "1",
+        "3",
+        "--horizons",
+        "1",
+        "5",
+        "--run-dir",
+        str(tmp_path / "s"),
+    )
     s = check_summary(tmp_path / "s", "shapes", True, horizons=("1", "5"))
     assert sorted(s["eval_objects_1"]) == ["1", "5"] and "eval_objects_3" in s
     run_script("cwm_plsm.py", "--env", "dsprites", *TINY, "--eval-noise", "0.1", "0.2", "--run-dir", str(tmp_path / "d"))
@@ -397,16 +443,46 @@ def test_generalization_evaluations(run_script, tmp_path):
     assert d["eval_noise_0.2"] != d["eval"]
 
 
+@pytest.mark.slow
 def test_short_training_learns_shapes(run_script, tmp_path):
     """A learning check: 40 episodes, 4 epochs of PLSM with the small extractor beat chance (1/200) by far."""
-    run_script("cwm_plsm.py", "--env", "shapes", "--encoder", "small", "--train-episodes", "40", "--epochs", "4",
-               "--batch-size", "128", "--eval-episodes", "200", "--run-dir", str(tmp_path))  # fmt: skip
+    run_script(
+        "cwm_plsm.py",
+        "--env",
+        "shapes",
+        "--encoder",
+        "small",
+        "--train-episodes",
+        "40",
+        "--epochs",
+        "4",
+        "--batch-size",
+        "128",
+        "--eval-episodes",
+        "200",
+        "--run-dir",
+        str(tmp_path),
+    )
     s = check_summary(tmp_path, "shapes", True)
     assert s["eval"]["1"]["hits_at_1"] > 0.5, s["eval"]
 
 
-RESUME_FLAGS = ["--env", "shapes", "--encoder", "small", "--train-episodes", "4", "--eval-episodes", "40", "--batch-size",
-                "64", "--hidden-dim", "64", "--epochs", "20"]  # fmt: skip
+RESUME_FLAGS = [
+    "--env",
+    "shapes",
+    "--encoder",
+    "small",
+    "--train-episodes",
+    "4",
+    "--eval-episodes",
+    "40",
+    "--batch-size",
+    "64",
+    "--hidden-dim",
+    "64",
+    "--epochs",
+    "20",
+]
 
 
 @pytest.fixture(scope="module")
@@ -430,6 +506,7 @@ def interrupted(data_dir, run_dir, sig, flags=RESUME_FLAGS):
     return proc.returncode, stderr
 
 
+@pytest.mark.slow
 def test_resume_after_sigkill_gives_the_same_numbers(data_dir, run_script, whole_run, tmp_path):
     """A run killed outright (no handler runs) resumes from the checkpoint.pt that the default --checkpoint-freq 1 wrote."""
     cut = tmp_path / "cut"
@@ -471,6 +548,57 @@ def test_sigterm_stops_with_the_same_line(data_dir, tmp_path):
     assert line.startswith(f"cwm_plsm.py: interrupted by SIGTERM; resume from {tmp_path / 'cut' / 'checkpoint.pt'} with: ")
 
 
+def test_resume_may_change_only_what_does_not_shape_the_run():
+    """--resume accepts the same arguments as before the redesign (what evaluates, logs or runs the epochs to come) and
+    refuses every other change in one line; --eval-only takes from its file exactly the model's shape."""
+    shaping = {
+        "env",
+        "num_objects",
+        "encoder",
+        "small_maps",
+        "hidden_dim",
+        "latent_dim",
+        "plsm",
+        "query_dim",
+        "arch",
+        "bottleneck",
+        "topk",
+        "hybrid_split",
+        "extractor",
+        "num_slots",
+        "slot_dim",
+        "copy_action",
+    }
+    training = {
+        "seed",
+        "data_seed",
+        "train_episodes",
+        "batch_size",
+        "learning_rate",
+        "bf16",
+        "margin",
+        "hinge",
+        "keep",
+        "beta",
+        "dynamics_weight_decay",
+        "z_l1",
+        "z_l2",
+        "dsprites_path",
+        "movi_dir",
+    }
+    fields = set(dataclasses.asdict(C.Args()))
+    assert set(C.RESUME_MAY_CHANGE) == fields - shaping - training and set(C.EVAL_FROM_CLI) == fields - shaping
+    saved = dataclasses.asdict(C.resolve_defaults(C.Args()))
+    C.check_resume(saved, C.resolve_defaults(C.Args(epochs=200, eval_episodes=50, horizons=(1,), log_freq=5)))
+    for change in (dict(hidden_dim=64), dict(seed=2), dict(beta=0.5), dict(keep="best")):
+        with pytest.raises(SystemExit) as err:
+            C.check_resume(saved, C.resolve_defaults(C.Args(**change)))
+        name, value = next(iter(change.items()))
+        text = str(err.value)
+        assert text.startswith("cwm_plsm.py: error: --resume with arguments that differ from the checkpoint's: ")
+        assert f"--{name.replace('_', '-')} {saved[name]} -> {value}" in text and "\n" not in text
+
+
 def test_interrupt_before_the_first_checkpoint(tmp_path, capsys):
     """In-process: the handler's line when no checkpoint.pt exists yet, and its exit status."""
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
@@ -482,13 +610,15 @@ def test_interrupt_before_the_first_checkpoint(tmp_path, capsys):
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
     assert err.value.code == 130
-    assert capsys.readouterr().err == ("cwm_plsm.py: interrupted by SIGINT; no checkpoint.pt was written yet (see "
-                                       "--checkpoint-freq), so it cannot be resumed\n")  # fmt: skip
+    assert capsys.readouterr().err == (
+        "cwm_plsm.py: interrupted by SIGINT; no checkpoint.pt was written yet (see "
+        "--checkpoint-freq), so it cannot be resumed\n"
+    )
 
 
 def test_writes_are_atomic_and_fail_in_one_line(tmp_path):
     """checkpoint.pt, model.pt, summary.json, hits_at_1.png: an interrupted write leaves the previous file and no
-    temporary file; a failed one (a full disk) ends in one line naming the flag and the path."""
+    temporary file; a failed one (a full disk) ends in one line naming the run dir and the file."""
     path = tmp_path / "checkpoint.pt"
     C.save_checkpoint(path, {"epoch": 1})
     assert torch.load(path, weights_only=True) == {"script": "cwm_plsm.py", "epoch": 1}
@@ -502,23 +632,22 @@ def test_writes_are_atomic_and_fail_in_one_line(tmp_path):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
 
     with pytest.raises(KeyboardInterrupt):
-        C.atomic_write(path, interrupted_write, "--checkpoint-freq")
+        C.atomic_write(path, interrupted_write)
     with pytest.raises(SystemExit) as err:
-        C.atomic_write(tmp_path / "model.pt", full_disk, "--save-model")
-    assert (
-        str(err.value)
-        == f"cwm_plsm.py: error: --save-model {tmp_path / 'model.pt'}: cannot write it (No space left on device)"
-    )
+        C.atomic_write(tmp_path / "model.pt", full_disk)
+    assert str(err.value) == f"cwm_plsm.py: error: --run-dir {tmp_path}: cannot write model.pt (No space left on device)"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint.pt"]
     assert torch.load(path, weights_only=True)["epoch"] == 1
 
 
+@pytest.mark.slow
 def test_nonfinite_loss_stops_or_is_skipped(run_script, tmp_path):
     flags = ["--env", "shapes", *TINY, "--learning-rate", "1e30", "--log-freq", "1"]  # diverges within two steps
     proc = run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "stop"), check=False)
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode != 0 and "Traceback" not in proc.stderr
-    assert lines[-1].startswith("cwm_plsm.py: error: non-finite loss term ") and "global_step" in lines[-1]
+    assert lines[-1].startswith("cwm_plsm.py: error: non-finite loss term ") and "(global_step=" in lines[-1]
+    assert lines[-1].endswith("; no checkpoint was written"), lines[-1]  # it diverges in epoch 1, before a checkpoint
     assert not (tmp_path / "stop" / "summary.json").exists()
     # the weights blow up in the first step and every later batch is skipped: a whole epoch skipped stops the run
     proc = run_script("cwm_plsm.py", *flags, "--skip-nonfinite", "--run-dir", str(tmp_path / "skip"), check=False)
@@ -537,12 +666,13 @@ def test_nonfinite_parameters_stop_the_run(monkeypatch):
     """A parameter that turned NaN while the loss was still finite (or skipped) is named, once per epoch."""
     args = C.resolve_defaults(C.Args(hidden_dim=16))
     encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
-    assert C.nonfinite_parameter(encoder, transition) is None
+    assert C.first_nonfinite({"encoder": encoder, "transition": transition}) is None
     with torch.no_grad():
         transition.dynamics[0].bias[3] = math.inf
-    assert C.nonfinite_parameter(encoder, transition) == "transition.dynamics.0.bias"
+    assert C.first_nonfinite({"encoder": encoder, "transition": transition}) == "transition.dynamics.0.bias"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", ["garbage", "legacy-magic", "not-a-model", "empty-args"])
 def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
     bad = tmp_path / "model.pt"
@@ -552,8 +682,9 @@ def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
         torch.save({"weights": torch.zeros(3)}, bad)
     else:  # every key, but no recorded arguments: was a KeyError on ckpt["args"]["env"]
         torch.save({"args": {}, "encoder": {}, "transition": {}, "obs_shape": [3, 50, 50], "num_actions": 36}, bad)
-    proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(bad), "--run-dir", str(tmp_path / "e"), check=False,
-                      timeout=60)  # fmt: skip
+    proc = run_script(
+        "cwm_plsm.py", "--eval-only", "--checkpoint", str(bad), "--run-dir", str(tmp_path / "e"), check=False, timeout=60
+    )
     last = proc.stderr.strip().splitlines()[-1]
     assert (
         proc.returncode != 0
@@ -571,11 +702,13 @@ def test_bad_checkpoint_and_run_dir(kind, run_script, tmp_path):
 
 @pytest.mark.parametrize(
     "overrides, message",
-    [(dict(train_episodes=10**9), r"lower --train-episodes \(now 1000000000; at most \d+ fit\)$"),
-     (dict(eval_episodes=10**9), r"lower --eval-episodes \(now 1000000000; at most \d+ fit\)$"),
-     (dict(hidden_dim=10**9), r"lower --hidden-dim \(now 1000000000\) or --latent-dim$")],
-)  # fmt: skip
-def test_too_large_for_memory_stops_before_building(overrides, message):
+    [
+        (dict(train_episodes=10**9), r"lower --train-episodes \(now 1000000000; at most \d+ fit\)$"),
+        (dict(eval_episodes=10**9), r"lower --eval-episodes \(now 1000000000; at most \d+ fit\)$"),
+        (dict(hidden_dim=10**9), r"lower --hidden-dim \(now 1000000000\) or --latent-dim$"),
+    ],
+)
+def test_too_large_for_memory_stops_before_building(overrides, message, capsys):
     """The memory estimate (parameters, gradients and Adam; the datasets) stops a run that cannot fit, in one line
     naming the flag to lower, before any data or weights exist (it was numpy's or torch's allocation error, or a
     machine swapping). It builds the model on the meta device and draws from no RNG."""
@@ -585,10 +718,14 @@ def test_too_large_for_memory_stops_before_building(overrides, message):
         C.check_memory(args, torch.device("cpu"))
     text = str(err.value)
     assert text.startswith("cwm_plsm.py: error: the run needs about ") and re.search(message, text) and "\n" not in text, text
-    line = C.check_memory(C.resolve_defaults(C.Args()), torch.device("cpu"))  # the paper's setting fits, and says so
+    C.check_memory(C.resolve_defaults(C.Args()), torch.device("cpu"))  # the paper's setting fits, and says so
+    line = capsys.readouterr().out.strip()
     # 1000 x 101 and 10,000 x 11 frames of 50 x 50 x 3 bytes; 6.29M parameters of 4 x 4 bytes
-    assert re.fullmatch(r"memory: 6\.29M parameters, 0\.09 GiB with gradients and Adam; datasets 1\.47 GiB in memory "
-                        r"\(train 0\.71, eval 0\.77\); this machine has [\d.]+ GiB", line), line  # fmt: skip
+    assert re.fullmatch(
+        r"memory: 6\.29M parameters, 0\.09 GiB with gradients and Adam; datasets 1\.47 GiB in memory "
+        r"\(train 0\.71, eval 0\.77\); this machine has [\d.]+ GiB",
+        line,
+    ), line
     assert torch.equal(torch.get_rng_state(), rng)
 
 
@@ -600,6 +737,7 @@ def test_too_large_for_memory_from_the_shell(run_script, tmp_path):
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("env", ["shapes", "cubes", "pong", "spaceinvaders", "dsprites", "bouncing", "movi", "heart", "wall"])
 def test_memory_estimate_knows_the_data_shapes(env, data_dir, tmp_path):
     """DATA_SHAPES (what the estimate assumes before any data exists) against the data datasets.py generates."""
@@ -630,40 +768,29 @@ def test_memory_estimate_knows_the_data_shapes(env, data_dir, tmp_path):
     assert (train_n, eval_n) == ((2, 1) if env == "movi" else (5, 7))  # movi: one episode per video folder, at most
 
 
-def test_weights_that_do_not_fit_or_are_not_finite(tmp_path):
-    args = C.resolve_defaults(C.Args(hidden_dim=16))
-    encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
-    saved = {"args": dataclasses.asdict(args), "obs_shape": [3, 50, 50], "num_actions": 36,
-             "encoder": encoder.state_dict(), "transition": transition.state_dict()}  # fmt: skip
-    cases = {"foreign": ({"args": {**saved["args"], "hidden_dim": 32}}, "its encoder does not fit the model"),
-             "nonfinite": ({"transition": {k: v * math.nan for k, v in saved["transition"].items()}},
-                           "non-finite weights in its transition")}  # fmt: skip
-    for name, (change, message) in cases.items():
-        torch.save({**saved, **change}, tmp_path / f"{name}.pt")
-        with pytest.raises(SystemExit) as stop:
-            C.load_model(tmp_path / f"{name}.pt", torch.device("cpu"))
-        assert str(stop.value).startswith(f"cwm_plsm.py: error: --checkpoint {tmp_path / name}.pt: {message}"), str(stop.value)
-    torch.save(saved, tmp_path / "good.pt")
-    loaded, _, _ = C.load_model(tmp_path / "good.pt", torch.device("cpu"))
-    assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in loaded.state_dict().items())
-
-
+@pytest.mark.slow
 def test_progress_lines_in_training_and_evaluation(run_script, tmp_path):
-    proc = run_script("cwm_plsm.py", "--env", "shapes", *TINY, "--progress-interval", "0", "--eval-chunk", "16",
-                      "--run-dir", str(tmp_path))  # fmt: skip
+    proc = run_script(
+        "cwm_plsm.py", "--env", "shapes", *TINY, "--progress-interval", "0", "--eval-chunk", "16", "--run-dir", str(tmp_path)
+    )
     lines = proc.stdout.splitlines()
     training = [line for line in lines if line.startswith("epoch ")]
     assert len(training) == 2 * 7  # every batch of 400 transitions in 64s, 2 epochs: each with the training's ETA
     assert all(re.search(r" ETA \d+:\d\d:\d\d for training, run ETA \d+:\d\d:\d\d$", line) for line in training), training
     assert training[-1].startswith("epoch 2/2 global_step=800 ") and "contrastive_pos=" in training[-1]
-    for part in ("eval: rolled out 16/40 episodes, ETA ", "eval: rolled out 32/40 episodes, ETA ",
-                 "eval horizon 10: ranked 32/40 rows, ETA "):  # fmt: skip
+    for part in (
+        "eval: rolled out 16/40 episodes, ETA ",
+        "eval: rolled out 32/40 episodes, ETA ",
+        "eval horizon 10: ranked 32/40 rows, ETA ",
+    ):
         line = next(line for line in lines if line.startswith(part))
         assert re.search(r"ETA \d+:\d\d:\d\d for them, run ETA \d+:\d\d:\d\d$", line), line
     # the first line of every phase carries the whole run's ETA: data ("?": nothing measured yet), training, evaluation
     assert next(line for line in lines if line.startswith("loading the training and eval sets")).endswith(", run ETA ?")
-    assert re.search(r"^evaluating on 40 eval episodes, horizons \[1, 5, 10\], run ETA \d+:\d\d:\d\d$",
-                     next(line for line in lines if line.startswith("evaluating on"))), lines  # fmt: skip
+    assert re.search(
+        r"^evaluating on 40 eval episodes, horizons \[1, 5, 10\], run ETA \d+:\d\d:\d\d$",
+        next(line for line in lines if line.startswith("evaluating on")),
+    ), lines
     assert "nan" not in proc.stdout.lower()
 
 
@@ -776,6 +903,7 @@ def test_keep_best_keeps_the_lowest_loss_model():
     assert C.keep_best(None, 1, math.nan, encoder, transition) is None
 
 
+@pytest.mark.slow
 def test_slots_keep_the_lowest_loss_model_through_resume_and_save(run_script, tmp_path):
     flags = ["--env", "shapes", "--arch", "slots", *TINY[2:], "--checkpoint-freq", "1", "--save-model"]
     run_script("cwm_plsm.py", *flags, "--epochs", "2", "--run-dir", str(tmp_path))
@@ -795,8 +923,16 @@ def test_slots_keep_the_lowest_loss_model_through_resume_and_save(run_script, tm
     saved = torch.load(tmp_path / "model.pt", weights_only=True)
     for part in ("encoder", "transition"):
         assert all(torch.equal(saved[part][k], v) for k, v in ckpt["best"][part].items()), part
-    run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(tmp_path / "model.pt"), "--eval-episodes", "40",
-               "--run-dir", str(tmp_path / "e"))  # fmt: skip
+    run_script(
+        "cwm_plsm.py",
+        "--eval-only",
+        "--checkpoint",
+        str(tmp_path / "model.pt"),
+        "--eval-episodes",
+        "40",
+        "--run-dir",
+        str(tmp_path / "e"),
+    )
     e = check_summary(tmp_path / "e", "shapes", plsm=True)
     assert e["eval"] == resumed["eval"] and e["kept_epoch"] == 1  # the kept model was evaluated
 
@@ -827,6 +963,7 @@ def test_bf16_keeps_the_loss_and_fp32_state(arch):
     assert all(v.dtype == torch.float32 for st in optimizer.state.values() for k, v in st.items() if k != "step")
 
 
+@pytest.mark.slow
 def test_bf16_run_warns_where_the_cpu_has_no_bf16_units(run_script, tmp_path):
     # one training step: emulated bfloat16 (AVX2) takes seconds a step even at this size
     flags = ["--epochs", "1", "--batch-size", "100", "--hidden-dim", "64", "--eval-episodes", "40", "--train-episodes", "1"]
@@ -894,11 +1031,26 @@ def checkpoint_files(tmp_path_factory):
     d = tmp_path_factory.mktemp("checkpoints")
     args = C.resolve_defaults(C.Args(hidden_dim=16, encoder="small"))
     encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
-    model = {"args": dataclasses.asdict(args), "encoder": encoder.state_dict(), "transition": transition.state_dict(),
-             "obs_shape": [3, 50, 50], "num_actions": 36, "global_step": 0, "kept_epoch": None}  # fmt: skip
-    state = {**model, "optimizer": C.make_optimizer(encoder, transition, args).state_dict(), "rng": C.rng_state(),
-             "epoch": 1, "step": 1, "skipped": 0, "train_time": 1.0, "best": None}  # fmt: skip
-    C.save_checkpoint(d / "model.pt", model, "--save-model")
+    model = {
+        "args": dataclasses.asdict(args),
+        "encoder": encoder.state_dict(),
+        "transition": transition.state_dict(),
+        "obs_shape": [3, 50, 50],
+        "num_actions": 36,
+        "global_step": 0,
+        "kept_epoch": None,
+    }
+    state = {
+        **model,
+        "optimizer": C.make_optimizer(encoder, transition, args).state_dict(),
+        "rng": C.rng_state(),
+        "epoch": 1,
+        "step": 1,
+        "skipped": 0,
+        "train_time": 1.0,
+        "best": None,
+    }
+    C.save_checkpoint(d / "model.pt", model)
     C.save_checkpoint(d / "checkpoint.pt", state)
     (d / "folder.pt").mkdir()
     (d / "corrupt.pt").write_bytes(b"not a checkpoint")
@@ -957,12 +1109,14 @@ def test_every_bad_checkpoint_ends_in_one_line(checkpoint_files, flag, keys, req
             assert text.endswith(problem), (name, text)
 
 
+@pytest.mark.slow
 def test_eval_only_of_a_checkpoint_pt_evaluates_its_model(checkpoint_files, run_script, tmp_path):
     """--eval-only --checkpoint RUN/checkpoint.pt works as with a model.pt, and prints the evaluation table as training
     does; another script's file ends in one line and creates no run dir."""
     path = checkpoint_files["checkpoint"][0]
-    proc = run_script("cwm_plsm.py", "--eval-only", "--checkpoint", str(path), "--eval-episodes", "40", "--run-dir",
-                      str(tmp_path / "e"))  # fmt: skip
+    proc = run_script(
+        "cwm_plsm.py", "--eval-only", "--checkpoint", str(path), "--eval-episodes", "40", "--run-dir", str(tmp_path / "e")
+    )
     s = check_summary(tmp_path / "e", "shapes", plsm=True)
     assert s["args"]["encoder"] == "small" and s["global_step"] == 0
     table = [line for line in proc.stdout.splitlines() if re.match(r"eval +(1|5|10) +[\d.]+% +[\d.]+%$", line)]
@@ -1002,7 +1156,7 @@ def test_every_data_path_ends_in_one_line(tmp_path):
         (dict(env="movi", movi_dir=str(d / "no")), f"--movi-dir {d / 'no'}: does not exist"),
         (dict(env="movi", movi_dir=str(d / "file")), f"--movi-dir {d / 'file'}: is a file"),
         (dict(env="movi", movi_dir=str(d / "half")), f"--movi-dir {d / 'half'}: lacks train/ or validation/"),
-        (dict(data_dir=str(d / "file")), f"--data-dir {d / 'file'}: {d / 'file'} is a file, not a directory"),
+        (dict(data_dir=str(d / "file")), f"--data-dir {d / 'file'}: it is a file, not a directory"),
         (dict(data_dir=str(d / "file" / "sub")), f"--data-dir {d / 'file' / 'sub'}: {d / 'file'} is a file, not a directory"),
         (dict(run_dir=str(d / "file")), f"--run-dir {d / 'file'}: it is a file, not a directory"),
         (dict(run_dir=str(d / "file" / "run")), f"--run-dir {d / 'file' / 'run'}: {d / 'file'} is a file, not a directory"),
@@ -1021,7 +1175,7 @@ def test_every_data_path_ends_in_one_line(tmp_path):
         (
             dict(env="movi", movi_dir=str(d / "broken")),
             f"--movi-dir {d / 'broken' / 'validation' / '0' / '03.png'}: not a readable image (UnidentifiedImageError)",
-        ),  # fmt: skip
+        ),
     ]
     for overrides, message in checked + loaded:
         args = C.resolve_defaults(C.Args(**{**tiny, **overrides}))
@@ -1036,6 +1190,7 @@ def test_every_data_path_ends_in_one_line(tmp_path):
     assert C.load_split(good, "eval").frames.shape == (1, 14, 3, 64, 64)
 
 
+@pytest.mark.slow
 def test_bad_files_from_the_shell_leave_nothing_behind(checkpoint_files, run_script, tmp_path):
     """As a user sees them: one line, no traceback, the run dir as it was (--resume) or not created at all."""
     run = tmp_path / "run"
@@ -1047,20 +1202,50 @@ def test_bad_files_from_the_shell_leave_nothing_behind(checkpoint_files, run_scr
     message = f"cwm_plsm.py: error: --resume {run / 'checkpoint.pt'}: corrupt, or not a checkpoint ("
     assert proc.stderr.strip().startswith(message) and "\n" not in proc.stderr.strip(), proc.stderr
     (tmp_path / "corrupt.npz").write_bytes(b"junk")
-    proc = run_script("cwm_plsm.py", "--env", "dsprites", "--dsprites-path", str(tmp_path / "corrupt.npz"), *TINY, "--run-dir",
-                      str(tmp_path / "d"), check=False)  # fmt: skip
+    proc = run_script(
+        "cwm_plsm.py",
+        "--env",
+        "dsprites",
+        "--dsprites-path",
+        str(tmp_path / "corrupt.npz"),
+        *TINY,
+        "--run-dir",
+        str(tmp_path / "d"),
+        check=False,
+    )
     last = proc.stderr.strip().splitlines()[-1]
     assert proc.returncode != 0 and "Traceback" not in proc.stderr and not (tmp_path / "d").exists()
     assert last.startswith(f"cwm_plsm.py: error: --dsprites-path {tmp_path / 'corrupt.npz'}: not a dSprites .npz"), last
 
 
+@pytest.mark.slow
 def test_read_only_data_dir_runs_from_memory(run_script, tmp_path):
     """--data-dir where nothing can be written (was: datasets.py's OSError traceback from the cache write): the run
     generates its data, says so in one warning line per set, and ends as usual with nothing written there."""
     ro = read_only_dir(tmp_path)
-    proc = run_script("cwm_plsm.py", "--env", "heart", *TINY, "--data-dir", str(ro / "plsm_cache"), "--run-dir",
-                      str(tmp_path / "run"))  # fmt: skip
+    proc = run_script(
+        "cwm_plsm.py", "--env", "heart", *TINY, "--data-dir", str(ro / "plsm_cache"), "--run-dir", str(tmp_path / "run")
+    )
     check_summary(tmp_path / "run", "heart", plsm=True)
     warnings = [line for line in proc.stderr.splitlines() if line.startswith("warning: cannot write the dataset cache")]
     assert len(warnings) == 2 and "Traceback" not in proc.stderr and not (ro / "plsm_cache").exists(), proc.stderr
     assert all("using the data in memory" in w and "--data-dir" in w for w in warnings)
+
+
+def test_docs_show_every_plsm_line_in_cleanrl_order():
+    """docs/cwm_plsm.md lists `grep "# PLSM:" cwm_plsm.py` exactly, every marker says what it marks, and the page has
+    CleanRL's sections in order."""
+    source = [line for line in (ROOT / "cwm_plsm.py").read_text().splitlines() if "# PLSM:" in line]
+    assert len(source) >= 16 and all(re.search(r"# PLSM: \w", line) for line in source), source
+    docs = (ROOT / "docs" / "cwm_plsm.md").read_text()
+    block = docs.split("### Every `# PLSM:` line")[1].split("```text\n", 1)[1].split("\n```", 1)[0]
+    assert block.splitlines() == source
+    sections = [
+        "## Overview",
+        "## Usage",
+        "## Logged metrics",
+        "## Implementation details and deviations from the reference",
+        "## Results",
+        "## Measurement log",
+    ]
+    assert [line for line in docs.splitlines() if line.startswith("## ")] == sections

@@ -1,12 +1,17 @@
+import dataclasses
 import json
+import math
 import sys
 
 import numpy as np
 import pytest
+import torch
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import cwm_analyses as A  # noqa: E402
+
+C = A.C  # cwm_plsm, as the analyses import it
 
 TINY = "--encoder small --epochs 1 --train-episodes 8 --eval-episodes 40 --hidden-dim 64 --batch-size 64"
 
@@ -37,6 +42,7 @@ def test_pca2_keeps_the_main_axes():
     assert p.shape == (50, 2) and abs(abs(np.corrcoef(p[:, 0], x[:, 0])[0, 1]) - 1) < 1e-3
 
 
+@pytest.mark.slow
 def test_decode_and_norms_commands(run_script, tmp_path):
     flags = ["--env", "dsprites", *TINY.split(), "--save-model"]
     run_script("cwm_plsm.py", *flags, "--run-dir", str(tmp_path / "plsm"))
@@ -47,8 +53,16 @@ def test_decode_and_norms_commands(run_script, tmp_path):
     dec = json.loads((tmp_path / "plsm" / "decode.json").read_text())
     assert set(dec) == {"z", "h", "h | action on that sprite", "h | action on another sprite"}
     assert all(np.isfinite(v["mean"]) and v["mean"] <= 1 for v in dec.values())
-    run_script("benchmarks/cwm_analyses.py", "norms", "--plsm", str(tmp_path / "plsm/model.pt"), "--cwm",
-               str(tmp_path / "cwm/model.pt"), "--eval-episodes", "100")  # fmt: skip
+    run_script(
+        "benchmarks/cwm_analyses.py",
+        "norms",
+        "--plsm",
+        str(tmp_path / "plsm/model.pt"),
+        "--cwm",
+        str(tmp_path / "cwm/model.pt"),
+        "--eval-episodes",
+        "100",
+    )
     nrm = json.loads((tmp_path / "plsm" / "norms.json").read_text())
     assert nrm["h_over_z"] == pytest.approx(nrm["h_norm_plsm"] / nrm["z_norm_cwm"]) and nrm["h_norm_plsm"] > 0
     assert len(nrm["dynamics_frobenius_plsm"]) == len(nrm["dynamics_frobenius_cwm"]) == 3
@@ -56,6 +70,7 @@ def test_decode_and_norms_commands(run_script, tmp_path):
     assert bad.returncode != 0 and "flat PLSM model trained on dsprites" in bad.stderr
 
 
+@pytest.mark.slow
 def test_latent_pictures_command(run_script, tmp_path):
     run_script("benchmarks/cwm_analyses.py", "latent-pictures", "--out", str(tmp_path), "--flags", TINY)
     res = json.loads((tmp_path / "latent_pictures.json").read_text())
@@ -66,6 +81,7 @@ def test_latent_pictures_command(run_script, tmp_path):
         assert (tmp_path / png).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_generalization_command(run_script, tmp_path):
     proc = run_script(
         "benchmarks/cwm_analyses.py", "generalization", "--env", "shapes", "--out", str(tmp_path), "--flags", TINY
@@ -92,3 +108,30 @@ def test_compare_table(tmp_path):
     assert lines[3].startswith("| shapes | cwm (n=2) | 60.0 ± 10.0 |")
     one_seed = cwm_compare.table(tmp_path, ["shapes"], [1]).splitlines()
     assert one_seed[2] == "| shapes | plsm (n=1) | 90.0 | 90.0 | 90.0 | 90.0 | 2.0 |"  # no spread from one seed
+
+
+def test_weights_that_do_not_fit_or_are_not_finite(tmp_path):
+    args = C.resolve_defaults(C.Args(hidden_dim=16))
+    encoder, transition = C.build_model(args, (3, 50, 50), 36, torch.device("cpu"))
+    saved = {
+        "args": dataclasses.asdict(args),
+        "obs_shape": [3, 50, 50],
+        "num_actions": 36,
+        "encoder": encoder.state_dict(),
+        "transition": transition.state_dict(),
+    }
+    cases = {
+        "foreign": ({"args": {**saved["args"], "hidden_dim": 32}}, "its encoder does not fit the model"),
+        "nonfinite": (
+            {"transition": {k: v * math.nan for k, v in saved["transition"].items()}},
+            "non-finite weights in its transition",
+        ),
+    }
+    for name, (change, message) in cases.items():
+        torch.save({**saved, **change}, tmp_path / f"{name}.pt")
+        with pytest.raises(SystemExit) as stop:
+            A.load_model(tmp_path / f"{name}.pt", torch.device("cpu"))
+        assert str(stop.value).startswith(f"cwm_plsm.py: error: --checkpoint {tmp_path / name}.pt: {message}"), str(stop.value)
+    torch.save(saved, tmp_path / "good.pt")
+    loaded, _, _ = A.load_model(tmp_path / "good.pt", torch.device("cpu"))
+    assert all(torch.equal(v, encoder.state_dict()[k]) for k, v in loaded.state_dict().items())
