@@ -50,8 +50,7 @@ class Args:
     cuda: bool = True
     """if toggled, cuda will be used when available"""
     track: bool = False
-    """if toggled, this experiment will be tracked with Weights and Biases (needs wandb: pip install wandb, or
-    pip install -e '.[track]')"""
+    """if toggled, this experiment will be tracked with Weights and Biases (pip install wandb)"""
     wandb_project_name: str = "plsm"
     """the wandb's project name"""
     wandb_entity: str | None = None
@@ -67,24 +66,15 @@ class Args:
     checkpoint: str | None = None
     """a model.pt (--save-model) or checkpoint.pt (--checkpoint-freq) of this script to evaluate with --eval-only"""
     checkpoint_freq: int = 1000
-    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at the next episode end,
-    atomically (0: never). Ctrl-C / SIGTERM stop the run and fall back to the last periodic checkpoint (none is
-    written on the spot). The default, every 1000-step episode of the default config, loses at most about 10 minutes
-    on a 2-core CPU (the episode and its training phase of 100 gradient steps, about 6 s each; 4 minutes more when an
-    evaluation was running), far less on a GPU"""
+    """write the whole training state to {run_dir}/checkpoint.pt every N env steps, at the next episode end (0: never)"""
     checkpoint_buffer: bool = False
-    """also keep the replay buffer in checkpoint.pt, so that a resumed run matches an unbroken one exactly. Off by
-    default: at the default 500k transitions it reaches 5.7 GiB of pixels (10-34 s per write on a 2-core machine);
-    checkpoint.pt then holds the networks, optimisers, RNGs and counters (19 MB), and a resumed run refills the buffer
-    with the current policy for --learning-starts env steps before training again, so it no longer matches"""
+    """also keep the replay buffer in checkpoint.pt, so that a resumed run matches an unbroken one exactly"""
     resume: bool = False
     """continue the run in --run-dir from its checkpoint.pt"""
     skip_nonfinite: bool = False
-    """skip a gradient step whose loss is not finite (counted in charts/skipped_batches) instead of stopping; this
-    checks every step, one host sync each"""
+    """skip a gradient step whose loss is not finite (counted in charts/skipped_batches) instead of stopping"""
     bf16: bool = False
-    """autocast the matmuls and convolutions to bfloat16 (a CPU's AMX units, a GPU's tensor cores); master weights,
-    Adam's state, the losses, KL, lambda-returns and the dual stay fp32. The paper's precision, the default, is fp32"""
+    """autocast the matmuls and convolutions to bfloat16; weights, Adam, losses, KL and returns stay fp32"""
     progress_interval: float = 10.0
     """seconds between progress lines on the terminal (acting, training phases, evaluation); 0 prints them all"""
 
@@ -102,17 +92,13 @@ class Args:
     episode_length: int = 1000
     """env steps per episode (at most DMC's time limit, 1000)"""
     background: Literal["procedural", "davis", "folder", "none"] = "procedural"
-    """distracting background videos: procedural (generated offline by datasets.py), davis (the paper's DAVIS
-    2017), folder (any folder of videos or image sequences), none (plain DMC)"""
+    """distracting background videos: procedural (datasets.py's), davis (the paper's DAVIS 2017), folder, none"""
     background_dir: str | None = None
     """--background davis: a DAVIS 2017 JPEGImages/480p folder; --background folder: a folder of videos"""
     background_key: Literal["reference", "all-planes"] = "reference"
-    """which pixels show the video. reference: as RePo's colour key on its suite, the sky everywhere, the floor too
-    except on walker, hopper, cheetah and stacker, whose floor is RePo's grey grid and stays; all-planes: the sky
-    and every plane (all floors, reacher's arena border), on the stock blue floor (this script's earlier choice)"""
+    """which pixels show the video: reference (RePo's colour key: the sky, and floors but grey ones), all-planes"""
     eval_backgrounds: Literal["train", "held-out"] = "train"
-    """videos of the evaluation episodes: train (the reference's: its eval env copies the training source) or
-    held-out (videos never trained on)"""
+    """videos of the evaluation episodes: train (the reference's) or held-out (videos never trained on)"""
     num_videos: int = 20
     """--background procedural: videos generated (a quarter of them held out, for --eval-backgrounds held-out)"""
     video_frames: int = 500
@@ -173,13 +159,13 @@ class Args:
     """episodes per evaluation (the paper: 15), with the policy's mode"""
 
     # PLSM specific arguments
-    plsm: bool = True  # PLSM:
+    plsm: bool = True  # PLSM: the query network and its penalty (--no-plsm: RePo)
     """PLSM: the GRU input is built from a query h = f(s, a) with beta * ||h||^2; --no-plsm is the original RePo"""
-    beta: float = 1e-7  # PLSM:
+    beta: float = 1e-7  # PLSM: the penalty's weight
     """weight of the PLSM regulariser beta * ||h||^2 (the paper: 1e-7 on every task)"""
-    query_dim: int = 30  # PLSM:
+    query_dim: int = 30  # PLSM: the query's size
     """|h|, the query network's output size"""
-    query_sees_belief: bool = False  # PLSM:
+    query_sees_belief: bool = False  # PLSM: an option of the query's input
     """let the query also see the deterministic belief, h = f(b, s, a); default h = f(s, a)"""
 
 
@@ -190,25 +176,31 @@ BOUNDS = {
     "episode_length": "[1, 1000]",  # DMC ends every task's episodes at 1000 env steps (lqr aside)
     "chunk_length": "[2, inf)",  # a chunk's first step only starts the filter: losses need a second one
     "horizon": "[3, inf)",  # lambda-returns need two imagined steps
-    "beta": "[0, inf)",  # PLSM:
+    "beta": "[0, inf)",  # PLSM: the penalty's weight
     "checkpoint_freq": "[0, inf)", "progress_interval": "[0, inf)", "action_repeat": "[1, inf)", "num_videos": "[1, inf)",
     "video_frames": "[1, inf)", "total_timesteps": "[1, inf)", "learning_starts": "[0, inf)", "buffer_size": "[1, inf)",
     "train_every": "[1, inf)", "train_steps": "[1, inf)", "batch_size": "[1, inf)", "gamma": "(0, 1]",
     "gae_lambda": "[0, 1]", "model_lr": "(0, inf)", "actor_lr": "(0, inf)", "value_lr": "(0, inf)", "grad_clip": "(0, inf)",
     "action_entropy": "[0, inf)", "target_kl": "(0, inf)", "kl_balance": "[0, 1]", "init_lagrange": "(0, inf)",
     "lagrange_lr": "(0, inf)", "deter_size": "[1, inf)", "stoch_size": "[1, inf)", "hidden_size": "[1, inf)",
-    "eval_freq": "[0, inf)", "eval_episodes": "[1, inf)", "query_dim": "[1, inf)",
+    "eval_freq": "[0, inf)", "eval_episodes": "[1, inf)", "query_dim": "[1, inf)",  # PLSM: the query's size
 }  # fmt: skip
-OBS_BYTES = 3 * 64 * 64  # one uint8 observation in the replay buffer
-SHAPING_ARGS = ("env", "action_repeat", "deter_size", "stoch_size", "hidden_size", "probe_decoder", "plsm", "query_dim",
-                "query_sees_belief")  # fmt: skip
-RESUME_ARGS = ("seed", "episode_length", "background", "background_dir", "background_key", "eval_backgrounds", "num_videos",
-               "video_frames", "learning_starts", "buffer_size", "train_every", "train_steps", "batch_size", "chunk_length",
-               "horizon", "gamma", "gae_lambda", "model_lr", "actor_lr", "value_lr", "grad_clip", "action_entropy",
-               "target_kl", "kl_balance", "init_lagrange", "lagrange_lr", "beta", "eval_freq", "eval_episodes",
-               "checkpoint_buffer")  # fmt: skip
+# arguments a resumed run may change; any other difference is refused, since it would change the run
+RESUME_MAY_CHANGE = (
+    "exp_name torch_deterministic cuda track wandb_project_name wandb_entity capture_video run_dir save_model eval_only "
+    "checkpoint checkpoint_freq resume skip_nonfinite bf16 progress_interval data_dir total_timesteps"
+).split()
+# what --eval-only reads from the command line: all but the networks' shape, which comes from the checkpoint
+SHAPE = "env action_repeat deter_size stoch_size hidden_size probe_decoder plsm query_dim query_sees_belief".split()
+EVAL_FROM_CLI = [k for k in Args.__dataclass_fields__ if k not in SHAPE]
 MODEL_KEYS = ("args", "world_model", "actor", "value", "global_step")  # what --eval-only needs, in both files
-STATE_KEYS = ("args", "world_model", "actor", "value", "optimizers", "log_lagrange", "rng", "global_step")
+STATE_KEYS = (*MODEL_KEYS, "optimizers", "log_lagrange", "rng", "loop")
+OBS_BYTES = 3 * 64 * 64  # one uint8 observation in the replay buffer
+
+
+# TRY NOT TO MODIFY: the environment
+GREY_FLOOR_DOMAINS = ("walker", "hopper", "cheetah", "stacker")  # RePo's suite includes materials_white_floor.xml here
+SUPERSAMPLE = 4  # the segmentation render's resolution, per side, over the observation's
 
 
 def parse_env(name: str) -> tuple[str, str]:
@@ -217,78 +209,15 @@ def parse_env(name: str) -> tuple[str, str]:
 
     domain, _, task = name.partition("-")
     domain = {"cup": "ball_in_cup"}.get(domain, domain)
+    if domain == "lqr":
+        raise ValueError(f"--env {name}: lqr's actions are unbounded (+-1e10), the rewards overflow; pick another task")
     for candidate in (task, task.replace("-", "_")):
         if (domain, candidate) in suite.ALL_TASKS:
             return domain, candidate
     names = {f"{d}-{t}".lower(): f"{d}-{t}" for d, t in suite.ALL_TASKS} | {"cup-catch": "cup-catch"}
     close = [names[n] for n in difflib.get_close_matches(name.lower(), names, n=3, cutoff=0.6)]
     hint = f"; did you mean {' or '.join(close)}?" if close else ""
-    raise ValueError(f"--env {name} is not a DMC task{hint} (every choice: python repo_plsm.py --help, "
-                     "docs/repo_plsm.md#usage)")  # fmt: skip
-
-
-def fail(message: str):
-    raise SystemExit(f"repo_plsm.py: error: {message}")
-
-
-def out_of_bounds(args: Args) -> list[str]:
-    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
-    problems = []
-    for name, interval in BOUNDS.items():
-        low, high = (float(end) for end in interval[1:-1].split(","))
-        value = getattr(args, name)
-        above = low < value if interval[0] == "(" else low <= value
-        below = value < high if interval[-1] == ")" else value <= high
-        if not (above and below and math.isfinite(value)):
-            kind = "a finite number" if isinstance(value, float) else "an integer"
-            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
-    return problems
-
-
-def check_args(args: Args) -> None:
-    """Stop with one clear line on bad input, before any work is done."""
-    problems = out_of_bounds(args)
-    if problems:  # the checks below assume every value is in range
-        fail("; ".join(problems))
-    if not args.eval_only:  # --eval-only takes --env and the sizes from its checkpoint
-        try:
-            if parse_env(args.env)[0] == "lqr":
-                problems.append(f"--env {args.env}: lqr's actions are unbounded (+-1e10), the policy's [-1, 1] is scaled "
-                                "onto them and the rewards overflow; pick another task")  # fmt: skip
-        except ValueError as err:
-            problems.append(str(err))
-        if args.learning_starts // args.action_repeat <= args.chunk_length:  # the prefill must hold one chunk
-            problems.append(f"--learning-starts must be at least {(args.chunk_length + 1) * args.action_repeat} (more than "
-                            f"--chunk-length {args.chunk_length} x --action-repeat {args.action_repeat} env steps, so a "
-                            f"batch can be sampled), got {args.learning_starts}")  # fmt: skip
-    if args.eval_backgrounds == "held-out" and args.background == "procedural" and args.num_videos < 2:
-        problems.append("--eval-backgrounds held-out needs at least 2 videos, one held out: --num-videos must be at "
-                        f"least 2, got {args.num_videos}")  # fmt: skip
-    if args.buffer_size <= args.chunk_length:
-        problems.append(f"--buffer-size must be at least {args.chunk_length + 1} (more than --chunk-length "
-                        f"{args.chunk_length}), got {args.buffer_size}")  # fmt: skip
-    if args.track and importlib.util.find_spec("wandb") is None:
-        problems.append("--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')")
-    if args.checkpoint is not None and not args.eval_only:
-        problems.append(f"--checkpoint {args.checkpoint} is read only with --eval-only (to continue a run: --resume "
-                        "--run-dir)")  # fmt: skip
-    expected = {"davis": "a DAVIS 2017 JPEGImages/480p folder", "folder": "a folder of videos"}.get(args.background)
-    if expected and (args.background_dir is None or not Path(args.background_dir).is_dir()):
-        problems.append(f"--background {args.background} needs --background-dir pointing to {expected}, "
-                        f"got {args.background_dir}")  # fmt: skip
-    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
-        problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
-    if args.eval_only and (args.checkpoint is None or not Path(args.checkpoint).is_file()):
-        what = "a directory" if args.checkpoint and Path(args.checkpoint).is_dir() else "no such file"
-        problems.append(f"--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt, got {args.checkpoint}"
-                        + (f" ({what})" if args.checkpoint else ""))  # fmt: skip
-    if problems:
-        fail("; ".join(problems))
-
-
-# TRY NOT TO MODIFY: the environment
-GREY_FLOOR_DOMAINS = ("walker", "hopper", "cheetah", "stacker")  # RePo's suite includes materials_white_floor.xml here
-SUPERSAMPLE = 4  # the segmentation render's resolution, per side, over the observation's
+    raise ValueError(f"--env {name} is not a DMC task{hint} (every choice: python {SCRIPT} --help, docs/repo_plsm.md#usage)")
 
 
 def background_geoms(model, domain: str, key: str) -> np.ndarray:
@@ -325,8 +254,8 @@ def background_mask(seg: np.ndarray, is_background: np.ndarray, factor: int = SU
 def background_sets(args: Args) -> tuple[list, list]:
     """(training videos, evaluation videos): the evaluation episodes show the training videos (the reference's
     choice) or, with --eval-backgrounds held-out, the videos datasets.py holds out."""
-    train, held_out = datasets.background_videos(args.background, args.background_dir, 64, args.num_videos,
-                                                 args.video_frames, seed=0, data_dir=args.data_dir)  # fmt: skip
+    size, n, frames = 64, args.num_videos, args.video_frames
+    train, held_out = datasets.background_videos(args.background, args.background_dir, size, n, frames, 0, args.data_dir)
     if args.eval_backgrounds == "held-out" and held_out is train:  # datasets.py's split of a single video
         raise ValueError(f"--eval-backgrounds held-out needs at least 2 videos, one held out: {args.background_dir} has 1")
     return train, (train if args.eval_backgrounds == "train" else held_out)
@@ -337,8 +266,7 @@ class DistractingDMC:
     repeat, a step limit and a grayscale video background: a random video and start frame per episode, one frame per
     env step, rendered once per agent step, after the last repeat."""
 
-    def __init__(self, name: str, seed: int, videos: list, action_repeat: int, episode_length: int, size: int = 64,
-                 key: str = "reference"):  # fmt: skip
+    def __init__(self, name: str, seed: int, videos: list, action_repeat: int, episode_length: int, key="reference"):
         from dm_control import suite
 
         domain, task = parse_env(name)
@@ -346,7 +274,7 @@ class DistractingDMC:
         self.camera = 2 if domain == "quadruped" else 0
         spec = self.env.action_spec()
         self.low, self.high, self.action_dim = spec.minimum, spec.maximum, spec.shape[0]
-        self.videos, self.repeat, self.limit, self.size = videos, action_repeat, episode_length, size
+        self.videos, self.repeat, self.limit, self.size = videos, action_repeat, episode_length, 64
         self.bg_rng = np.random.default_rng(seed)
         if key == "reference" and domain in GREY_FLOOR_DOMAINS:
             grey_floor(self.env.physics)
@@ -391,13 +319,31 @@ class DistractingDMC:
 
     def rng_state(self) -> dict:
         """The task's RandomState (initial states) and the background sampler, to restore at an episode boundary."""
-        kind, keys, pos, has_gauss, cached = self.env.task.random.get_state()
-        return {"task": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached], "bg": self.bg_rng.bit_generator.state}
+        return {"task": np_to_saved(self.env.task.random.get_state()), "bg": self.bg_rng.bit_generator.state}
 
     def set_rng_state(self, state: dict) -> None:
-        kind, keys, pos, has_gauss, cached = state["task"]
-        self.env.task.random.set_state((kind, keys.numpy(), pos, has_gauss, cached))
+        self.env.task.random.set_state(saved_to_np(state["task"]))
         self.bg_rng.bit_generator.state = state["bg"]
+
+
+def make_envs(args: Args) -> tuple[DistractingDMC, DistractingDMC, int, int]:
+    """(training env, evaluation env, train videos, eval videos), or one line naming the flag and path that failed:
+    datasets.py's errors (a --background-dir without readable videos, an unwritable video cache) included."""
+    try:
+        train_videos, eval_videos = background_sets(args)
+        kw = dict(action_repeat=args.action_repeat, episode_length=args.episode_length, key=args.background_key)
+        env = DistractingDMC(args.env, args.seed, train_videos, **kw)
+        eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, **kw)
+    except OSError as err:  # FileNotFoundError from datasets.py's checks, PermissionError, a read-only file system
+        if args.background in ("davis", "folder"):  # read in place, never cached
+            flag, path = "--background-dir", args.background_dir
+        else:  # the procedural videos' cache
+            flag, path = "--data-dir", args.data_dir or datasets.default_data_dir()
+        where = f" ({err.filename})" if err.filename and str(err.filename) != str(path) else ""
+        fail(f"{flag} {path}: {err.strerror or err}{where}")
+    except ValueError as err:  # held-out with one video, an --env that check_args has not seen (--eval-only)
+        fail(str(err))
+    return env, eval_env, len(train_videos), len(eval_videos)
 
 
 class SequenceBuffer:
@@ -428,7 +374,7 @@ class SequenceBuffer:
         return self.obs[idx], self.actions[idx], self.rewards[idx], self.dones[idx]
 
     def state_dict(self) -> dict:
-        n = len(self)  # views, not copies: torch.save writes only the filled rows, and 6 GB are not duplicated
+        n = len(self)  # views, not copies: torch.save writes only the filled rows, and no copy of the pixels is made
         return {**{k: torch.from_numpy(getattr(self, k)[:n]) for k in self.FIELDS}, "pos": self.pos, "full": self.full}
 
     def load_state_dict(self, state: dict) -> None:
@@ -460,15 +406,11 @@ class Encoder(nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.convs = Sequential(
-            nn.Conv2d(3, 32, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(32, 64, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(64, 128, 4, stride=2), nn.ReLU(),
-            nn.Conv2d(128, 256, 4, stride=2), nn.ReLU(),
-        )  # fmt: skip
+        chans = (3, 32, 64, 128, 256)
+        self.convs = Sequential(*[m for i, o in zip(chans, chans[1:]) for m in (nn.Conv2d(i, o, 4, stride=2), nn.ReLU())])
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        # channels_last: faster on this CPU in fp32 and bf16 alike (docs/repo_plsm.md, Speed); the values are the same
+        # channels_last: faster on a CPU in fp32 and bf16 alike (docs/repo_plsm.md, Speed); the values are the same
         return self.convs(obs.contiguous(memory_format=torch.channels_last)).flatten(1)
 
 
@@ -478,12 +420,10 @@ class Decoder(nn.Module):
     def __init__(self, feat_dim: int):
         super().__init__()
         self.fc = nn.Linear(feat_dim, 1024)
+        layers = [(1024, 128, 5), (128, 64, 5), (64, 32, 6), (32, 3, 6)]
         self.deconvs = nn.Sequential(
-            nn.ConvTranspose2d(1024, 128, 5, stride=2), nn.ReLU(),
-            nn.ConvTranspose2d(128, 64, 5, stride=2), nn.ReLU(),
-            nn.ConvTranspose2d(64, 32, 6, stride=2), nn.ReLU(),
-            nn.ConvTranspose2d(32, 3, 6, stride=2),
-        )  # fmt: skip
+            *[m for i, o, k in layers for m in (nn.ConvTranspose2d(i, o, k, stride=2), nn.ReLU())][:-1]
+        )
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.deconvs(self.fc(feat)[:, :, None, None]).to(feat.dtype)
@@ -493,11 +433,11 @@ class RSSM(nn.Module):
     """RePo's Gaussian TransitionModel (rssm.py): GRU belief, prior p(s|b), posterior q(s|b, embed), min std 0.1; the
     PLSM query is h = f(s, a), or f(b, s, a) with --query-sees-belief (the equations: this file's docstring)."""
 
-    def __init__(self, action_dim: int, deter: int, stoch: int, hidden: int, embed: int, plsm: bool, query_dim: int,
-                 query_sees_belief: bool):  # fmt: skip
+    def __init__(self, action_dim, deter, stoch, hidden, embed, plsm: bool, query_dim: int, query_sees_belief: bool):
         super().__init__()
-        self.stoch, self.query_sees_belief, self.query = stoch, query_sees_belief, None
-        if plsm:  # PLSM:
+        self.stoch, self.query = stoch, None  # PLSM: None: RePo's GRU input
+        self.query_sees_belief = query_sees_belief  # PLSM: what the query sees
+        if plsm:  # PLSM: the query network, and the GRU input built from it
             query_in = stoch + action_dim + (deter if query_sees_belief else 0)  # PLSM: the query's input
             self.query = mlp(query_in, hidden, 1, query_dim)  # PLSM: query network h = f(s, a)
             self.fc_input = nn.Linear(query_dim + action_dim, deter)  # PLSM: the GRU input is built from (h, a)
@@ -513,7 +453,7 @@ class RSSM(nn.Module):
         query_in = [belief, state, action] if self.query_sees_belief else [state, action]  # PLSM: what f sees
         h = self.query(torch.cat(query_in, -1))  # PLSM: h = f(s, a)
         b = self.gru(F.elu(self.fc_input(torch.cat([h, action], -1))), belief).to(belief.dtype)  # PLSM: GRU(elu(W [h, a]), b)
-        return b, h
+        return b, h  # PLSM: the query too, for its penalty
 
     @staticmethod
     def gaussian(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -523,15 +463,15 @@ class RSSM(nn.Module):
     def observe(self, embeds, actions, nonterms, belief, state) -> dict:
         """Filter a sequence: b_{t+1} from (b_t, s_t masked by nonterm_t, a_t), s_{t+1} ~ q(. | b_{t+1}, e_{t+1}).
         Inputs are time-major (T, B, .): embeds of o_1..o_T, actions and nonterms of steps 0..T-1."""
-        out = {k: [] for k in ("belief", "state", "prior_mean", "prior_std", "post_mean", "post_std", "h")}
+        out = {k: [] for k in ("belief", "state", "prior_mean", "prior_std", "post_mean", "post_std", "h")}  # PLSM: h
         for t in range(actions.shape[0]):
-            belief, h = self.belief_step(belief, state * nonterms[t], actions[t])
+            belief, h = self.belief_step(belief, state * nonterms[t], actions[t])  # PLSM: h, the query
             prior_mean, prior_std = self.gaussian(self.fc_prior(belief))
             post_mean, post_std = self.gaussian(self.fc_posterior(torch.cat([belief, embeds[t]], -1)))
             state = post_mean + post_std * torch.randn_like(post_mean)
             for k, v in zip(out, (belief, state, prior_mean, prior_std, post_mean, post_std, h)):
                 out[k].append(v)
-        return {k: torch.stack(v) if v[0] is not None else None for k, v in out.items()}
+        return {k: torch.stack(v) if v[0] is not None else None for k, v in out.items()}  # PLSM: h is None in RePo
 
     def imagine(self, belief, state, actor: "Actor", horizon: int) -> tuple[torch.Tensor, torch.Tensor]:
         """horizon - 1 prior steps under the actor (RePo's imagine); the policy sees detached inputs."""
@@ -551,10 +491,10 @@ class WorldModel(nn.Module):
 
     def __init__(self, args: Args, action_dim: int):
         super().__init__()
-        feat = args.deter_size + args.stoch_size
+        feat, a = args.deter_size + args.stoch_size, args
         self.encoder = Encoder()
-        self.rssm = RSSM(action_dim, args.deter_size, args.stoch_size, args.hidden_size, 1024, args.plsm, args.query_dim,
-                         args.query_sees_belief)  # fmt: skip
+        sizes = (a.deter_size, a.stoch_size, a.hidden_size, 1024)
+        self.rssm = RSSM(action_dim, *sizes, a.plsm, a.query_dim, a.query_sees_belief)  # PLSM: the query's settings
         self.reward = mlp(feat, args.hidden_size, 3, 1)
         self.decoder = Decoder(feat) if args.probe_decoder else None
 
@@ -662,7 +602,7 @@ def model_losses(wm: WorldModel, log_lagrange, obs, actions, rewards, dones, arg
     if wm.decoder is not None:  # a probe: trained on detached features, its gradient stops there
         recon = wm.decoder(feat.detach().flatten(0, 1))
         terms["probe_obs_loss"] = -normal(recon, 1.0).log_prob(x).sum((1, 2, 3)).mean()
-    if post["h"] is not None:  # PLSM:
+    if post["h"] is not None:  # PLSM: the penalty on the query
         terms["plsm_reg"] = args.beta * post["h"].pow(2).sum(-1).mean()  # PLSM: beta * ||h||^2
         stats["h_norm"] = post["h"].detach().norm(dim=-1).mean()  # PLSM: how much the query still carries
     return terms, stats, (post["belief"].detach().flatten(0, 1), post["state"].detach().flatten(0, 1))
@@ -694,7 +634,7 @@ def act(wm: WorldModel, actor: Actor, latent: tuple, obs: np.ndarray, args: Args
     belief, state, action = latent
     with autocast(args, device):
         embed = wm.encoder(preprocess(torch.from_numpy(obs).to(device)[None]))
-        belief, _ = wm.rssm.belief_step(belief, state, action)
+        belief, _ = wm.rssm.belief_step(belief, state, action)  # PLSM: the belief through the query (h unused here)
         mean, std = wm.rssm.gaussian(wm.rssm.fc_posterior(torch.cat([belief, embed], -1)))
         state = mean + std * torch.randn_like(mean)
         feat = torch.cat([belief, state], -1)
@@ -706,118 +646,176 @@ def initial_latent(args: Args, action_dim: int, device) -> tuple:
     return tuple(torch.zeros(1, n, device=device) for n in (args.deter_size, args.stoch_size, action_dim))
 
 
-def evaluate(env: DistractingDMC, wm, actor, args: Args, device, video_dir: Path | None, global_step: int, progress,
-             run_eta=None) -> list:  # fmt: skip
+def evaluate(env: DistractingDMC, wm, actor, args: Args, device, global_step: int, video_dir, progress, run_eta) -> list:
     """--eval-episodes episodes with the policy's mode; with a video_dir, the first one's frames as eval_{step}.mp4.
-    run_eta() gives the run's ETA for the progress lines; None: the evaluation is the rest of the run."""
-    returns, start = [], time.time()
-    video_path = video_dir / f"eval_{global_step}.mp4" if video_dir else None
-    for episode in range(args.eval_episodes):
+    run_eta() is the run's ETA for the progress lines (None: the evaluation is the rest of the run)."""
+    returns, start, n, length = [], time.time(), args.eval_episodes, args.episode_length
+    for episode in range(n):
         obs, done, total, latent, frames = env.reset(), False, 0.0, initial_latent(args, env.action_dim, device), []
         while not done:
-            if video_path is not None and episode == 0:
+            if video_dir is not None and episode == 0:
                 frames.append(obs.transpose(1, 2, 0))
             latent = act(wm, actor, latent, obs, args, device, explore=False)
             obs, reward, done, _ = env.step(latent[2][0].cpu().numpy())
             total += reward
-            if progress.due():  # 15 episodes of 500 agent steps take minutes on a CPU
-                done_steps, all_steps = episode * args.episode_length + env.t, args.eval_episodes * args.episode_length
-                left = eta(done_steps, all_steps, start)
-                print(f"  eval episode {episode + 1}/{args.eval_episodes}, env step {env.t}/{args.episode_length}, "
-                      f"eval ETA {left}, run ETA {run_eta() if run_eta else left}", flush=True)  # fmt: skip
+            if progress.due():  # an evaluation renders thousands of frames
+                left = eta(episode * length + env.t, n * length, start)
+                run = run_eta() if run_eta else left
+                print(f"  eval episode {episode + 1}/{n}, env step {env.t}/{length}, eval ETA {left}, run ETA {run}")
         returns.append(total)
         if frames:
-            write_video(video_path, frames)
+            write_video(video_dir / f"eval_{global_step}.mp4", frames)
+    print(f"eval global_step={global_step}: return {np.mean(returns):.1f} +- {np.std(returns):.1f} over {n} episodes")
     return returns
 
 
-def write_video(path: Path, frames: list) -> None:
-    """An mp4 of the observations (upscaled 4x, nearest), so the distraction can be seen; written to a temporary
-    file (OpenCV picks the container by its suffix) and renamed, so an interrupt leaves no half-written video."""
-    import cv2
+# ----------------------------------------------------------------------------------------------------------------------
+# Run plumbing: argument checks, checkpoints and resume, RNG state, progress, the machine record, outputs
+# ----------------------------------------------------------------------------------------------------------------------
+SCRIPT = Path(__file__).name
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    h, w = frames[0].shape[:2]
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    try:
-        out = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), 25, (4 * w, 4 * h))
-        for f in frames:
-            out.write(cv2.resize(f[:, :, ::-1], (4 * w, 4 * h), interpolation=cv2.INTER_NEAREST))
-        out.release()
-        if tmp.exists():  # OpenCV writes nothing where the codec is missing, as before
-            os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+
+def fail(message: str):
+    raise SystemExit(f"{SCRIPT}: error: {message}")
+
+
+def out_of_bounds(args: Args) -> list[str]:
+    """One message for each numeric flag outside its BOUNDS interval, or not finite (NaN fails every comparison)."""
+    problems = []
+    for name, interval in BOUNDS.items():
+        low, high = (float(end) for end in interval[1:-1].split(","))
+        value = getattr(args, name)
+        above = low < value if interval[0] == "(" else low <= value
+        below = value < high if interval[-1] == ")" else value <= high
+        if not (above and below and math.isfinite(value)):
+            kind = "a finite number" if isinstance(value, float) else "an integer"
+            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+    return problems
+
+
+def check_args(args: Args) -> None:
+    """Stop with one clear line on bad input, before any work is done."""
+    if problems := out_of_bounds(args):  # the checks below assume every value is in range
+        fail("; ".join(problems))
+    a, ckpt, frames = args, args.checkpoint, (args.chunk_length + 1) * args.action_repeat
+    if not a.eval_only:  # --eval-only takes --env and the sizes from its checkpoint
+        try:
+            parse_env(a.env)
+        except ValueError as err:
+            problems.append(str(err))
+    dir_kind = {"davis": "a DAVIS 2017 JPEGImages/480p folder", "folder": "a folder of videos"}.get(a.background)
+    rules = [
+        (not a.eval_only and a.learning_starts // a.action_repeat <= a.chunk_length,
+         f"--learning-starts must be at least {frames} (more than --chunk-length {a.chunk_length} x --action-repeat "
+         f"{a.action_repeat} env steps, so a batch can be sampled), got {a.learning_starts}"),
+        (a.eval_backgrounds == "held-out" and a.background == "procedural" and a.num_videos < 2, "--eval-backgrounds "
+         f"held-out needs at least 2 videos, one held out: --num-videos must be at least 2, got {a.num_videos}"),
+        (a.buffer_size <= a.chunk_length, f"--buffer-size must be at least {a.chunk_length + 1} (more than "
+         f"--chunk-length {a.chunk_length}), got {a.buffer_size}"),
+        (a.track and importlib.util.find_spec("wandb") is None,
+         "--track needs wandb, which is not installed: pip install wandb (or pip install -e '.[track]')"),
+        (ckpt is not None and not a.eval_only,
+         f"--checkpoint {ckpt} is read only with --eval-only (to continue a run: --resume --run-dir)"),
+        (dir_kind and (a.background_dir is None or not Path(a.background_dir).is_dir()),
+         f"--background {a.background} needs --background-dir pointing to {dir_kind}, got {a.background_dir}"),
+        (a.resume and (a.run_dir is None or not Path(a.run_dir, "checkpoint.pt").is_file()),
+         f"--resume needs --run-dir holding a checkpoint.pt (none in {a.run_dir})"),
+        (a.eval_only and ckpt is None, "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt"),
+    ]  # fmt: skip
+    if problems := problems + [message for bad, message in rules if bad]:
+        fail("; ".join(problems))
 
 
 def read_checkpoint(path, flag: str, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt made by this script, or stop with one line naming the flag, the path and
-    the problem."""
+    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, path and problem."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
         fail(f"{flag} {path}: cannot read it ({err.strerror})")
     except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
         fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
-    if made_by not in (None, "repo_plsm.py"):
-        fail(f"{flag} {path}: made by {made_by}, not repo_plsm.py")
-    saved_args = ckpt.get("args") if isinstance(ckpt, dict) else None
-    if not isinstance(saved_args, dict) or any(k not in ckpt for k in keys) or set(saved_args) != set(asdict(Args())):
-        fail(f"{flag} {path}: not a checkpoint of this version of repo_plsm.py (made by another script or an older version)")
+    ckpt = ckpt if isinstance(ckpt, dict) else {}
+    if ckpt.get("script", SCRIPT) != SCRIPT:
+        fail(f"{flag} {path}: made by {ckpt['script']}, not {SCRIPT}")
+    if set(ckpt.get("args") or ()) != set(asdict(Args())) or any(k not in ckpt for k in keys):
+        fail(f"{flag} {path}: not a checkpoint of this version of {SCRIPT} (made by another script or an older version)")
     return ckpt
 
 
+def check_resume(saved: dict, args: Args) -> None:
+    """A resume continues the same run: only RESUME_MAY_CHANGE may differ from the checkpoint's arguments."""
+    kept = {k: v for k, v in saved.items() if k not in RESUME_MAY_CHANGE}
+    if changed := [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in kept.items() if getattr(args, k) != v]:
+        fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
+
+
 def load_weights(networks: dict, ckpt: dict, flag: str, path) -> None:
-    """load_states for the networks of a file read_checkpoint accepted, one line if its tensors do not fit them."""
+    """Load a file read_checkpoint accepted into the networks, or stop with one line if it does not fit or is not finite."""
     try:
-        load_states(networks, ckpt)
+        for k, net in networks.items():
+            net.load_state_dict(ckpt[k])
     except (RuntimeError, KeyError, TypeError, AttributeError) as err:  # load_state_dict's missing / mis-shaped keys
         detail = " ".join(line.strip() for line in str(err).splitlines()[:2])  # e.g. "... for Actor: size mismatch ..."
         fail(f"{flag} {path}: its weights do not fit the networks of its own args ({detail})")
+    if bad := first_nonfinite(networks):
+        fail(f"{flag} {path}: holds non-finite parameters ({bad})")
+
+
+def training_state(networks: dict, optimizers: dict, log_lagrange, buffer, envs, loop: list, args: Args) -> dict:
+    """What checkpoint.pt holds: the networks, optimisers and dual, every RNG, the loop's counters [and the buffer]."""
+    state = {k: net.state_dict() for k, net in networks.items()} | {"args": asdict(args), "global_step": loop[0]}
+    state |= {"optimizers": {k: opt.state_dict() for k, opt in optimizers.items()}, "log_lagrange": log_lagrange.detach()}
+    state |= {"rng": rng_state(envs), "loop": loop}
+    return state | ({"buffer": buffer.state_dict()} if args.checkpoint_buffer else {})
+
+
+def restore(ckpt: dict, networks: dict, optimizers: dict, log_lagrange, buffer, envs, path: Path) -> list:
+    """Load a checkpoint.pt into the run's objects; returns the loop's counters."""
+    load_weights(networks, ckpt, "--resume", path)
+    for k, opt in optimizers.items():
+        opt.load_state_dict(ckpt["optimizers"][k])
+    log_lagrange.data.copy_(ckpt["log_lagrange"])
+    if "buffer" in ckpt:
+        buffer.load_state_dict(ckpt["buffer"])
+    set_rng_state(ckpt["rng"], envs)
+    print(f"resumed from {path} at global_step={ckpt['global_step']}")
+    return ckpt["loop"]
+
+
+def atomic_write(path: Path, write) -> None:
+    """write(tmp), then rename tmp to path: a kill mid-write leaves the old file, an interrupted write removes tmp."""
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")  # the suffix kept: OpenCV picks a video's container by it
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except OSError as err:
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror})")
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def save_checkpoint(path: Path, state: dict) -> None:
-    """torch.save to a temporary file, then rename: a kill during the write leaves the previous file intact, and an
-    interrupted write (Ctrl-C, SIGTERM) removes its temporary file."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        torch.save(state, tmp)
-        os.replace(tmp, path)
-    except OSError as err:  # e.g. the disk filled up during a run
-        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror or err})")
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write(path, lambda tmp: torch.save({"script": SCRIPT, **state}, tmp))
 
 
 def write_json(path: Path, obj: dict) -> None:
-    """summary.json, atomically as save_checkpoint writes."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    try:
-        tmp.write_text(json.dumps(obj, indent=2))
-        os.replace(tmp, path)
-    except OSError as err:
-        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror or err})")
-    finally:
-        tmp.unlink(missing_ok=True)
+    atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2)))
 
 
-def stop_on_signals(run_dir: Path) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
-    naming the checkpoint to resume from. Nothing half-written stays: checkpoint.pt and summary.json are written to a
-    temporary file and renamed, and an interrupted write removes its temporary file."""
+def write_video(path: Path, frames: list) -> None:
+    """An mp4 of the observations, upscaled 4x (nearest) so that the distraction can be seen."""
+    import cv2  # opencv-python-headless, a project dependency; imported only when --capture-video is set
 
-    def stop(signum, frame):
-        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
-        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
-            argv += ["--run-dir", str(run_dir)]
-        how = (f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}" if ckpt.is_file()
-               else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed")  # fmt: skip
-        print(f"repo_plsm.py: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
-        sys.exit(128 + signum)
+    path.parent.mkdir(exist_ok=True)
+    size = (4 * frames[0].shape[1], 4 * frames[0].shape[0])
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    def write(tmp: Path):
+        out = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), 25, size)
+        for f in frames:
+            out.write(cv2.resize(f[:, :, ::-1], size, interpolation=cv2.INTER_NEAREST))
+        out.release()
+
+    atomic_write(path, write)
 
 
 def make_run_dir(run_dir: Path) -> None:
@@ -830,172 +828,147 @@ def make_run_dir(run_dir: Path) -> None:
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        for d in created:
-            if d.is_dir():
-                d.rmdir()
-        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
+        for d in filter(Path.is_dir, created):
+            d.rmdir()
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
 
 
-def make_envs(args: Args) -> tuple[DistractingDMC, DistractingDMC, int, int]:
-    """(training env, evaluation env, train videos, eval videos), or one line naming the flag and path that failed:
-    datasets.py's errors (a --background-dir without readable videos, an unwritable video cache) included."""
-    try:
-        train_videos, eval_videos = background_sets(args)
-        kw = dict(action_repeat=args.action_repeat, episode_length=args.episode_length, key=args.background_key)
-        env = DistractingDMC(args.env, args.seed, train_videos, **kw)
-        eval_env = DistractingDMC(args.env, args.seed + 10_000, eval_videos, **kw)
-    except OSError as err:  # FileNotFoundError from datasets.py's checks, PermissionError, a read-only file system
-        if args.background in ("davis", "folder"):  # read in place, never cached
-            flag, path = "--background-dir", args.background_dir
-        else:  # the procedural videos' cache
-            flag, path = "--data-dir", args.data_dir or datasets.default_data_dir()
-        where = f" ({err.filename})" if err.filename and str(err.filename) != str(path) else ""
-        fail(f"{flag} {path}: {err.strerror or err}{where}")
-    except ValueError as err:  # held-out with one video, an --env that check_args has not seen (--eval-only)
-        fail(str(err))
-    return env, eval_env, len(train_videos), len(eval_videos)
+def stop_on_signals(run_dir: Path) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM exit with 128 + the signal (130, 143) and one line naming the checkpoint to resume."""
+
+    def stop(signum, frame):
+        ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
+        if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
+            argv += ["--run-dir", str(run_dir)]
+        how = "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
+        if ckpt.is_file():
+            how = f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
+        print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
+        sys.exit(128 + signum)
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
 
 
 def check_memory(args: Args, action_dim: int) -> None:
-    """Stop with one line, before the model is built, when its parameters, gradients and Adam's two moments (4 x 4
-    bytes per parameter, fp32) and the replay buffer exceed this machine's memory (activations come on top). The
-    networks are built on the meta device inside fork_rng: no memory, and no RNG draw of the run changes."""
-    feat = args.deter_size + args.stoch_size
+    """Stop with one line when the parameters with their gradients and Adam's two moments (16 bytes each) and the
+    replay buffer exceed this machine's memory; the networks are built on the meta device, inside fork_rng."""
+    feat, gib = args.deter_size + args.stoch_size, 2**30
     with torch.random.fork_rng(devices=[]), torch.device("meta"):
         nets = (WorldModel(args, action_dim), Actor(feat, args.hidden_size, action_dim), mlp(feat, args.hidden_size, 3, 1))
     params = sum(p.numel() for net in nets for p in net.parameters())
     row = OBS_BYTES + 4 * action_dim + 8  # a transition: uint8 pixels, float32 action, reward and done
-    model_bytes, buffer_bytes = 16 * params, args.buffer_size * row
-    memory = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
-    if model_bytes + buffer_bytes > memory:  # numpy or torch would raise a MemoryError, or the OOM killer strike
-        fits = max(memory - model_bytes, 0) // row
-        lower = (f"lower --buffer-size to at most {fits}" if buffer_bytes > model_bytes
-                 else "lower --deter-size, --hidden-size or --stoch-size")  # fmt: skip
-        fail(f"this run needs {(model_bytes + buffer_bytes) / 2**30:.1f} GiB before activations ({params / 1e6:.2f}M "
-             f"parameters with their gradients and Adam state {model_bytes / 2**30:.1f} GiB, --buffer-size "
-             f"{args.buffer_size} {buffer_bytes / 2**30:.1f} GiB), more than this machine's {memory / 2**30:.1f} GiB of "
-             f"memory: {lower}")  # fmt: skip
+    model, buffer, memory = 16 * params, args.buffer_size * row, os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    if model + buffer > memory:  # numpy or torch would raise a MemoryError, or the OOM killer strike
+        fits = max(memory - model, 0) // row
+        lower = f"--buffer-size to at most {fits}" if buffer > model else "--deter-size, --hidden-size or --stoch-size"
+        fail(
+            f"this run needs {(model + buffer) / gib:.1f} GiB before activations ({params / 1e6:.2f}M parameters with their "
+            f"gradients and Adam state {model / gib:.1f} GiB, --buffer-size {args.buffer_size} {buffer / gib:.1f} GiB), "
+            f"more than this machine's {memory / gib:.1f} GiB of memory: lower {lower}"
+        )
 
 
-def rng_state() -> dict:
-    """Every global RNG the run draws from, in types that torch.load(weights_only=True) accepts."""
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    state = {"python": random.getstate(), "numpy": [kind, torch.from_numpy(keys.copy()), pos, has_gauss, cached],
-             "torch": torch.get_rng_state()}  # fmt: skip
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
+np_to_saved = lambda s: [s[0], torch.from_numpy(s[1].copy()), *s[2:]]  # a numpy RandomState's state, as torch.load takes it
+saved_to_np = lambda s: (s[0], s[1].numpy(), *s[2:])
 
 
-def set_rng_state(state: dict) -> None:
+def rng_state(envs) -> dict:
+    """Every RNG the run draws from: python, numpy, torch (cuda) and the environments' task and background RNGs."""
+    state = {"python": random.getstate(), "numpy": np_to_saved(np.random.get_state()), "torch": torch.get_rng_state()}
+    state["envs"] = [e.rng_state() for e in envs]
+    return state | ({"cuda": torch.cuda.get_rng_state_all()} if torch.cuda.is_available() else {})
+
+
+def set_rng_state(state: dict, envs) -> None:
     random.setstate(state["python"])
-    kind, keys, pos, has_gauss, cached = state["numpy"]
-    np.random.set_state((kind, keys.numpy(), pos, has_gauss, cached))
+    np.random.set_state(saved_to_np(state["numpy"]))
     torch.set_rng_state(state["torch"])
+    for e, s in zip(envs, state["envs"]):
+        e.set_rng_state(s)
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def load_states(objects: dict, states: dict) -> None:
-    for k, obj in objects.items():
-        obj.load_state_dict(states[k])
+def first_nonfinite(modules: dict) -> str | None:
+    """the name of the first parameter with a NaN or an inf (e.g. "world_model.reward.0.weight"), or None"""
+    return next((f"{m}.{n}" for m, mod in modules.items() for n, p in mod.named_parameters() if not p.isfinite().all()), None)
 
 
-def first_nonfinite(networks: dict) -> str | None:
-    """The name of the first parameter holding a NaN or an infinity (e.g. world_model.reward.0.weight), one host sync."""
-    named = [(f"{k}.{name}", p) for k, net in networks.items() for name, p in net.named_parameters()]
-    finite = torch.stack([torch.isfinite(p).all() for _, p in named]).tolist()
-    return next((name for (name, _), ok in zip(named, finite) if not ok), None)
-
-
-def stop_diverged(what: str, global_step: int, checkpoint: Path | None) -> None:
-    """Stop with one line saying what went non-finite; the last good checkpoint (this run's, or the one it resumed
-    from) stays on disk."""
-    kept = f"{checkpoint} holds the last good state" if checkpoint else "no checkpoint was written yet (see --checkpoint-freq)"
-    fail(f"{what} at global_step {global_step}; {kept}")
-
-
-def check_period(period: list, global_step: int, checkpoint: Path | None) -> list:
-    """At an evaluation: stop if --skip-nonfinite skipped every gradient step of the period (period = [tried, taken]),
-    since the run has diverged; else start the next period."""
-    if period[0] and not period[1]:
-        stop_diverged(f"--skip-nonfinite skipped all {period[0]} gradient steps (non-finite losses) of the evaluation "
-                      "period ending", global_step, checkpoint)  # fmt: skip
-    return [0, 0]
+def stop_nonfinite(what: str, updates: int, global_step: int, run_dir: Path) -> None:
+    kept = "checkpoint.pt holds the last good state" if (run_dir / "checkpoint.pt").is_file() else "no checkpoint was written"
+    fail(f"non-finite {what} at update {updates} (global_step={global_step}); {kept}")
 
 
 class Progress:
-    """Progress lines at most every --progress-interval seconds; the run's ETA adds two measured rates, wall time per
-    env step since `since` (from global step `step_base`) and per gradient step (train_s over grad_steps), since a
-    gradient step costs as much as hundreds of env steps."""
+    """A progress line at most every `interval` seconds (due()); eta() is a phase's time left at its measured rate."""
 
-    def __init__(self, args: Args, step_base: int = 0, since: float | None = None):
-        self.args, self.interval, self.step_base, self.since = args, args.progress_interval, step_base, since or time.time()
-        self.last, self.train_s, self.grad_steps = time.time(), 0.0, 0
+    def __init__(self, interval: float):
+        self.interval, self.last = interval, time.time()
 
     def due(self, force: bool = False) -> bool:
-        if not force and time.time() - self.last < self.interval:
-            return False
-        self.last = time.time()
-        return True
+        if due := force or time.time() - self.last >= self.interval:
+            self.last = time.time()
+        return due
 
-    def run_eta(self, global_step: int, next_train: float, grad_left: int = 0, phase_s: float = 0.0, phase_done: int = 0):
-        """ETA of the run: the env steps left at their rate, plus the gradient steps left at theirs: those of the
-        training phases still to come and `grad_left` more, the rest of a phase in progress, which has taken `phase_s`
-        seconds for its first `phase_done` steps."""
-        args = self.args
-        phases = (args.total_timesteps - next_train) // args.train_every + 1 if next_train <= args.total_timesteps else 0
-        grad_left += phases * args.train_steps
-        train_s, grad_steps = self.train_s + phase_s, self.grad_steps + phase_done
-        if global_step <= self.step_base or (grad_left and not grad_steps):
+
+class RunETA:
+    """The run's time left at two measured rates: wall time per env step since global step `step`, and per gradient step."""
+
+    def __init__(self, args: Args, step: int, start: float):
+        self.args, self.start, self.step, self.train_s, self.grad_steps = args, start, step, 0.0, 0
+
+    def __call__(self, global_step: int, next_train: int, grad_left: int = 0, phase_s: float = 0.0, phase_done: int = 0):
+        a, train_s, grad_steps = self.args, self.train_s + phase_s, self.grad_steps + phase_done
+        grad_left += max(0, (a.total_timesteps - next_train) // a.train_every + 1) * a.train_steps  # the phases to come
+        if global_step <= self.step or (grad_left and not grad_steps):
             return "?"  # no gradient step timed yet
-        env_s = (time.time() - self.since - train_s) / (global_step - self.step_base)
-        return hms(env_s * (args.total_timesteps - global_step) + (train_s / grad_steps if grad_steps else 0.0) * grad_left)
+        env_s = (time.time() - self.start - train_s) / (global_step - self.step)
+        return hms(env_s * (a.total_timesteps - global_step) + (train_s / grad_steps if grad_steps else 0.0) * grad_left)
 
 
-def hms(seconds: float) -> str:
-    seconds = int(max(seconds, 0))
-    return f"{seconds // 3600}:{seconds % 3600 // 60:02d}:{seconds % 60:02d}"
-
-
-def machine(device: torch.device) -> dict:
-    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all match."""
-    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
-    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
-    return {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads(),
-            "torch": torch.__version__, "gpu": gpu}  # fmt: skip
-
-
-def eval_line(global_step: int, returns: list) -> str:
-    """The line an evaluation prints, in training and with --eval-only alike."""
-    mean, std = np.mean(returns), np.std(returns)
-    return f"eval global_step={global_step}: return {mean:.1f} +- {std:.1f} over {len(returns)} episodes"
+def hms(seconds: float | None) -> str:
+    if seconds is None or not math.isfinite(seconds):
+        return "?"
+    left = int(max(seconds, 0))
+    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
 
 
 def eta(done: float, total: float, since: float) -> str:
     """the time left for `total` at the rate of `done` since `since` (a time.time()), as h:mm:ss"""
-    return hms((total - done) * (time.time() - since) / done) if done > 0 else "?"
+    return hms((total - done) * (time.time() - since) / done if done > 0 else None)
+
+
+def machine(device: torch.device, bf16: bool) -> dict:
+    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all
+    match. Printed first, with a warning where --bf16 would be emulated."""
+    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    field = lambda name: next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith(name)), "")
+    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in field("flags").split()]
+    info = dict(cpu=field("model name") or "unknown", isa=isa, cpu_capability=torch.backends.cpu.get_cpu_capability())
+    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
+    info |= dict(threads=torch.get_num_threads(), torch=torch.__version__, gpu=gpu)
+    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
+    if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
+        print(
+            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
+            "than fp32 (measured in the docs)"
+        )
+    return info
 
 
 if __name__ == "__main__":
     args = tyro.cli(Args)
     check_args(args)
-    if args.eval_only:  # the model's shape comes from the checkpoint, not the command line
+    sys.stdout.reconfigure(line_buffering=True)  # progress lines reach a log file as they are printed
+    if args.eval_only:  # the networks' shape comes from the checkpoint, the rest from the command line
         ckpt = read_checkpoint(args.checkpoint, "--checkpoint", MODEL_KEYS)
-        for k in SHAPING_ARGS:
-            setattr(args, k, ckpt["args"][k])
+        vars(args).update({k: v for k, v in ckpt["args"].items() if k not in EVAL_FROM_CLI})
     run_dir = Path(args.run_dir or f"runs/{args.env}__{args.exp_name}__{args.seed}__{int(time.time())}")
-    resumed = None
-    if args.resume:  # the whole training state of the episode boundary the checkpoint closed
-        resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS)
-        changed = [f"--{k.replace('_', '-')} {resumed['args'].get(k)} -> {getattr(args, k)}"  # None: an older script's
-                   for k in (*SHAPING_ARGS, *RESUME_ARGS) if getattr(args, k) != resumed["args"].get(k)]  # fmt: skip
-        if changed:
-            fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
-    stop_on_signals(run_dir)  # already here: reading DAVIS's videos can take a minute
+    resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS) if args.resume else None
+    if resumed:
+        check_resume(resumed["args"], args)
+    stop_on_signals(run_dir)  # already here: reading DAVIS's videos takes a while
     # the videos and envs (their own seeded RNGs) and the memory check before the run dir: a bad path leaves nothing
     env, eval_env, n_train_videos, n_eval_videos = make_envs(args)
     action_dim = env.action_dim
@@ -1005,8 +978,8 @@ if __name__ == "__main__":
     if args.track:
         import wandb
 
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)  # fmt: skip
+        kw = dict(config=vars(args), name=run_dir.name, sync_tensorboard=True, save_code=True)
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, **kw)
     # a resume drops the events logged after the checkpoint; those of its own step were logged before it was written
     writer = SummaryWriter(str(run_dir), purge_step=resumed["global_step"] + 1 if resumed else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
@@ -1018,62 +991,38 @@ if __name__ == "__main__":
     torch.backends.cudnn.deterministic = args.torch_deterministic
     torch.backends.cudnn.benchmark = False
     device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    machine_info = machine(device)
-    print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in machine_info.items()))
-    if args.bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(machine_info["isa"]):
-        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-              "than fp32 (13x for cwm_plsm's training step on an AVX2 AMD EPYC)")  # fmt: skip
+    machine_info = machine(device, args.bf16)
 
     wm = WorldModel(args, action_dim).to(device)
     actor = Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)
     value = mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1).to(device)
     networks = {"world_model": wm, "actor": actor, "value": value}  # the keys they are saved under
-    name = "RePo + PLSM" if args.plsm else "RePo"
-    print(f"{name} on {args.env} ({args.background} backgrounds, {args.background_key} key: {n_train_videos} train "
-          f"videos, eval on {n_eval_videos} {args.eval_backgrounds} ones), device {device}, run dir {run_dir}")  # fmt: skip
-
-    global_step, start_time, eval_curve, skipped, last_eval = 0, time.time(), [], 0, (None, None)
-    wall_before = resumed["train_time"] if resumed else 0.0  # a resumed run's summary covers the whole run
-    video_dir = run_dir / "videos" if args.capture_video else None
+    name = "RePo + PLSM" if args.plsm else "RePo"  # PLSM: the run's name
+    print(
+        f"{name} on {args.env} ({args.background} backgrounds, {args.background_key} key: {n_train_videos} train videos, "
+        f"eval on {n_eval_videos} {args.eval_backgrounds} ones), device {device}, run dir {run_dir}"
+    )
+    global_step, eval_curve, skipped, last_eval, wall_before, start_time = 0, [], 0, None, 0.0, time.time()
+    video_dir, progress = run_dir / "videos" if args.capture_video else None, Progress(args.progress_interval)
     if args.eval_only:
-        if ckpt.get("action_dim", action_dim) != action_dim:  # a checkpoint.pt's is its env's
-            fail(f"--checkpoint {args.checkpoint}: has {ckpt['action_dim']} actions; {args.env} has {action_dim}")
         load_weights(networks, ckpt, "--checkpoint", args.checkpoint)
-        if bad := first_nonfinite(networks):
-            fail(f"--checkpoint {args.checkpoint}: holds non-finite parameters ({bad})")
-        global_step = ckpt["global_step"]
-        progress = Progress(args)
+        global_step, run_eta = ckpt["global_step"], None
     else:
         model_opt = torch.optim.Adam(wm.parameters(), lr=args.model_lr)
         actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr)
         value_opt = torch.optim.Adam(value.parameters(), lr=args.value_lr)
         log_lagrange = torch.tensor(math.log(args.init_lagrange), device=device, requires_grad=True)
-        lagrange_opt = torch.optim.Adam([log_lagrange], lr=args.lagrange_lr)
+        lagrange_opt = torch.optim.Adam([log_lagrange], lr=args.lagrange_lr)  # RePo's dual step, on log(lambda)
         optimizers = {"model": model_opt, "actor": actor_opt, "value": value_opt, "lagrange": lagrange_opt}
         buffer = SequenceBuffer(args.buffer_size, (3, 64, 64), action_dim)
-        refill_until = 0  # a resume without the buffer trains again once it holds a full prefill's worth
-        next_train, next_eval = args.learning_starts, args.eval_freq or math.inf
-        next_ckpt = args.checkpoint_freq or math.inf
-        episode, episode_return, period = 0, None, [0, 0]  # gradient steps tried / taken since the last evaluation
+        next_train, updates, episode, refill_until = args.learning_starts, 0, 0, 0
         if resumed:
-            load_weights(networks, resumed, "--resume", run_dir / "checkpoint.pt")
-            load_states(optimizers, resumed["optimizers"])
-            with torch.no_grad():
-                log_lagrange.copy_(resumed["log_lagrange"])
-            if "buffer" in resumed:
-                buffer.load_state_dict(resumed["buffer"])
-            else:
-                refill_until = resumed["global_step"] + args.learning_starts
-            set_rng_state(resumed["rng"])
-            env.set_rng_state(resumed["env_rng"])
-            eval_env.set_rng_state(resumed["eval_env_rng"])
-            global_step, next_train, next_eval = resumed["global_step"], resumed["next_train"], resumed["next_eval"]
-            next_ckpt, eval_curve, skipped = resumed["next_ckpt"], resumed["eval_curve"], resumed["skipped"]
-            episode, period = resumed["episode"], resumed.get("period", [0, 0])
-            print(f"resumed from {run_dir / 'checkpoint.pt'} at global_step={global_step}")
-        # the checkpoint a divergence falls back to: the one resumed from, then each one written
-        step_base, done, checkpoint = global_step, True, run_dir / "checkpoint.pt" if resumed else None
-        progress = Progress(args, step_base, start_time)
+            loop = restore(resumed, networks, optimizers, log_lagrange, buffer, (env, eval_env), run_dir / "checkpoint.pt")
+            global_step, next_train, updates, episode, skipped, eval_curve, wall_before = loop
+            refill_until = 0 if "buffer" in resumed else global_step + args.learning_starts  # refill, then train again
+        next_eval = args.eval_freq * (len(eval_curve) + 1) or math.inf  # eval_curve: the evaluations so far
+        next_ckpt = (global_step // args.checkpoint_freq + 1) * args.checkpoint_freq if args.checkpoint_freq else math.inf
+        run_eta, done, episode_return = RunETA(args, global_step, start_time), True, None
 
         # TRY NOT TO MODIFY: start the game
         while global_step < args.total_timesteps:
@@ -1090,18 +1039,19 @@ if __name__ == "__main__":
             buffer.add(obs, action, reward, float(done))
             obs, ret, episode_len = next_obs, ret + reward, episode_len + taken
             global_step += taken
-            sps = int((global_step - step_base) / (time.time() - start_time))
+            sps = int((global_step - run_eta.step) / (time.time() - run_eta.start))
             if done:
                 episode, episode_return = episode + 1, ret
                 writer.add_scalar("charts/episodic_return", episode_return, global_step)
                 writer.add_scalar("charts/episodic_length", episode_len, global_step)
                 writer.add_scalar("charts/SPS", sps, global_step)
-            if progress.due(force=global_step >= args.total_timesteps):  # the prefill and episodes take minutes
-                last = f"{episode_return:.1f}" if episode_return is not None else "-"  # - until an episode ends
-                prefill = (f" (prefill ETA {eta(global_step - step_base, args.learning_starts - step_base, start_time)})"
-                           if global_step < args.learning_starts else "")  # fmt: skip
-                print(f"global_step={global_step}{prefill} episode={episode} episodic_return={last} SPS={sps} "
-                      f"run ETA {progress.run_eta(global_step, next_train)}", flush=True)  # fmt: skip
+            if progress.due(force=global_step >= args.total_timesteps):  # the prefill and the episodes render every step
+                last = "-" if episode_return is None else f"{episode_return:.1f}"  # - until an episode ends
+                since = run_eta.step, run_eta.start
+                prefill = f" (prefill ETA {eta(global_step - since[0], args.learning_starts - since[0], since[1])})"
+                prefill = prefill if global_step < args.learning_starts else ""
+                left = run_eta(global_step, next_train)
+                print(f"global_step={global_step}{prefill} episode={episode} episodic_return={last} SPS={sps} run ETA {left}")
 
             # ALGO LOGIC: training
             if global_step >= next_train:
@@ -1109,12 +1059,13 @@ if __name__ == "__main__":
                 if global_step >= refill_until:
                     sums, count, phase_start = {}, 0, time.time()
                     for i in range(args.train_steps):
-                        if i and progress.due():  # a gradient step takes seconds on a CPU: a phase, many minutes
-                            phase_s = time.time() - phase_start
-                            run = progress.run_eta(global_step, next_train, args.train_steps - i, phase_s, i)
-                            print(f"  gradient step {i}/{args.train_steps} at global_step={global_step}, "
-                                  f"{phase_s / i:.1f} s/step, phase ETA {eta(i, args.train_steps, phase_start)}, "
-                                  f"run ETA {run}", flush=True)  # fmt: skip
+                        if i and progress.due():  # a phase is the run's longest stretch without a line
+                            phase_s, n = time.time() - phase_start, args.train_steps
+                            left = run_eta(global_step, next_train, n - i, phase_s, i)
+                            print(
+                                f"  gradient step {i}/{n} at global_step={global_step}, {phase_s / i:.1f} s/step, "
+                                f"phase ETA {eta(i, n, phase_start)}, run ETA {left}"
+                            )
                         batch = buffer.sample(args.batch_size, args.chunk_length)
                         o, a, r, d = (torch.from_numpy(x).to(device) for x in batch)
                         with autocast(args, device):
@@ -1135,76 +1086,63 @@ if __name__ == "__main__":
                         actor_params = list(actor.parameters())  # the model and value stay frozen in the actor's step
                         optimize(actor_opt, behaviour["actor_loss"], actor_params, args.grad_clip, inputs=actor_params)
                         optimize(value_opt, behaviour["value_loss"], value.parameters(), args.grad_clip)
-                        logged = {**terms, "model_loss": model_loss, **behaviour, **stats, "lagrange_loss": lagrange_loss,
-                                  "lagrange_multiplier": log_lagrange.detach().exp()}  # fmt: skip
-                        sums = {k: v.detach() + sums.get(k, 0) for k, v in logged.items()}
-                        count += 1
-                    progress.train_s += time.time() - phase_start
-                    progress.grad_steps += args.train_steps
-                    period = [period[0] + args.train_steps, period[1] + count]
-                    if count:
-                        means = dict(zip(sums, (torch.stack(list(sums.values())) / count).tolist()))  # one sync per phase
-                        if bad := ", ".join(k for k, v in means.items() if not math.isfinite(v)):  # the terms first
-                            stop_diverged(f"non-finite {bad} in the training phase ending", global_step, checkpoint)
-                        for k, v in means.items():
-                            writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
+                        logged = {**terms, "model_loss": model_loss, **behaviour, **stats, "lagrange_loss": lagrange_loss}
+                        logged["lagrange_multiplier"] = log_lagrange.detach().exp()
+                        sums, count = {k: v.detach() + sums.get(k, 0) for k, v in logged.items()}, count + 1
+                    run_eta.train_s += time.time() - phase_start
+                    run_eta.grad_steps += args.train_steps
+                    updates += args.train_steps
+                    if not count:  # --skip-nonfinite skipped every step of the phase: the run has diverged
+                        stop_nonfinite(f"losses in all {args.train_steps} steps of the phase", updates, global_step, run_dir)
+                    means = dict(zip(sums, (torch.stack(list(sums.values())) / count).tolist()))  # one sync per phase
+                    if bad := ", ".join(k for k, v in means.items() if not math.isfinite(v)):  # the terms first
+                        stop_nonfinite(f"{bad} (a training phase's mean)", updates, global_step, run_dir)
+                    for k, v in means.items():
+                        writer.add_scalar(f"stats/{k}" if k.endswith("_norm") else f"losses/{k}", v, global_step)
                     if bad := first_nonfinite(networks):  # e.g. a finite loss with an infinite gradient
-                        stop_diverged(f"non-finite parameter {bad} after the training phase ending", global_step, checkpoint)
+                        stop_nonfinite(f"parameter {bad}", updates, global_step, run_dir)
 
             if global_step >= next_eval:
                 next_eval += args.eval_freq
-                period = check_period(period, global_step, checkpoint)
-                returns = evaluate(eval_env, wm, actor, args, device, video_dir, global_step, progress,
-                                   lambda g=global_step, n=next_train: progress.run_eta(g, n))  # fmt: skip
+                left = lambda g=global_step, n=next_train: run_eta(g, n)  # the run's ETA at this evaluation
+                returns = evaluate(eval_env, wm, actor, args, device, global_step, video_dir, progress, left)
                 last_eval = (global_step, returns)
                 eval_curve.append([global_step, float(np.mean(returns))])
                 writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
-                print(eval_line(global_step, returns), flush=True)
 
             if done and global_step >= next_ckpt and global_step < args.total_timesteps:  # at episode ends only
                 next_ckpt = (global_step // args.checkpoint_freq + 1) * args.checkpoint_freq
-                state = {"script": "repo_plsm.py", "args": asdict(args), "action_dim": action_dim,
-                         **{k: net.state_dict() for k, net in networks.items()},
-                         "optimizers": {k: o.state_dict() for k, o in optimizers.items()},
-                         "log_lagrange": log_lagrange.detach().cpu(), "rng": rng_state(), "env_rng": env.rng_state(),
-                         "eval_env_rng": eval_env.rng_state(), "global_step": global_step, "next_train": next_train,
-                         "next_eval": next_eval, "next_ckpt": next_ckpt, "eval_curve": eval_curve, "skipped": skipped,
-                         "episode": episode, "period": period,
-                         "train_time": wall_before + time.time() - start_time}  # fmt: skip
-                if args.checkpoint_buffer:  # 10-34 s to write at 500k transitions
-                    state["buffer"] = buffer.state_dict()
-                    print(f"writing {run_dir / 'checkpoint.pt'} with the replay buffer's {len(buffer)} transitions "
-                          f"({len(buffer) * OBS_BYTES / 2**30:.2f} GiB of observations), run ETA "
-                          f"{progress.run_eta(global_step, next_train)}", flush=True)  # fmt: skip
+                wall = wall_before + time.time() - start_time
+                if args.checkpoint_buffer:
+                    gib = len(buffer) * OBS_BYTES / 2**30
+                    print(
+                        f"writing {run_dir / 'checkpoint.pt'} with the replay buffer's {len(buffer)} transitions "
+                        f"({gib:.2f} GiB of observations), run ETA {run_eta(global_step, next_train)}"
+                    )
+                loop = [global_step, next_train, updates, episode, skipped, eval_curve, wall]
+                state = training_state(networks, optimizers, log_lagrange, buffer, (env, eval_env), loop, args)
                 save_checkpoint(run_dir / "checkpoint.pt", state)
-                checkpoint = run_dir / "checkpoint.pt"
 
-        check_period(period, global_step, checkpoint)  # the steps since the last evaluation, before the final one
         if args.save_model:
-            save_checkpoint(run_dir / "model.pt", {"script": "repo_plsm.py", "args": asdict(args), "action_dim": action_dim,
-                                                   **{k: net.state_dict() for k, net in networks.items()},
-                                                   "global_step": global_step})  # fmt: skip
-            print(f"model saved to {run_dir / 'model.pt'}")
-            load_states(networks, read_checkpoint(run_dir / "model.pt", "--save-model", MODEL_KEYS))  # evaluate what was saved
+            model_pt, nets = run_dir / "model.pt", {k: net.state_dict() for k, net in networks.items()}
+            save_checkpoint(model_pt, {"args": asdict(args), **nets, "global_step": global_step})
+            print(f"model saved to {model_pt}")
+            load_weights(networks, read_checkpoint(model_pt, "--save-model", MODEL_KEYS), "--save-model", model_pt)
     train_time = time.time() - start_time
 
-    if last_eval[0] == global_step:
+    if last_eval and last_eval[0] == global_step:
         eval_returns = last_eval[1]  # the periodic evaluation at the last step is the final one
     else:
-        eval_returns = evaluate(eval_env, wm, actor, args, device, video_dir, global_step, progress)
+        eval_returns = evaluate(eval_env, wm, actor, args, device, global_step, video_dir, progress, None)
         eval_curve.append([global_step, float(np.mean(eval_returns))])
         writer.add_scalar("eval/episodic_return", eval_curve[-1][1], global_step)
-        print(eval_line(global_step, eval_returns), flush=True)
-    summary = {
-        "script": "repo_plsm.py", "env": args.env, "seed": args.seed, "plsm": args.plsm, "beta": args.beta,
-        "global_step": global_step, "wall_time_s": wall_before + time.time() - start_time,
-        "sps": 0.0 if args.eval_only else (global_step - (resumed["global_step"] if resumed else 0)) / train_time,
-        "args": asdict(args), "machine": machine_info, "eval_return_mean": float(np.mean(eval_returns)),
-        "eval_return_std": float(np.std(eval_returns)),
-        "eval_returns": [float(x) for x in eval_returns], "eval_curve": eval_curve, "skipped_batches": skipped,
-        "eval_truncated": 0,  # no step cap below the protocol's: every evaluation episode runs to --episode-length
-        "background": args.background, "background_key": args.background_key, "eval_backgrounds": args.eval_backgrounds,
-    }  # fmt: skip
+    sps = (global_step - run_eta.step) / train_time if run_eta else 0.0
+    mean, std, returns = float(np.mean(eval_returns)), float(np.std(eval_returns)), [float(x) for x in eval_returns]
+    summary = dict(script=SCRIPT, env=args.env, seed=args.seed, plsm=args.plsm, beta=args.beta, global_step=global_step)
+    summary |= dict(wall_time_s=wall_before + time.time() - start_time, sps=sps, args=asdict(args), machine=machine_info)
+    summary |= dict(eval_return_mean=mean, eval_return_std=std, eval_returns=returns, eval_curve=eval_curve)
+    summary |= {k: getattr(args, k) for k in ("background", "background_key", "eval_backgrounds")}
+    summary |= dict(skipped_batches=skipped, eval_truncated=0)  # no step cap: every eval episode runs to --episode-length
     write_json(run_dir / "summary.json", summary)
     print(f"wrote {run_dir / 'summary.json'}")
     writer.close()

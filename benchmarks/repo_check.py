@@ -68,14 +68,20 @@ def backgrounds_figure(path: str, key: str, steps: int = 20) -> None:
         plain, mask = env.render(plain=True), env.mask()
         model, physics = env.env.physics.model, env.env.physics
         seg = physics.render(64, 64, camera_id=env.camera, segmentation=True)
-        floor = [i for i in range(model.ngeom) if model.geom_matid[i] >= 0
-                 and model.id2name(model.geom_matid[i], "material") == "grid"]  # fmt: skip
+        floor = [
+            i
+            for i in range(model.ngeom)
+            if model.geom_matid[i] >= 0 and model.id2name(model.geom_matid[i], "material") == "grid"
+        ]
         floor_px = np.isin(seg[..., 0], floor) & (seg[..., 1] == 5)
-        print(f"{task}: {mask.mean():.1%} of the frame replaced; the floor covers {floor_px.mean():.1%}, "
-              f"{1 - mask[floor_px].mean():.1%} of it kept")  # fmt: skip
+        print(
+            f"{task}: {mask.mean():.1%} of the frame replaced; the floor covers {floor_px.mean():.1%}, "
+            f"{1 - mask[floor_px].mean():.1%} of it kept"
+        )
         for row, (img, title) in enumerate(((plain, "plain"), (obs.transpose(1, 2, 0), "composite"), (mask, "mask"))):
-            axes[row, col].imshow(img, cmap="gray" if img.ndim == 2 else None, vmin=0, vmax=1 if img.ndim == 2 else None,
-                                  interpolation="nearest")  # fmt: skip
+            axes[row, col].imshow(
+                img, cmap="gray" if img.ndim == 2 else None, vmin=0, vmax=1 if img.ndim == 2 else None, interpolation="nearest"
+            )
             axes[row, col].set(xticks=[], yticks=[], title=f"{task}\n{title}" if row == 0 else title)
     fig.suptitle(f"repo_plsm.py backgrounds (--background-key {key}); mask: white = video", fontsize=10)
     fig.tight_layout()
@@ -111,8 +117,17 @@ if __name__ == "__main__":
     if not cli.skip_train:
         for name, flag in (("PLSM", "--plsm"), ("RePo", "--no-plsm")):
             if not (runs[name] / "summary.json").exists():
-                cmd = [sys.executable, str(ROOT / "repo_plsm.py"), *CONFIG, flag, "--eval-backgrounds", cli.eval_backgrounds,
-                       *(["--bf16"] if cli.bf16 else []), "--run-dir", str(runs[name])]  # fmt: skip
+                cmd = [
+                    sys.executable,
+                    str(ROOT / "repo_plsm.py"),
+                    *CONFIG,
+                    flag,
+                    "--eval-backgrounds",
+                    cli.eval_backgrounds,
+                    *(["--bf16"] if cli.bf16 else []),
+                    "--run-dir",
+                    str(runs[name]),
+                ]
                 subprocess.run(cmd, check=True, env={**os.environ})
     random_returns = random_policy_returns(cli.random_episodes, cli.eval_backgrounds) if cli.random_episodes else []
     if random_returns:
@@ -121,8 +136,10 @@ if __name__ == "__main__":
     for name, run_dir in runs.items():
         s = json.loads((run_dir / "summary.json").read_text())
         tb = curves[name] = scalars(run_dir)
-        print(f"\n{name}: eval curve {[(st, round(r, 1)) for st, r in s['eval_curve']]}, final "
-              f"{s['eval_return_mean']:.1f} +- {s['eval_return_std']:.1f}, wall {s['wall_time_s'] / 60:.1f} min")  # fmt: skip
+        print(
+            f"\n{name}: eval curve {[(st, round(r, 1)) for st, r in s['eval_curve']]}, final "
+            f"{s['eval_return_mean']:.1f} +- {s['eval_return_std']:.1f}, wall {s['wall_time_s'] / 60:.1f} min"
+        )
         print(f"{'key':<28} " + " ".join(f"{st:>9}" for st, _ in tb["losses/reward_loss"]))
         for k in KEYS:
             if k in tb:

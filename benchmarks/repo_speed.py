@@ -111,8 +111,9 @@ class Iteration:
         self.wm = R.WorldModel(args, action_dim).to(device)
         self.actor = R.Actor(args.deter_size + args.stoch_size, args.hidden_size, action_dim).to(device)
         self.value = R.mlp(args.deter_size + args.stoch_size, args.hidden_size, 3, 1).to(device)
-        self.opts = [torch.optim.Adam(m.parameters(), lr) for m, lr in ((self.wm, 3e-4), (self.actor, 8e-5),
-                                                                         (self.value, 8e-5))]  # fmt: skip
+        self.opts = [
+            torch.optim.Adam(m.parameters(), lr) for m, lr in ((self.wm, 3e-4), (self.actor, 8e-5), (self.value, 8e-5))
+        ]
         self.log_lagrange = torch.tensor(np.log(1e-5), device=device, requires_grad=True)
         self.lagrange_opt = torch.optim.Adam([self.log_lagrange], 1e-4)
         self.buffer = R.SequenceBuffer(2000, (3, 64, 64), action_dim)
@@ -190,8 +191,13 @@ def env_step_times(args: R.Args, device, steps: int) -> dict:
     for _ in range(steps):
         env.render()
     composited_ms = (time.perf_counter() - t) / steps * 1e3
-    return {"env_step_ms": agent_ms / 2, "env_step_cpu_ms": agent_cpu_ms / 2, "render_ms": rgb_ms, "mask_ms": mask_ms,
-            "render_composite_ms": composited_ms}  # fmt: skip
+    return {
+        "env_step_ms": agent_ms / 2,
+        "env_step_cpu_ms": agent_cpu_ms / 2,
+        "render_ms": rgb_ms,
+        "mask_ms": mask_ms,
+        "render_composite_ms": composited_ms,
+    }
 
 
 def checkpoint_figures(action_dim: int = 6) -> dict:
@@ -206,8 +212,13 @@ def checkpoint_figures(action_dim: int = 6) -> dict:
             p.grad = torch.zeros_like(p)
     for o in opts.values():
         o.step()  # materialise Adam's moments
-    state = {"world_model": wm.state_dict(), "actor": actor.state_dict(), "value": value.state_dict(),
-             "optimizers": {k: o.state_dict() for k, o in opts.items()}, "rng": R.rng_state()}  # fmt: skip
+    state = {
+        "world_model": wm.state_dict(),
+        "actor": actor.state_dict(),
+        "value": value.state_dict(),
+        "optimizers": {k: o.state_dict() for k, o in opts.items()},
+        "rng": R.rng_state(()),
+    }
     out = {}
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "checkpoint.pt"
@@ -242,49 +253,71 @@ if __name__ == "__main__":
     torch.set_num_threads(cli.threads)
     device = torch.device(cli.device)
     print(f"device {device}, torch {torch.__version__}, {torch.get_num_threads()} threads")
-    args = R.Args(plsm=not cli.no_plsm, probe_decoder=cli.probe_decoder, batch_size=cli.batch_size,
-                  chunk_length=cli.chunk_length)  # fmt: skip
+    args = R.Args(
+        plsm=not cli.no_plsm, probe_decoder=cli.probe_decoder, batch_size=cli.batch_size, chunk_length=cli.chunk_length
+    )
     if not cli.env_only:
         pk = peaks(device)
-        print("peaks in this run: matmul 1024^2 fp32 {matmul_fp32:.0f}, bf16 {matmul_bf16:.0f} GFLOP/s; encoder conv 2 "
-              "(batch 490) fp32 {conv_fp32:.0f}, bf16 {conv_bf16:.0f} GFLOP/s".format(**pk), flush=True)  # fmt: skip
+        print(
+            "peaks in this run: matmul 1024^2 fp32 {matmul_fp32:.0f}, bf16 {matmul_bf16:.0f} GFLOP/s; encoder conv 2 "
+            "(batch 490) fp32 {conv_fp32:.0f}, bf16 {conv_bf16:.0f} GFLOP/s".format(**pk),
+            flush=True,
+        )
         if cli.layout_reps:
             lay = encoder_layouts(device, cli.layout_reps)
-            print(f"encoder forward + backward, batch 490, medians of {cli.layout_reps} interleaved: " + ", ".join(
-                f"{prec} {fmt} {t * 1e3:.0f} ms" for (prec, fmt), t in lay.items()), flush=True)  # fmt: skip
+            print(
+                f"encoder forward + backward, batch 490, medians of {cli.layout_reps} interleaved: "
+                + ", ".join(f"{prec} {fmt} {t * 1e3:.0f} ms" for (prec, fmt), t in lay.items()),
+                flush=True,
+            )
             for prec in ("fp32", "bf16"):
                 print(f"  {prec}: channels_last {lay[prec, 'NCHW'] / lay[prec, 'channels_last']:.2f}x NCHW's speed")
         name = ("RePo (--no-plsm)" if cli.no_plsm else "PLSM") + (" + probe decoder" if cli.probe_decoder else "")
-        print(f"training iteration, {name}, batch {args.batch_size} x {args.chunk_length}, H {args.horizon}: {cli.reps} "
-              "interleaved fp32 / bf16 pairs", flush=True)  # fmt: skip
+        print(
+            f"training iteration, {name}, batch {args.batch_size} x {args.chunk_length}, H {args.horizon}: {cli.reps} "
+            "interleaved fp32 / bf16 pairs",
+            flush=True,
+        )
         it = interleaved_iterations(args, device, cli.reps)
         mm, conv = it["flops"]
         med = {p: statistics.median(it["wall"][p]) for p in ("fp32", "bf16")}
         for prec in ("fp32", "bf16"):
             roofline = mm / (pk[f"matmul_{prec}"] * 1e9) + conv / (pk[f"conv_{prec}"] * 1e9)
-            print(f"  {prec}: median {med[prec]:.2f} s wall (min {min(it['wall'][prec]):.2f}, max "
-                  f"{max(it['wall'][prec]):.2f}), {statistics.median(it['cpu'][prec]):.2f} s CPU; "
-                  f"{mm / 1e9:.0f} GFLOP matmul + {conv / 1e9:.0f} GFLOP conv: {100 * roofline / med[prec]:.0f}% of "
-                  f"this run's {prec} roofline ({roofline:.2f} s)")  # fmt: skip
+            print(
+                f"  {prec}: median {med[prec]:.2f} s wall (min {min(it['wall'][prec]):.2f}, max "
+                f"{max(it['wall'][prec]):.2f}), {statistics.median(it['cpu'][prec]):.2f} s CPU; "
+                f"{mm / 1e9:.0f} GFLOP matmul + {conv / 1e9:.0f} GFLOP conv: {100 * roofline / med[prec]:.0f}% of "
+                f"this run's {prec} roofline ({roofline:.2f} s)"
+            )
         r = it["ratios"]
-        print(f"  bf16 speed-up, same run: {med['fp32'] / med['bf16']:.2f}x (ratio of medians); paired ratios median "
-              f"{statistics.median(r):.2f}x, min {min(r):.2f}x, max {max(r):.2f}x; bf16 faster in "
-              f"{sum(x > 1 for x in r)}/{len(r)} pairs")  # fmt: skip
+        print(
+            f"  bf16 speed-up, same run: {med['fp32'] / med['bf16']:.2f}x (ratio of medians); paired ratios median "
+            f"{statistics.median(r):.2f}x, min {min(r):.2f}x, max {max(r):.2f}x; bf16 faster in "
+            f"{sum(x > 1 for x in r)}/{len(r)} pairs"
+        )
     steps = {prec: env_step_times(replace(args, bf16=prec == "bf16"), device, cli.env_steps) for prec in ("fp32", "bf16")}
     for prec, st in steps.items():
-        print(f"env step, {prec} policy (policy + 2 physics + 1 render + 1 segmentation render + composite) / 2: "
-              f"{st['env_step_ms']:.1f} ms wall ({st['env_step_cpu_ms']:.1f} ms CPU in this process; Mesa renders in "
-              "its own threads)")  # fmt: skip
+        print(
+            f"env step, {prec} policy (policy + 2 physics + 1 render + 1 segmentation render + composite) / 2: "
+            f"{st['env_step_ms']:.1f} ms wall ({st['env_step_cpu_ms']:.1f} ms CPU in this process; Mesa renders in "
+            "its own threads)"
+        )
     st = steps["fp32"]
-    print(f"  render 64x64: {st['render_ms']:.1f} ms; mask (256x256 segmentation, 4x4 blocks): {st['mask_ms']:.1f} "
-          f"ms; render + mask + compositing: {st['render_composite_ms']:.1f} ms")  # fmt: skip
+    print(
+        f"  render 64x64: {st['render_ms']:.1f} ms; mask (256x256 segmentation, 4x4 blocks): {st['mask_ms']:.1f} "
+        f"ms; render + mask + compositing: {st['render_composite_ms']:.1f} ms"
+    )
     if not cli.env_only:
         for prec in ("fp32", "bf16"):
             per_env_step = steps[prec]["env_step_ms"] / 1e3 + med[prec] * 100 / 1000  # 100 iterations per 1000 env steps
-            print(f"projected {name}, {prec}: {per_env_step * 1e4 / 3600:.2f} h per 10k env steps, "
-                  f"{per_env_step * 1e6 / 3600:.0f} h per 1M env steps, evaluation excluded")  # fmt: skip
+            print(
+                f"projected {name}, {prec}: {per_env_step * 1e4 / 3600:.2f} h per 10k env steps, "
+                f"{per_env_step * 1e6 / 3600:.0f} h per 1M env steps, evaluation excluded"
+            )
     if not (cli.skip_checkpoint or cli.env_only):
         c = checkpoint_figures()
-        print(f"checkpoint.pt at the default config: networks + optimisers {c['nets_mb']:.1f} MB in {c['nets_s']:.2f} s; "
-              f"+ full 500k-transition buffer {c['buffer_mb'] / 1024:.2f} GB, about {c['buffer_s']:.0f} s "
-              "to write here")  # fmt: skip
+        print(
+            f"checkpoint.pt at the default config: networks + optimisers {c['nets_mb']:.1f} MB in {c['nets_s']:.2f} s; "
+            f"+ full 500k-transition buffer {c['buffer_mb'] / 1024:.2f} GB, about {c['buffer_s']:.0f} s "
+            "to write here"
+        )

@@ -317,8 +317,9 @@ def test_plsm_path_present_or_absent():
         else:
             assert wm.rssm.fc_input.in_features == 8 + 1
         obs = torch.randint(0, 255, (4, 3, 3, 64, 64), dtype=torch.uint8)
-        terms, stats, (bel, st) = R.model_losses(wm, torch.tensor(0.0), obs, torch.rand(4, 3, 1), torch.rand(4, 3),
-                                                 torch.zeros(4, 3), args)  # fmt: skip
+        terms, stats, (bel, st) = R.model_losses(
+            wm, torch.tensor(0.0), obs, torch.rand(4, 3, 1), torch.rand(4, 3), torch.zeros(4, 3), args
+        )
         assert ("plsm_reg" in terms) == plsm and ("h_norm" in stats) == plsm and bel.shape == (9, 32) and st.shape == (9, 8)
         assert set(terms) >= {"reward_loss", "kl_loss"} and "probe_obs_loss" not in terms
         if plsm:
@@ -360,7 +361,7 @@ BAD_ARGS = [
         dict(learning_starts=16),
         "--learning-starts must be at least 18 (more than --chunk-length 8 x --action-repeat 2 "
         "env steps, so a batch can be sampled), got 16",
-    ),  # fmt: skip
+    ),
     (dict(buffer_size=8), "--buffer-size must be at least 9 (more than --chunk-length 8), got 8"),
     (
         dict(background="procedural", eval_backgrounds="held-out", num_videos=1),  # evaluated on the training video
@@ -369,11 +370,8 @@ BAD_ARGS = [
     (dict(background="davis", background_dir="/nonexistent/davis"), "needs --background-dir pointing to a DAVIS 2017"),
     (dict(background="folder"), "--background folder needs --background-dir pointing to a folder of videos"),
     (dict(background="folder", background_dir=__file__), "pointing to a folder of videos, got " + __file__),  # a file
-    (
-        dict(eval_only=True, checkpoint="/nonexistent/model.pt"),
-        "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt, got /nonexistent/model.pt (no such file)",
-    ),  # fmt: skip
-    (dict(eval_only=True, checkpoint=str(ROOT)), f"got {ROOT} (a directory)"),
+    # a missing --checkpoint file or a folder: read_checkpoint's line (test_every_bad_checkpoint_ends_in_one_line)
+    (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt"),
     (dict(checkpoint="/x/model.pt"), "--checkpoint /x/model.pt is read only with --eval-only (to continue a run: --resume"),
     (
         dict(resume=True, run_dir="/nonexistent/run"),
@@ -411,9 +409,12 @@ def test_memory_estimate_names_the_flag_to_lower():
     with pytest.raises(SystemExit) as err:
         R.check_memory(tiny_args(buffer_size=10**9), 1)  # 11.4 TiB of pixels: numpy's MemoryError before the check
     text = str(err.value)
-    match = re.fullmatch(r"repo_plsm.py: error: this run needs \d+\.\d GiB before activations \(\d+\.\d\dM parameters with "
-                         r"their gradients and Adam state \d+\.\d GiB, --buffer-size 1000000000 \d+\.\d GiB\), more than "
-                         r"this machine's \d+\.\d GiB of memory: lower --buffer-size to at most (\d+)", text)  # fmt: skip
+    match = re.fullmatch(
+        r"repo_plsm.py: error: this run needs \d+\.\d GiB before activations \(\d+\.\d\dM parameters with "
+        r"their gradients and Adam state \d+\.\d GiB, --buffer-size 1000000000 \d+\.\d GiB\), more than "
+        r"this machine's \d+\.\d GiB of memory: lower --buffer-size to at most (\d+)",
+        text,
+    )
     assert match, text
     R.check_memory(tiny_args(buffer_size=int(match[1])), 1)  # the value it names fits
     with pytest.raises(SystemExit, match=r"\(240\d+\.\d\dM parameters .* lower --deter-size, --hidden-size or --stoch-size$"):
@@ -452,6 +453,8 @@ def checkpoint_files(tmp_path_factory) -> dict:
     torch.save({"something": 1}, d / "dict.pt")
     older = {k: 0 for k in R.STATE_KEYS} | {"args": {k: v for k, v in asdict(R.Args()).items() if k != "bf16"}}
     torch.save(older, d / "older.pt")  # an earlier repo_plsm.py's file: its args lack a flag
+    before30 = {k: 0 for k in R.STATE_KEYS if k != "loop"} | {"script": "repo_plsm.py", "args": asdict(R.Args())}
+    torch.save(before30, d / "before30.pt")  # a checkpoint.pt of the script before issue 30: no "loop" key
     version = "not a checkpoint of this version of repo_plsm.py (made by another script or an older version)"
     files = {
         "missing": (d / "missing.pt", "cannot read it (No such file or directory)"),
@@ -461,6 +464,7 @@ def checkpoint_files(tmp_path_factory) -> dict:
         "list": (d / "list.pt", version),
         "dict": (d / "dict.pt", version),
         "older": (d / "older.pt", version),
+        "before30": (d / "before30.pt", version),
     }
     for script, keys in OTHER_FILES.items():
         state = {k: 0 for k in keys} | {"args": asdict(importlib.import_module(script[:-3]).Args())}
@@ -483,6 +487,8 @@ def test_every_bad_checkpoint_ends_in_one_line(checkpoint_files, flag, keys, req
         others = {}
     for i, path in enumerate(others.values() if isinstance(others, dict) else others):
         cases[f"real-{i}"] = (Path(path), None)
+    if flag == "--checkpoint":  # a pre-issue-30 checkpoint.pt still holds what --eval-only reads; only --resume refuses it
+        assert R.read_checkpoint(cases.pop("before30")[0], flag, keys)["script"] == "repo_plsm.py"
     for name, (path, problem) in cases.items():
         with pytest.raises(SystemExit) as err:
             R.read_checkpoint(path, flag, keys)
@@ -508,8 +514,12 @@ def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
     (tmp_path / "file").write_text("")
     ro = read_only_dir(tmp_path)
     under_file, denied = "cannot write to it (Not a directory)", "cannot write to it ("  # (Permission denied), (Operation ...
-    cases = [(tmp_path / "file", "is a file, not a directory"), (tmp_path / "file" / "run", under_file), (ro, denied),
-             (ro / "new" / "run", denied)]  # fmt: skip
+    cases = [
+        (tmp_path / "file", "is a file, not a directory"),
+        (tmp_path / "file" / "run", under_file),
+        (ro, denied),
+        (ro / "new" / "run", denied),
+    ]
     for run_dir, problem in cases:
         with pytest.raises(SystemExit) as err:
             R.make_run_dir(run_dir)
@@ -538,8 +548,9 @@ def test_background_and_cache_paths_fail_in_one_line(tmp_path, monkeypatch, caps
             R.make_envs(tiny_args(background="folder", background_dir=str(folder)))
         assert str(err.value).startswith(f"repo_plsm.py: error: {message}") and "\n" not in str(err.value)
     for cache in (tmp_path / "file" / "c", read_only_dir(tmp_path) / "c"):
-        env, eval_env, n_train, n_eval = R.make_envs(tiny_args(background="procedural", num_videos=2, video_frames=3,
-                                                               data_dir=str(cache)))  # fmt: skip
+        env, eval_env, n_train, n_eval = R.make_envs(
+            tiny_args(background="procedural", num_videos=2, video_frames=3, data_dir=str(cache))
+        )
         assert (n_train, n_eval) == (1, 1) and f"warning: cannot write the dataset cache {cache}" in capsys.readouterr().err
 
     def denied(path, *a, **kw):
@@ -590,6 +601,7 @@ def test_signal_line_names_the_checkpoint_and_the_command(tmp_path, monkeypatch,
         signal.signal(signal.SIGTERM, handlers[1])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", ["corrupt-checkpoint", "unwritable-run-dir", "other-script-resume", "empty-background-dir"])
 def test_bad_input_end_to_end(run_script, tmp_path, case):
     """From the shell: one line, a non-zero exit, no traceback, and no run dir left behind (the videos, envs and the
@@ -654,25 +666,24 @@ def test_a_non_finite_action_ends_in_one_line():
 DIVERGE = [*TINY, "--background", "none", "--total-timesteps", "120", "--beta", "1e300"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("skip", [False, True], ids=["stop", "skip-nonfinite"])
 def test_divergence_ends_in_one_line(run_script, tmp_path, skip):
     """A loss that overflows stops the run at the end of its training phase with one line naming the non-finite
     terms, whichever op meets the NaN first (the NaN weights of the step after used to raise torch's Normal ValueError);
-    with --skip-nonfinite every gradient step is skipped, and the evaluation at 120 stops the run (it exited 0)."""
+    with --skip-nonfinite every gradient step is skipped, and the end of the first phase stops the run (it exited 0)."""
     flags = [*DIVERGE, *(["--skip-nonfinite"] if skip else ["--train-steps", "1"]), "--run-dir", str(tmp_path / "r")]
     proc = run_script("repo_plsm.py", *flags, check=False, timeout=120)
     assert proc.returncode != 0 and "Traceback" not in proc.stderr, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]
     if skip:
         assert last == (
-            "repo_plsm.py: error: --skip-nonfinite skipped all 6 gradient steps (non-finite losses) of the "
-            "evaluation period ending at global_step 120; no checkpoint was written yet (see --checkpoint-freq)"
+            "repo_plsm.py: error: non-finite losses in all 2 steps of the phase at update 2 (global_step=40); "
+            "no checkpoint was written"
         )
     else:
         assert last.startswith("repo_plsm.py: error: non-finite plsm_reg, model_loss, ") and (
-            last.endswith(
-                " in the training phase ending at global_step 40; no checkpoint was written yet (see --checkpoint-freq)"
-            )
+            last.endswith(" (a training phase's mean) at update 1 (global_step=40); no checkpoint was written")
         )
     assert not (tmp_path / "r" / "summary.json").exists()
 
@@ -689,6 +700,7 @@ def plsm_run(run_script, tmp_path_factory):
     return run_dir
 
 
+@pytest.mark.slow
 def test_smoke_plsm(plsm_run):
     s = summary(plsm_run)
     assert s["script"] == "repo_plsm.py" and s["plsm"] is True and s["beta"] == 1e-7 and s["global_step"] == 240
@@ -699,19 +711,35 @@ def test_smoke_plsm(plsm_run):
     assert s["background_key"] == "reference" and s["eval_backgrounds"] == "train" and s["eval_truncated"] == 0
     assert "3 train videos, eval on 3 train ones" in (plsm_run / "stdout.txt").read_text()  # --num-videos 4: 3 + 1 held out
     tb = scalars(plsm_run)
-    for key in ("charts/episodic_return", "charts/episodic_length", "charts/SPS", "losses/reward_loss", "losses/kl_loss",
-                "losses/kl_div", "losses/lagrange_multiplier", "losses/lagrange_loss", "losses/actor_loss",
-                "losses/value_loss", "losses/action_entropy", "losses/plsm_reg", "stats/h_norm", "stats/z_norm",
-                "eval/episodic_return"):  # fmt: skip
+    for key in (
+        "charts/episodic_return",
+        "charts/episodic_length",
+        "charts/SPS",
+        "losses/reward_loss",
+        "losses/kl_loss",
+        "losses/kl_div",
+        "losses/lagrange_multiplier",
+        "losses/lagrange_loss",
+        "losses/actor_loss",
+        "losses/value_loss",
+        "losses/action_entropy",
+        "losses/plsm_reg",
+        "stats/h_norm",
+        "stats/z_norm",
+        "eval/episodic_return",
+    ):
         assert key in tb and all(math.isfinite(v) for v in tb[key]), key
     assert len(tb["losses/reward_loss"]) == 6  # training phases at 40, 80, ..., 240 env steps
     assert tb["charts/episodic_length"][0] == 40 and len(tb["charts/episodic_return"]) == 6
     assert (plsm_run / "checkpoint.pt").is_file() and sorted(p.name for p in (plsm_run / "videos").iterdir()) == [
-        "eval_120.mp4", "eval_240.mp4"]  # fmt: skip
+        "eval_120.mp4",
+        "eval_240.mp4",
+    ]
     assert torch.load(plsm_run / "checkpoint.pt", weights_only=True)["script"] == "repo_plsm.py"
     assert not [p.name for p in plsm_run.rglob(".*")]  # no temporary file of an atomic write (videos included)
 
 
+@pytest.mark.slow
 def test_progress_lines_in_every_long_phase(plsm_run):
     """--progress-interval 0 prints every progress line: each agent step of acting (prefill marked, the whole run's
     ETA once a gradient step is timed), each gradient step of a training phase after the first, each eval step, and
@@ -726,7 +754,8 @@ def test_progress_lines_in_every_long_phase(plsm_run):
     assert re.fullmatch(r"global_step=240 episode=6 episodic_return=\d+\.\d SPS=\d+ run ETA \d+:\d\d:\d\d", acting[-1])
     training = [line for line in out if line.startswith("  gradient step ")]  # --train-steps 2: one line per phase
     assert [line.split(" s/step")[0].rsplit(", ", 1)[0] for line in training] == [
-        f"  gradient step 1/2 at global_step={step}" for step in range(40, 241, 40)]  # fmt: skip
+        f"  gradient step 1/2 at global_step={step}" for step in range(40, 241, 40)
+    ]
     assert all(re.search(r", \d+\.\d s/step, phase ETA \d+:\d\d:\d\d, run ETA \d+:\d\d:\d\d$", line) for line in training)
     evals = [line for line in out if line.startswith("  eval episode ")]
     assert [line.split(",")[1] for line in evals] == [f" env step {t}/40" for t in range(2, 41, 2)] * 2  # at 120, 240
@@ -735,14 +764,19 @@ def test_progress_lines_in_every_long_phase(plsm_run):
     writes = [line for line in out if line.startswith("writing ")]  # --checkpoint-freq 80: at 80 and 160 env steps
     assert [line.rsplit(", run ETA ", 1)[0] for line in writes] == [
         f"writing {plsm_run / 'checkpoint.pt'} with the replay buffer's {n} transitions ({n * 12288 / 2**30:.2f} GiB of "
-        "observations)" for n in (40, 80)]  # fmt: skip
+        "observations)"
+        for n in (40, 80)
+    ]
     assert all(re.search(r", run ETA \d+:\d\d:\d\d$", line) for line in writes)
     results = [line for line in out if line.startswith("eval ")]
     assert [re.fullmatch(r"eval global_step=(\d+): return \d+\.\d \+- 0\.0 over 1 episodes", line)[1] for line in results] == [
-        "120", "240"]  # fmt: skip
+        "120",
+        "240",
+    ]
     assert out[-1] == f"wrote {plsm_run / 'summary.json'}"
 
 
+@pytest.mark.slow
 def test_same_seed_same_numbers(plsm_run, run_script, tmp_path):
     """...and the progress lines change nothing: this run prints only every 10 s."""
     run_script("repo_plsm.py", *TINY, "--run-dir", str(tmp_path / "again"))  # no checkpoints: they draw no randomness
@@ -750,6 +784,7 @@ def test_same_seed_same_numbers(plsm_run, run_script, tmp_path):
     assert {k: a[k] for k in EVAL_KEYS} == {k: b[k] for k in EVAL_KEYS}
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_matches(plsm_run, tmp_path, data_dir):
     import os
 
@@ -775,6 +810,7 @@ def test_sigkill_then_resume_matches(plsm_run, tmp_path, data_dir):
     assert "Traceback" not in refused.stderr
 
 
+@pytest.mark.slow
 def test_smoke_no_plsm_save_model_and_eval_only(run_script, tmp_path):
     run_dir = tmp_path / "repo"
     run_script("repo_plsm.py", *TINY, "--no-plsm", "--save-model", "--background", "none", "--run-dir", str(run_dir))
@@ -786,8 +822,9 @@ def test_smoke_no_plsm_save_model_and_eval_only(run_script, tmp_path):
     assert not any(k.startswith("rssm.query") for k in rssm)
     eval_dir = tmp_path / "eval"
     flags = ["--env", "cartpole-swingup", "--background", "none", "--episode-length", "40", "--eval-episodes", "2"]
-    out = run_script("repo_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), *flags, "--run-dir",
-                     str(eval_dir)).stdout.splitlines()  # fmt: skip
+    out = run_script(
+        "repo_plsm.py", "--eval-only", "--checkpoint", str(run_dir / "model.pt"), *flags, "--run-dir", str(eval_dir)
+    ).stdout.splitlines()
     e = summary(eval_dir)
     assert e["plsm"] is False and e["global_step"] == 240 and len(e["eval_returns"]) == 2 and e["sps"] == 0.0
     assert all(0 <= r <= 40 for r in e["eval_returns"]) and e["eval_curve"] == [[240, e["eval_return_mean"]]]
@@ -799,6 +836,7 @@ def test_smoke_no_plsm_save_model_and_eval_only(run_script, tmp_path):
     ]
 
 
+@pytest.mark.slow
 def test_eval_only_accepts_its_checkpoint_pt(plsm_run, run_script, tmp_path):
     """--eval-only --checkpoint takes a checkpoint.pt as well as a model.pt (the last one plsm_run wrote, at 160)."""
     flags = ["--background", "none", "--episode-length", "40", "--eval-episodes", "1", "--run-dir", str(tmp_path / "e")]
@@ -835,7 +873,8 @@ def test_interrupt_then_resume_matches(plsm_run, tmp_path, data_dir, sig):
     name = signal.Signals(sig).name
     assert code == 128 + sig and "Traceback" not in stderr, stderr
     assert stderr.splitlines() == [
-        f"repo_plsm.py: interrupted by {name}; resume from {run_dir / 'checkpoint.pt'} with: {command}"]  # fmt: skip
+        f"repo_plsm.py: interrupted by {name}; resume from {run_dir / 'checkpoint.pt'} with: {command}"
+    ]
     assert not [p.name for p in run_dir.rglob(".*")]  # nothing half-written
     if sig != signal.SIGINT:
         return
@@ -861,6 +900,7 @@ def test_tanh_normal_entropy_matches_the_sample_estimate():
     torch.testing.assert_close(fast, direct, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow  # bfloat16 on a CPU: tens of seconds on a shared 2-core machine
 def test_bf16_keeps_the_loss_and_fp32_state():
     """--bf16 autocasts the matmuls and convolutions only: the total loss on a fixed batch moves by < 1%, every term
     is fp32, and after an update the master weights, their gradients and Adam's state stay fp32."""
@@ -890,3 +930,12 @@ def test_bf16_keeps_the_loss_and_fp32_state():
         assert opt.state and all(v.dtype == torch.float32 for st in opt.state.values() for k, v in st.items() if k != "step")
     latent = R.act(wm, actor, R.initial_latent(run_args, 1, cpu), obs[0, 0].numpy(), run_args, cpu, explore=False)
     assert all(t.dtype == torch.float32 for t in latent)
+
+
+def test_docs_show_every_plsm_line():
+    """docs/repo_plsm.md's "Every `# PLSM:` line" block is what grep prints, and every marker says what it marks."""
+    lines = [line for line in (ROOT / "repo_plsm.py").read_text().splitlines() if "# PLSM:" in line]
+    assert len(lines) >= 17 and all(line.split("# PLSM:", 1)[1].strip() for line in lines)
+    docs = (ROOT / "docs" / "repo_plsm.md").read_text()
+    block = docs.split("### Every `# PLSM:` line", 1)[1].split("```text\n", 1)[1].split("\n```", 1)[0]
+    assert block.splitlines() == lines
