@@ -1035,7 +1035,7 @@ if __name__ == "__main__":
                     buffer.update_priorities(np_batch["idx"], kl)
                     updates, sums, count = updates + 1, {k: v + sums.get(k, 0.0) for k, v in values.items()}, count + 1
 
-            sps = (global_step - step_base) / (time.time() - start_time)
+            sps = round((global_step - step_base) / (time.time() - start_time), 1)  # 9.97 shows as 10, not 10.0
             if progress.due(force=global_step == args.total_timesteps):  # checked every step: a training step is slow
                 when = f"run ETA {run_eta(args, global_step, learn_since)}"
                 if learn_since is None:  # the random prefill is far faster than training: its own ETA

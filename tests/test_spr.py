@@ -932,7 +932,7 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     out = run_script("spr_plsm.py", *flags, "--run-dir", str(tmp_path / "run")).stdout.splitlines()
     assert not [line for line in out if "nan" in line]
     steps = [line for line in out if line.startswith("global_step=")]
-    speeds = [float(re.match(r"global_step=\d+ SPS=(\d+|\d\.\d) episodic_return=", line)[1]) for line in steps]
+    speeds = [float(re.match(r"global_step=\d+ SPS=(\d\d+|\d\.\d) episodic_return=", line)[1]) for line in steps]
     assert min(speeds) > 0  # SPS < 10 has a decimal: the long runs' 0.5 steps/s is not 0
     assert [int(line.split()[0].removeprefix("global_step=")) for line in steps] == list(range(1, 31))
     prefill = rf" episodic_return=-, ETA {time_left} for the random prefill, run ETA \?$"
