@@ -511,8 +511,8 @@ def step_losses(encoder, transition, obs, next_obs, actions, neg_idx, args: Args
     dtype = next(encoder.parameters()).dtype
     with torch.autocast(obs.device.type, dtype=torch.bfloat16, enabled=args.bf16):  # the loss terms below stay fp32
         z, z_next = encoder(obs).to(dtype), encoder(next_obs).to(dtype)
-        z_pred, h = transition(z, actions)
-    z_pred, h = z_pred.to(dtype), None if h is None else h.to(dtype)
+        z_pred, h = transition(z, actions)  # PLSM: h, the query (None with --no-plsm)
+    z_pred, h = z_pred.to(dtype), None if h is None else h.to(dtype)  # PLSM: h in the loss dtype
     terms = contrastive_loss(z, z_next, z_pred, neg_idx, args.margin, args.hinge, energy_scale)
     return {**terms, **regularizers(z, h, args)}, z, h
 

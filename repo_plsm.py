@@ -788,8 +788,8 @@ def atomic_write(path: Path, write) -> None:
     try:
         write(tmp)
         os.replace(tmp, path)
-    except OSError as err:
-        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror})")
+    except (OSError, RuntimeError) as err:  # torch.save reports a failed write (a full disk) as a RuntimeError
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({getattr(err, 'strerror', None) or err})")
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -830,7 +830,7 @@ def make_run_dir(run_dir: Path) -> None:
     except OSError as err:
         for d in filter(Path.is_dir, created):
             d.rmdir()
-        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
 def stop_on_signals(run_dir: Path) -> None:

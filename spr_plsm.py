@@ -643,7 +643,10 @@ def eval_checkpoint(args: Args) -> tuple[dict, SPRModel]:
         setattr(args, k, ckpt["args"][k])
     if problems := out_of_bounds(args) + ([] if game_name(args.env) else [f"--env {args.env} is not a game here"]):
         fail(f"--checkpoint {path}: holds arguments that no run of {SCRIPT} accepts: {'; '.join(problems)}")
-    if ckpt["num_actions"] != (num_actions := int(make_env(game_name(args.env)).action_space.n)):
+    env = make_env(game_name(args.env))
+    num_actions = int(env.action_space.n)
+    env.close()
+    if ckpt["num_actions"] != num_actions:
         fail(f"--checkpoint {path}: has {ckpt['num_actions']} actions, {game_name(args.env)} {num_actions}")
     model = SPRModel(num_actions, args)
     try:
@@ -819,8 +822,8 @@ def atomic_write(path: Path, write) -> None:
     try:
         write(tmp)
         os.replace(tmp, path)
-    except OSError as err:
-        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror})")
+    except (OSError, RuntimeError) as err:  # torch.save reports a failed write (a full disk) as a RuntimeError
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({getattr(err, 'strerror', None) or err})")
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -1035,7 +1038,7 @@ if __name__ == "__main__":
                     buffer.update_priorities(np_batch["idx"], kl)
                     updates, sums, count = updates + 1, {k: v + sums.get(k, 0.0) for k, v in values.items()}, count + 1
 
-            sps = round((global_step - step_base) / (time.time() - start_time), 1)  # 9.97 shows as 10, not 10.0
+            sps = (global_step - step_base) / (time.time() - start_time)
             if progress.due(force=global_step == args.total_timesteps):  # checked every step: a training step is slow
                 when = f"run ETA {run_eta(args, global_step, learn_since)}"
                 if learn_since is None:  # the random prefill is far faster than training: its own ETA
@@ -1044,7 +1047,8 @@ if __name__ == "__main__":
                     when = f"ETA {prefill} for the random prefill, {when}"
                 terms = "".join(f" {k}={v / count:.4f}" for k, v in sums.items() if "step" not in k)
                 shown = "-" if math.isnan(last_return) else last_return  # no game has ended yet; SPS < 10 with a decimal
-                line = f"global_step={global_step} SPS={sps:.{int(sps < 10)}f} episodic_return={shown}{terms}"
+                shown_sps = round(sps, 1)  # 9.97 shows as 10, not 10.0
+                line = f"global_step={global_step} SPS={shown_sps:.{int(shown_sps < 10)}f} episodic_return={shown}{terms}"
                 print(f"{line}, {when}", flush=True)
             if global_step % args.log_freq == 0 or global_step == args.total_timesteps:
                 writer.add_scalar("charts/SPS", int(sps), global_step)

@@ -423,7 +423,7 @@ class WorldModel(nn.Module):
 
     def __init__(self, obs_dim: int, act_dim: int, args: Args):
         super().__init__()
-        L, M, self.args, self.plsm, self.act_dim = args.latent_dim, args.mlp_dim, args, args.plsm, act_dim
+        L, M, self.args, self.plsm, self.act_dim = args.latent_dim, args.mlp_dim, args, args.plsm, act_dim  # PLSM: the switch
         self._encoder = mlp(obs_dim, max(args.num_enc_layers - 1, 1) * [args.enc_dim], L, simnorm_dim=args.simnorm_dim)
         if args.plsm:  # PLSM: the query network, and dynamics without their own SimNorm
             self._query = mlp(L + act_dim, [M, M], L)  # PLSM: h = f(z, a), a linear last layer so that h can shrink to 0
@@ -854,8 +854,8 @@ def atomic_write(path: Path, write) -> None:
     try:
         write(tmp)
         os.replace(tmp, path)
-    except OSError as err:
-        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror})")
+    except (OSError, RuntimeError) as err:  # torch.save reports a failed write (a full disk) as a RuntimeError
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({getattr(err, 'strerror', None) or err})")
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -889,7 +889,7 @@ def make_run_dir(run_dir: Path) -> None:
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
 def stop_on_signals(run_dir: Path) -> None:

@@ -602,7 +602,7 @@ def check_args(args: Args) -> None:
         problems.append(f"--env {args.env}: lqr's actions are unbounded and its episodes end early; pick another task")
     if E % AR or E // AR <= H:
         problems.append(f"--episode-length {E} must be a multiple of --action-repeat {AR} and longer than --horizon {H} steps")
-    episodes = -(-B // (E // AR - H))  # a full buffer samples without replacement from the steps that can start a window
+    episodes = -(-B // max(E // AR - H, 1))  # a full buffer samples without replacement from the steps that can start a window
     if args.buffer_size < E:
         problems.append(f"--buffer-size {args.buffer_size} must hold one episode ({E} env steps)")
     elif not args.eval_only and replay_capacity(args) < episodes:
@@ -692,8 +692,8 @@ def atomic_write(path: Path, write) -> None:
     try:
         write(tmp)
         os.replace(tmp, path)
-    except OSError as err:
-        fail(f"--run-dir {path.parent}: cannot write {path.name} ({err.strerror})")
+    except (OSError, RuntimeError) as err:  # torch.save reports a failed write (a full disk) as a RuntimeError
+        fail(f"--run-dir {path.parent}: cannot write {path.name} ({getattr(err, 'strerror', None) or err})")
     finally:
         tmp.unlink(missing_ok=True)
 
@@ -711,7 +711,7 @@ def make_run_dir(run_dir: Path) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryFile(dir=run_dir).close()  # can it be written to?
     except OSError as err:
-        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror})")
+        fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
 def stop_on_signals(run_dir: Path) -> None:

@@ -32,7 +32,7 @@ def test_penalty_table_covers_every_script_with_its_own_code():
 
 SCRIPTS = ["cwm_plsm.py", "repo_plsm.py", "spr_plsm.py", "tdmpc2_plsm.py", "tdmpc_plsm.py"]
 # the markers each script has since every line that differs from the baseline was marked, with text (issue 30)
-MIN_PLSM_MARKERS = {"cwm_plsm.py": 31, "repo_plsm.py": 27, "spr_plsm.py": 22, "tdmpc2_plsm.py": 30, "tdmpc_plsm.py": 21}
+MIN_PLSM_MARKERS = {"cwm_plsm.py": 33, "repo_plsm.py": 27, "spr_plsm.py": 22, "tdmpc2_plsm.py": 31, "tdmpc_plsm.py": 21}
 
 
 def plsm_lines(script: str) -> list[str]:

@@ -288,6 +288,7 @@ BAD_ARGS = [
     ({"learning_starts": -1}, "--learning-starts must be an integer in"),
     ({"eval_episodes": 0}, "--eval-episodes must be an integer in"),
     ({"episode_length": 1001}, "must be a multiple of --action-repeat"),
+    ({"episode_length": 20, "action_repeat": 4, "horizon": 5}, "and longer than --horizon 5 steps"),  # 5 steps: no window
     ({"num_elites": 10_000}, "--num-elites 10000 exceeds"),
     ({"buffer_size": 1000, "total_timesteps": 100_000}, "--total-timesteps and --buffer-size must both be at least 3000"),
     ({"total_timesteps": 1}, r"must both be at least 3000 \(3 episodes, for the windows of one --batch-size 512\), got 1 "),
