@@ -783,7 +783,7 @@ def restore(ckpt: dict, networks: dict, optimizers: dict, log_lagrange, buffer, 
 
 
 def atomic_write(path: Path, write) -> None:
-    """write(tmp), then rename tmp to path: a kill mid-write leaves the old file, an interrupted write removes tmp."""
+    """write(tmp), then rename it to path: a kill mid-write leaves the previous file, an interrupted write no tmp file."""
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")  # the suffix kept: OpenCV picks a video's container by it
     try:
         write(tmp)

@@ -849,7 +849,7 @@ def set_rng_state(state: dict, envs) -> None:
 
 
 def atomic_write(path: Path, write) -> None:
-    """write(tmp), then rename it to path: a kill mid-write leaves the previous file, and no temporary file stays"""
+    """write(tmp), then rename it to path: a kill mid-write leaves the previous file, an interrupted write no tmp file."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         write(tmp)
