@@ -673,6 +673,7 @@ def evaluate(env: DistractingDMC, wm, actor, args: Args, device, global_step: in
 # Run plumbing: argument checks, checkpoints and resume, RNG state, progress, the machine record, outputs
 # ----------------------------------------------------------------------------------------------------------------------
 SCRIPT = Path(__file__).name
+OLDER = f"not a checkpoint of this version of {SCRIPT} (made by another script or an older version)"
 
 
 def fail(message: str):
@@ -684,12 +685,13 @@ def out_of_bounds(args: Args) -> list[str]:
     problems = []
     for name, interval in BOUNDS.items():
         low, high = (float(end) for end in interval[1:-1].split(","))
-        value = getattr(args, name)
-        above = low < value if interval[0] == "(" else low <= value
-        below = value < high if interval[-1] == ")" else value <= high
-        if not (above and below and math.isfinite(value)):
-            kind = "a finite number" if isinstance(value, float) else "an integer"
-            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+        values = getattr(args, name)
+        for value in values if isinstance(values, tuple) else () if values is None else (values,):  # None: resolved later
+            above = low < value if interval[0] == "(" else low <= value
+            below = value < high if interval[-1] == ")" else value <= high
+            if not (above and below and math.isfinite(value)):
+                kind = "a finite number" if isinstance(value, float) else "an integer"
+                problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
     return problems
 
 
@@ -727,7 +729,7 @@ def check_args(args: Args) -> None:
 
 
 def read_checkpoint(path, flag: str, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, path and problem."""
+    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, the path and why."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
@@ -738,14 +740,14 @@ def read_checkpoint(path, flag: str, keys: tuple) -> dict:
     if ckpt.get("script", SCRIPT) != SCRIPT:
         fail(f"{flag} {path}: made by {ckpt['script']}, not {SCRIPT}")
     if set(ckpt.get("args") or ()) != set(asdict(Args())) or any(k not in ckpt for k in keys):
-        fail(f"{flag} {path}: not a checkpoint of this version of {SCRIPT} (made by another script or an older version)")
+        fail(f"{flag} {path}: {OLDER}")
     return ckpt
 
 
 def check_resume(saved: dict, args: Args) -> None:
     """A resume continues the same run: only RESUME_MAY_CHANGE may differ from the checkpoint's arguments."""
-    kept = {k: v for k, v in saved.items() if k not in RESUME_MAY_CHANGE}
-    if changed := [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in kept.items() if getattr(args, k) != v]:
+    fixed = {k: v for k, v in saved.items() if k not in RESUME_MAY_CHANGE}
+    if changed := [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in fixed.items() if getattr(args, k) != v]:
         fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
 
 
@@ -819,35 +821,32 @@ def write_video(path: Path, frames: list) -> None:
 
 
 def make_run_dir(run_dir: Path) -> None:
-    """Create --run-dir and check that it is writable, or stop with one line, removing the folders it created."""
-    if run_dir.exists() and not run_dir.is_dir():
-        fail(f"--run-dir {run_dir}: is a file, not a directory")
-    created = [d for d in (run_dir, *run_dir.parents) if not d.exists()]  # deepest first
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / ".write_test").touch()
         (run_dir / ".write_test").unlink()
     except OSError as err:
-        for d in filter(Path.is_dir, created):
-            d.rmdir()
         fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
-def stop_on_signals(run_dir: Path) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM exit with 128 + the signal (130, 143) and one line naming the checkpoint to resume."""
+def stop_on_signals(run_dir: Path, eval_only: bool) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run at once, exit status 128 + the signal (130, 143), with one line naming
+    the checkpoint to resume from (atomic_write leaves nothing half-written); --eval-only has none to name."""
 
     def stop(signum, frame):
         ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
         if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
             argv += ["--run-dir", str(run_dir)]
         how = "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
-        if ckpt.is_file():
+        if eval_only:
+            how = "--eval-only writes no checkpoint.pt: nothing to resume"
+        elif ckpt.is_file():
             how = f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
         print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
         sys.exit(128 + signum)
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, stop)
 
 
 def check_memory(args: Args, action_dim: int) -> None:
@@ -891,13 +890,13 @@ def set_rng_state(state: dict, envs) -> None:
 
 
 def first_nonfinite(modules: dict) -> str | None:
-    """the name of the first parameter with a NaN or an inf (e.g. "world_model.reward.0.weight"), or None"""
+    """the name of the first parameter with a NaN or an inf (e.g. "model.encoder.0.weight"), or None"""
     return next((f"{m}.{n}" for m, mod in modules.items() for n, p in mod.named_parameters() if not p.isfinite().all()), None)
 
 
-def stop_nonfinite(what: str, updates: int, global_step: int, run_dir: Path) -> None:
+def stop_nonfinite(what: str, update: int, global_step: int, run_dir: Path):
     kept = "checkpoint.pt holds the last good state" if (run_dir / "checkpoint.pt").is_file() else "no checkpoint was written"
-    fail(f"non-finite {what} at update {updates} (global_step={global_step}); {kept}")
+    fail(f"non-finite {what} at update {update} (global_step={global_step}); {kept}")
 
 
 class Progress:
@@ -928,10 +927,8 @@ class RunETA:
 
 
 def hms(seconds: float | None) -> str:
-    if seconds is None or not math.isfinite(seconds):
-        return "?"
-    left = int(max(seconds, 0))
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+    s = int(max(seconds, 0)) if seconds is not None and math.isfinite(seconds) else None
+    return "?" if s is None else f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def eta(done: float, total: float, since: float) -> str:
@@ -940,20 +937,16 @@ def eta(done: float, total: float, since: float) -> str:
 
 
 def machine(device: torch.device, bf16: bool) -> dict:
-    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all
-    match. Printed first, with a warning where --bf16 would be emulated."""
+    """What picks the kernels, and so the last bits of every float (a seed repeats a run only where all match)."""
     cpuinfo = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
-    field = lambda name: next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith(name)), "")
-    isa = [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in field("flags").split()]
-    info = dict(cpu=field("model name") or "unknown", isa=isa, cpu_capability=torch.backends.cpu.get_cpu_capability())
-    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
-    info |= dict(threads=torch.get_num_threads(), torch=torch.__version__, gpu=gpu)
+    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
+    info = {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]}
+    info |= {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads()}
+    info |= {"torch": torch.__version__, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
     print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
     if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
-        print(
-            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-            "than fp32 (measured in the docs)"
-        )
+        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16): --bf16 is emulated, slower than fp32")
     return info
 
 
@@ -968,7 +961,7 @@ if __name__ == "__main__":
     resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS) if args.resume else None
     if resumed:
         check_resume(resumed["args"], args)
-    stop_on_signals(run_dir)  # already here: reading DAVIS's videos takes a while
+    stop_on_signals(run_dir, args.eval_only)  # already here: reading DAVIS's videos takes a while
     # the videos and envs (their own seeded RNGs) and the memory check before the run dir: a bad path leaves nothing
     env, eval_env, n_train_videos, n_eval_videos = make_envs(args)
     action_dim = env.action_dim

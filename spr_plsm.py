@@ -182,6 +182,7 @@ STATE_KEYS = ("args", "model", "target_q", "spr_target", "optimizer", "rng", "en
 # the training loop's own state, saved in checkpoint.pt beside the environment's
 LOOP_KEYS = ("stack", "lives", "life_pos", "ep_return", "ep_length", "last_return", "skipped", "updates", "sums", "count")
 SCRIPT = Path(__file__).name
+OLDER = f"not a checkpoint of this version of {SCRIPT} (made by another script or an older version)"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # the stops that say how to resume
 EPS = 1e-6
 STEP_BYTES = 84 * 84 + 1 + 8 + 4 + 4 + 8  # one replay step: frame, pos, action, reward, done, priority
@@ -672,12 +673,13 @@ def out_of_bounds(args: Args) -> list[str]:
     problems = []
     for name, interval in BOUNDS.items():
         low, high = (float(end) for end in interval[1:-1].split(","))
-        value = getattr(args, name)
-        above = low < value if interval[0] == "(" else low <= value
-        below = value < high if interval[-1] == ")" else value <= high
-        if not (above and below and math.isfinite(value)):
-            kind = "a finite number" if isinstance(value, float) else "an integer"
-            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+        values = getattr(args, name)
+        for value in values if isinstance(values, tuple) else () if values is None else (values,):  # None: resolved later
+            above = low < value if interval[0] == "(" else low <= value
+            below = value < high if interval[-1] == ")" else value <= high
+            if not (above and below and math.isfinite(value)):
+                kind = "a finite number" if isinstance(value, float) else "an integer"
+                problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
     return problems
 
 
@@ -715,31 +717,25 @@ def check_args(args: Args) -> None:
 
 
 def read_checkpoint(path, flag: str, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, the path and the
-    problem."""
+    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, the path and why."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
         fail(f"{flag} {path}: cannot read it ({err.strerror})")
     except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
         fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
-    if made_by not in (None, SCRIPT):
-        fail(f"{flag} {path}: made by {made_by}, not {SCRIPT}")
-    saved = ckpt.get("args") if isinstance(ckpt, dict) else None
-    if not isinstance(saved, dict) or any(k not in ckpt for k in keys) or set(saved) != set(asdict(Args())):
-        fail(f"{flag} {path}: not a checkpoint of this version of {SCRIPT} (made by another script or an older version)")
+    ckpt = ckpt if isinstance(ckpt, dict) else {}
+    if ckpt.get("script", SCRIPT) != SCRIPT:
+        fail(f"{flag} {path}: made by {ckpt['script']}, not {SCRIPT}")
+    if set(ckpt.get("args") or ()) != set(asdict(Args())) or any(k not in ckpt for k in keys):
+        fail(f"{flag} {path}: {OLDER}")
     return ckpt
 
 
 def check_resume(saved: dict, args: Args) -> None:
     """A resume continues the same run: only RESUME_MAY_CHANGE may differ from the checkpoint's arguments."""
-    changed = [
-        f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}"
-        for k, v in saved.items()
-        if k not in RESUME_MAY_CHANGE and getattr(args, k) != v
-    ]
-    if changed:
+    fixed = {k: v for k, v in saved.items() if k not in RESUME_MAY_CHANGE}
+    if changed := [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in fixed.items() if getattr(args, k) != v]:
         fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
 
 
@@ -780,9 +776,8 @@ def restore(ckpt: dict, parts: dict, env) -> tuple:
 
 
 def first_nonfinite(modules: dict) -> str | None:
-    """The name of the first parameter with a NaN or an inf, e.g. model.qnet.encoder.0.weight; None if all are finite."""
-    bad = (f"{m}.{n}" for m, module in modules.items() for n, p in module.named_parameters() if not p.isfinite().all())
-    return next(bad, None)
+    """the name of the first parameter with a NaN or an inf (e.g. "model.encoder.0.weight"), or None"""
+    return next((f"{m}.{n}" for m, mod in modules.items() for n, p in mod.named_parameters() if not p.isfinite().all()), None)
 
 
 def stop_nonfinite(what: str, update: int, global_step: int, run_dir: Path):
@@ -816,8 +811,7 @@ def tensor_bytes(obj) -> int:
 
 
 def atomic_write(path: Path, write) -> None:
-    """write(tmp), then rename it to path: a kill mid-write leaves the previous file intact, and an interrupted write
-    removes its temporary file."""
+    """write(tmp), then rename it to path: a kill mid-write leaves the previous file, an interrupted write no tmp file."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         write(tmp)
@@ -870,23 +864,23 @@ def make_run_dir(run_dir: Path, args: Args) -> None:
         fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
-def stop_on_signals(run_dir: Path) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM end the run with exit status 128 + the signal (130, 143) and one line naming the
-    checkpoint to resume from; atomic_write and save_checkpoint leave nothing half-written."""
+def stop_on_signals(run_dir: Path, eval_only: bool) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run at once, exit status 128 + the signal (130, 143), with one line naming
+    the checkpoint to resume from (atomic_write leaves nothing half-written); --eval-only has none to name."""
 
     def stop(signum, frame):
         ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
         if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
             argv += ["--run-dir", str(run_dir)]
-        how = (
-            f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
-            if ckpt.is_file()
-            else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
-        )
+        how = "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
+        if eval_only:
+            how = "--eval-only writes no checkpoint.pt: nothing to resume"
+        elif ckpt.is_file():
+            how = f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
         print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
         sys.exit(128 + signum)
 
-    for s in STOP_SIGNALS:
+    for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, stop)
 
 
@@ -903,10 +897,8 @@ class Progress:
 
 
 def hms(seconds: float | None) -> str:
-    if seconds is None or not math.isfinite(seconds):
-        return "?"
-    left = int(max(seconds, 0))
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+    s = int(max(seconds, 0)) if seconds is not None and math.isfinite(seconds) else None
+    return "?" if s is None else f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def eta(done: float, total: float, since: float) -> str:
@@ -920,26 +912,16 @@ def run_eta(args: Args, global_step: int, learn_since: tuple | None) -> str:
 
 
 def machine(device: torch.device, bf16: bool) -> dict:
-    """What picks the kernels, and with them the last bits of every float: a seed reproduces a run only where all
-    match. Printed first, with a warning where --bf16 would be emulated."""
-    cpuinfo = Path("/proc/cpuinfo").read_text() if Path("/proc/cpuinfo").exists() else ""
-    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo.splitlines() if line.startswith("model name")), "")
-    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines() if line.startswith("flags")), [])
-    gpu = torch.cuda.get_device_name(device) if device.type == "cuda" else None
-    info = {
-        "cpu": cpu or "unknown",
-        "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
-        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "gpu": gpu,
-    }
+    """What picks the kernels, and so the last bits of every float (a seed repeats a run only where all match)."""
+    cpuinfo = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
+    cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "")
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
+    info = {"cpu": cpu or "unknown", "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags]}
+    info |= {"cpu_capability": torch.backends.cpu.get_cpu_capability(), "threads": torch.get_num_threads()}
+    info |= {"torch": torch.__version__, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
     print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
     if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
-        print(
-            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-            "than fp32 (measured in the docs)"
-        )
+        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16): --bf16 is emulated, slower than fp32")
     return info
 
 
@@ -950,7 +932,7 @@ if __name__ == "__main__":
     game = game_name(args.env)
     run_dir = Path(args.run_dir or f"runs/{game}__{args.exp_name}__{args.seed}__{int(time.time())}")
     make_run_dir(run_dir, args)
-    stop_on_signals(run_dir)
+    stop_on_signals(run_dir, args.eval_only)
     resumed = read_checkpoint(run_dir / "checkpoint.pt", "--resume", STATE_KEYS) if args.resume else None
     if resumed:
         check_resume(resumed["args"], args)

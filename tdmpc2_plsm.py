@@ -716,6 +716,7 @@ def check_memory(args: Args, obs_dim: int, act_dim: int, device: torch.device) -
 # Run plumbing: argument checks, checkpoints and resume, RNG state, progress, the machine record, outputs
 # ----------------------------------------------------------------------------------------------------------------------
 SCRIPT = Path(__file__).name
+OLDER = f"not a checkpoint of this version of {SCRIPT} (made by another script or an older version)"
 
 
 def fail(message: str):
@@ -727,13 +728,13 @@ def out_of_bounds(args: Args) -> list[str]:
     problems = []
     for name, interval in BOUNDS.items():
         low, high = (float(end) for end in interval[1:-1].split(","))
-        if (value := getattr(args, name)) is None:  # not resolved yet: resolve_defaults (or the env) fills it
-            continue
-        above = low < value if interval[0] == "(" else low <= value
-        below = value < high if interval[-1] == ")" else value <= high
-        if not (above and below and math.isfinite(value)):
-            kind = "a finite number" if isinstance(value, float) else "an integer"
-            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+        values = getattr(args, name)
+        for value in values if isinstance(values, tuple) else () if values is None else (values,):  # None: resolved later
+            above = low < value if interval[0] == "(" else low <= value
+            below = value < high if interval[-1] == ")" else value <= high
+            if not (above and below and math.isfinite(value)):
+                kind = "a finite number" if isinstance(value, float) else "an integer"
+                problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
     return problems
 
 
@@ -787,30 +788,25 @@ def check_args(args: Args) -> None:
 
 
 def read_checkpoint(path, flag: str, keys: tuple) -> dict:
-    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, path and problem"""
+    """torch.load a model.pt or checkpoint.pt of this script, or stop with one line naming the flag, the path and why."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (FileNotFoundError, IsADirectoryError, PermissionError) as err:
         fail(f"{flag} {path}: cannot read it ({err.strerror})")
     except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
         fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
-    if made_by not in (None, SCRIPT):
-        fail(f"{flag} {path}: made by {made_by}, not {SCRIPT}")
-    saved = ckpt.get("args") if isinstance(ckpt, dict) else None
-    if not isinstance(saved, dict) or any(k not in ckpt for k in keys) or set(saved) != set(asdict(Args())):
-        fail(f"{flag} {path}: not a checkpoint of this version of {SCRIPT} (made by another script or an older version)")
+    ckpt = ckpt if isinstance(ckpt, dict) else {}
+    if ckpt.get("script", SCRIPT) != SCRIPT:
+        fail(f"{flag} {path}: made by {ckpt['script']}, not {SCRIPT}")
+    if set(ckpt.get("args") or ()) != set(asdict(Args())) or any(k not in ckpt for k in keys):
+        fail(f"{flag} {path}: {OLDER}")
     return ckpt
 
 
 def check_resume(saved: dict, args: Args) -> None:
     """A resume continues the same run: only RESUME_MAY_CHANGE may differ from the checkpoint's arguments."""
-    changed = [
-        f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}"
-        for k, v in saved.items()
-        if k not in RESUME_MAY_CHANGE and getattr(args, k) != v
-    ]
-    if changed:
+    fixed = {k: v for k, v in saved.items() if k not in RESUME_MAY_CHANGE}
+    if changed := [f"--{k.replace('_', '-')} {v} -> {getattr(args, k)}" for k, v in fixed.items() if getattr(args, k) != v]:
         fail("--resume with arguments that differ from the checkpoint's: " + "; ".join(changed))
 
 
@@ -872,7 +868,7 @@ def start_run(args: Args, run_dir: Path, resumed: dict | None) -> SummaryWriter:
     """The run dir (or one line saying why not), the Ctrl-C / SIGTERM handlers, wandb with --track, and TensorBoard,
     which on a resume drops what the stopped run logged after its checkpoint."""
     make_run_dir(run_dir)
-    stop_on_signals(run_dir)
+    stop_on_signals(run_dir, args.eval_only)
     if args.track:
         import wandb
 
@@ -892,28 +888,28 @@ def make_run_dir(run_dir: Path) -> None:
         fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
-def stop_on_signals(run_dir: Path) -> None:
+def stop_on_signals(run_dir: Path, eval_only: bool) -> None:
     """Ctrl-C (SIGINT) and SIGTERM end the run at once, exit status 128 + the signal (130, 143), with one line naming
-    the checkpoint to resume from (atomic_write leaves nothing half-written)."""
+    the checkpoint to resume from (atomic_write leaves nothing half-written); --eval-only has none to name."""
 
     def stop(signum, frame):
         ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
         if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
             argv += ["--run-dir", str(run_dir)]
-        how = (
-            f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
-            if ckpt.is_file()
-            else "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
-        )
+        how = "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
+        if eval_only:
+            how = "--eval-only writes no checkpoint.pt: nothing to resume"
+        elif ckpt.is_file():
+            how = f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
         print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
         sys.exit(128 + signum)
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, stop)
 
 
 def first_nonfinite(modules: dict) -> str | None:
-    """the name of the first parameter with a NaN or an inf (e.g. "model._dynamics.0.weight"), or None"""
+    """the name of the first parameter with a NaN or an inf (e.g. "model.encoder.0.weight"), or None"""
     return next((f"{m}.{n}" for m, mod in modules.items() for n, p in mod.named_parameters() if not p.isfinite().all()), None)
 
 
@@ -929,18 +925,14 @@ class Progress:
         self.interval, self.last = interval, time.time()
 
     def due(self, force: bool = False) -> bool:
-        now = time.time()
-        if force or now - self.last >= self.interval:
-            self.last = now
-            return True
-        return False
+        if due := force or time.time() - self.last >= self.interval:
+            self.last = time.time()
+        return due
 
 
 def hms(seconds: float | None) -> str:
-    if seconds is None or not math.isfinite(seconds):
-        return "?"
-    left = int(max(seconds, 0))
-    return f"{left // 3600}:{left % 3600 // 60:02d}:{left % 60:02d}"
+    s = int(max(seconds, 0)) if seconds is not None and math.isfinite(seconds) else None
+    return "?" if s is None else f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
 def eta(done: float, total: float, since: float) -> str:
@@ -957,7 +949,7 @@ def run_eta(args: Args, global_step: int, plan_since: tuple | None, update_s: fl
 
 
 def machine(device: torch.device, bf16: bool) -> dict:
-    """What picks the kernels, and so the last bits of every float (a seed reproduces a run only where all match)"""
+    """What picks the kernels, and so the last bits of every float (a seed repeats a run only where all match)."""
     cpuinfo = Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []
     cpu = next((line.split(":", 1)[1].strip() for line in cpuinfo if line.startswith("model name")), "")
     flags = next((line.split(":", 1)[1].split() for line in cpuinfo if line.startswith("flags")), [])
@@ -966,10 +958,7 @@ def machine(device: torch.device, bf16: bool) -> dict:
     info |= {"torch": torch.__version__, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
     print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
     if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
-        print(
-            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-            "than fp32 (measured in the docs)"
-        )
+        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16): --bf16 is emulated, slower than fp32")
     return info
 
 
@@ -984,11 +973,11 @@ def write_video(path: Path, frames: list) -> None:
 
 
 def plot_curve(path: Path, curve: list, title: str) -> None:
-    from matplotlib.figure import Figure  # no pyplot: no GUI backend to pick, no global figure to close
+    from matplotlib.figure import Figure  # no pyplot: no GUI backend, nothing to close
 
     fig = Figure(figsize=(5, 3.5), layout="tight")
     ax = fig.subplots()
-    ax.plot([s for s, _ in curve], [r for _, r in curve], marker="o")
+    ax.plot(*zip(*curve), marker="o")
     ax.set(xlabel="env steps", ylabel=f"eval return (mean of {title})")
     ax.grid(alpha=0.3)
     fig.savefig(path, dpi=120)

@@ -18,7 +18,6 @@ import random
 import shlex
 import signal
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -582,14 +581,13 @@ def out_of_bounds(args: Args) -> list[str]:
     problems = []
     for name, interval in BOUNDS.items():
         low, high = (float(end) for end in interval[1:-1].split(","))
-        value = getattr(args, name)
-        if value is None:  # not resolved yet: resolve_defaults fills it
-            continue
-        above = low < value if interval[0] == "(" else low <= value
-        below = value < high if interval[-1] == ")" else value <= high
-        if not (above and below and math.isfinite(value)):
-            kind = "a finite number" if isinstance(value, float) else "an integer"
-            problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
+        values = getattr(args, name)
+        for value in values if isinstance(values, tuple) else () if values is None else (values,):  # None: resolved later
+            above = low < value if interval[0] == "(" else low <= value
+            below = value < high if interval[-1] == ")" else value <= high
+            if not (above and below and math.isfinite(value)):
+                kind = "a finite number" if isinstance(value, float) else "an integer"
+                problems.append(f"--{name.replace('_', '-')} must be {kind} in {interval}, got {value}")
     return problems
 
 
@@ -630,11 +628,10 @@ def read_checkpoint(path, flag: str, keys: tuple) -> dict:
         fail(f"{flag} {path}: cannot read it ({err.strerror})")
     except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
         fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
-    made_by = ckpt.get("script") if isinstance(ckpt, dict) else None
-    if made_by not in (None, SCRIPT):
-        fail(f"{flag} {path}: made by {made_by}, not {SCRIPT}")
-    saved = ckpt.get("args") if isinstance(ckpt, dict) else None
-    if not isinstance(saved, dict) or any(k not in ckpt for k in keys) or set(saved) != set(asdict(Args())):
+    ckpt = ckpt if isinstance(ckpt, dict) else {}
+    if ckpt.get("script", SCRIPT) != SCRIPT:
+        fail(f"{flag} {path}: made by {ckpt['script']}, not {SCRIPT}")
+    if set(ckpt.get("args") or ()) != set(asdict(Args())) or any(k not in ckpt for k in keys):
         fail(f"{flag} {path}: {OLDER}")
     return ckpt
 
@@ -709,31 +706,34 @@ def write_json(path: Path, obj: dict) -> None:
 def make_run_dir(run_dir: Path) -> None:
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        tempfile.TemporaryFile(dir=run_dir).close()  # can it be written to?
+        (run_dir / ".write_test").touch()
+        (run_dir / ".write_test").unlink()
     except OSError as err:
         fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
-def stop_on_signals(run_dir: Path) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM end the run within seconds, exit status 128 + the signal (130, 143), with one line
-    naming the checkpoint to resume from; atomic_write leaves nothing half-written."""
+def stop_on_signals(run_dir: Path, eval_only: bool) -> None:
+    """Ctrl-C (SIGINT) and SIGTERM end the run at once, exit status 128 + the signal (130, 143), with one line naming
+    the checkpoint to resume from (atomic_write leaves nothing half-written); --eval-only has none to name."""
 
     def stop(signum, frame):
         ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]
         if "--run-dir" not in argv and not any(a.startswith("--run-dir=") for a in argv):
             argv += ["--run-dir", str(run_dir)]
         how = "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
-        if ckpt.is_file():
+        if eval_only:
+            how = "--eval-only writes no checkpoint.pt: nothing to resume"
+        elif ckpt.is_file():
             how = f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
         print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
         sys.exit(128 + signum)
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, stop)
 
 
 def first_nonfinite(modules: dict) -> str | None:
-    """the name of the first parameter with a NaN or an inf (e.g. "model._dynamics.0.weight"), or None"""
+    """the name of the first parameter with a NaN or an inf (e.g. "model.encoder.0.weight"), or None"""
     return next((f"{m}.{n}" for m, mod in modules.items() for n, p in mod.named_parameters() if not p.isfinite().all()), None)
 
 
@@ -783,10 +783,7 @@ def machine(device: torch.device, bf16: bool) -> dict:
     info |= {"torch": torch.__version__, "gpu": torch.cuda.get_device_name(device) if device.type == "cuda" else None}
     print("machine: " + ", ".join(f"{k} {' '.join(v) if isinstance(v, list) else v}" for k, v in info.items()))
     if bf16 and device.type == "cpu" and not {"avx512_bf16", "amx_bf16"} & set(info["isa"]):
-        print(
-            "warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16), so --bf16 is emulated and slower "
-            "than fp32 (measured in the docs)"
-        )
+        print("warning: this CPU has no bfloat16 matrix units (avx512_bf16, amx_bf16): --bf16 is emulated, slower than fp32")
     return info
 
 
@@ -859,7 +856,7 @@ if __name__ == "__main__":
             ckpt_state = restore(resumed, "--resume", run_dir / "checkpoint.pt", nets, buffer, (env, eval_env))
             global_step, n_updates, skipped, eval_curve, returns, std_floor, wall_before = ckpt_state
     make_run_dir(run_dir)
-    stop_on_signals(run_dir)
+    stop_on_signals(run_dir, args.eval_only)
     if args.track:
         import wandb
 

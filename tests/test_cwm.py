@@ -603,7 +603,7 @@ def test_interrupt_before_the_first_checkpoint(tmp_path, capsys):
     """In-process: the handler's line when no checkpoint.pt exists yet, and its exit status."""
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
-        C.stop_on_signals(tmp_path)
+        C.stop_on_signals(tmp_path, False)
         with pytest.raises(SystemExit) as err:
             signal.raise_signal(signal.SIGINT)
     finally:

@@ -515,7 +515,7 @@ def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
     ro = read_only_dir(tmp_path)
     under_file, denied = "cannot write to it (Not a directory)", "cannot write to it ("  # (Permission denied), (Operation ...
     cases = [
-        (tmp_path / "file", "is a file, not a directory"),
+        (tmp_path / "file", "cannot write to it (File exists)"),
         (tmp_path / "file" / "run", under_file),
         (ro, denied),
         (ro / "new" / "run", denied),
@@ -582,7 +582,7 @@ def test_signal_line_names_the_checkpoint_and_the_command(tmp_path, monkeypatch,
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     monkeypatch.setattr(sys, "argv", ["repo_plsm.py", "--env", "cartpole-swingup", "--resume"])
     try:
-        R.stop_on_signals(tmp_path)
+        R.stop_on_signals(tmp_path, False)
         with pytest.raises(SystemExit) as err:
             signal.raise_signal(signal.SIGTERM)
         assert err.value.code == 143 and capsys.readouterr().err == (

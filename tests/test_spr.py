@@ -659,7 +659,7 @@ def test_a_failed_or_interrupted_write_leaves_the_old_file_and_no_temporary_one(
 
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     try:
-        S.stop_on_signals(tmp_path)
+        S.stop_on_signals(tmp_path, False)
         with pytest.raises(SystemExit) as err:
             S.save_checkpoint(path, {"buffer": torch.zeros(10 * 2**20)}, CtrlC())
     finally:

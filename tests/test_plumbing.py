@@ -1,0 +1,70 @@
+"""The run plumbing is one idiom per concern, the same text in every script that has the concern (a fix made in one is
+made in all), and those idioms behave alike in every script."""
+
+import ast
+import importlib
+import signal
+import sys
+
+import pytest
+from conftest import ROOT
+
+SCRIPTS = ("tdmpc_plsm.py", "tdmpc2_plsm.py", "spr_plsm.py", "repo_plsm.py", "cwm_plsm.py")
+SHARED = (
+    "fail", "out_of_bounds", "read_checkpoint", "check_resume", "atomic_write", "save_checkpoint", "write_json",
+    "make_run_dir", "stop_on_signals", "first_nonfinite", "stop_nonfinite", "Progress", "hms", "eta", "machine",
+    "write_video", "plot_curve",
+)  # fmt: skip
+# The exceptions are where a script's guarantee needs more, each named with its reason.
+DIFFERS = {
+    ("repo_plsm.py", "atomic_write"): "keeps the suffix in the temporary name: OpenCV picks a video's container by it",
+    ("repo_plsm.py", "write_video"): "upscales the 64x64 observations and writes through atomic_write",
+    ("spr_plsm.py", "save_checkpoint"): "shows progress through a long torch.save and holds a stop signal during it",
+    ("spr_plsm.py", "make_run_dir"): "also refuses a run dir whose summary.json, checkpoint.pt or videos are in the way",
+    ("cwm_plsm.py", "Progress"): "also carries the run's ETA across the evaluation sets",
+}
+
+
+def top_level_sources(script: str) -> dict:
+    text = (ROOT / script).read_text()
+    return {node.name: ast.get_source_segment(text, node) for node in ast.parse(text).body if hasattr(node, "name")}
+
+
+@pytest.mark.parametrize("helper", SHARED)
+def test_plumbing_idiom_is_one_text(helper):
+    sources = {s: top_level_sources(s).get(helper) for s in SCRIPTS}
+    same = {s: src for s, src in sources.items() if src is not None and (s, helper) not in DIFFERS}
+    assert len(same) >= 2, f"{helper}: in fewer than two scripts ({sorted(same)})"
+    first = next(iter(same))
+    assert all(src == same[first] for src in same.values()), {s: src == same[first] for s, src in same.items()}
+    for script, _ in filter(lambda key: key[1] == helper, DIFFERS):  # an exception must still be one
+        assert sources[script] not in (None, same[first]), f"{script}'s {helper} is shared now: drop its DIFFERS entry"
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_stop_signal_says_how_to_resume(script, tmp_path, monkeypatch, capsys):
+    """The one line of Ctrl-C / SIGTERM: no checkpoint yet; the command that resumes from one; --eval-only has none."""
+    module, name = importlib.import_module(script[:-3]), script
+    monkeypatch.setattr(sys, "argv", [name, "--seed", "3", "--resume"])
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    lines = []
+    try:
+        for eval_only, sig in ((False, signal.SIGTERM), (True, signal.SIGINT), (False, signal.SIGINT)):
+            module.stop_on_signals(tmp_path, eval_only)
+            with pytest.raises(SystemExit) as err:
+                signal.raise_signal(sig)
+            lines.append((err.value.code, capsys.readouterr().err))
+            (tmp_path / "checkpoint.pt").write_bytes(b"")  # from the second case on, the run dir holds one
+    finally:
+        signal.signal(signal.SIGINT, handlers[0])
+        signal.signal(signal.SIGTERM, handlers[1])
+    head = f"{name}: interrupted by"
+    assert lines == [
+        (143, f"{head} SIGTERM; no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed\n"),
+        (130, f"{head} SIGINT; --eval-only writes no checkpoint.pt: nothing to resume\n"),
+        (
+            130,
+            f"{head} SIGINT; resume from {tmp_path / 'checkpoint.pt'} with: python {name} --seed 3 --run-dir {tmp_path} "
+            "--resume\n",
+        ),
+    ]
