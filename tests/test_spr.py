@@ -953,3 +953,30 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
     assert len(writes) == size // 2**24 >= 5
     write = r"  writing checkpoint.pt: \d+ of about \d\d MiB, ETA \d+:\d\d:\d\d, run ETA \d+:\d\d:\d\d"
     assert all(re.fullmatch(write, line) for line in writes)
+
+
+def test_learning_check_draws_the_papers_boxing_scores(tmp_path):
+    """benchmarks/learning_check.py on two SPR runs, one finished (summary.json) and one still going (checkpoint.pt
+    only): their eval curves in agent steps, and the paper's per-game means at 100k beside them."""
+    finished, running = tmp_path / "plsm", tmp_path / "spr"
+    finished.mkdir()
+    running.mkdir()
+    summary = {"script": "spr_plsm.py", "args": {"env": "Boxing", "plsm": True}, "eval_curve": [[10000, -3.5], [100000, 21.2]]}
+    (finished / "summary.json").write_text(json.dumps(summary))
+    state = {"script": "spr_plsm.py", "args": {"env": "Boxing", "plsm": False}, "eval_curve": [[10000, 1.25]]}
+    torch.save({**state, "buffer": {"obs": torch.zeros(4, 84, 84, dtype=torch.uint8)}}, running / "checkpoint.pt")
+    out = tmp_path / "boxing.png"
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "learning_check.py"), str(finished), str(running), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert proc.stdout.splitlines() == [
+        "| agent steps | SPR + PLSM (ours) | SPR (ours) | paper at 100k: SPR / SPR + PLSM |",
+        "|---|---|---|---|",
+        "| 10000 | -3.5 | 1.2 |  |",
+        "| 100000 | 21.2 |  | 35.7 / 28.4 |",
+        f"wrote {out}",
+    ]
+    assert out.read_bytes().startswith(b"\x89PNG")

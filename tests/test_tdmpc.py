@@ -384,7 +384,7 @@ def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
     proc = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "benchmarks" / "tdmpc_learning_check.py"),
+            str(ROOT / "benchmarks" / "learning_check.py"),
             str(plsm_run),
             str(plsm_run),
             "--out",

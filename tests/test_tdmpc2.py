@@ -582,7 +582,7 @@ def test_smoke_plsm(plsm_run):
 def test_learning_check_plots_a_run_against_the_reference(plsm_run, tmp_path):
     out = tmp_path / "check.png"
     proc = subprocess.run(
-        [sys.executable, str(ROOT / "benchmarks" / "tdmpc_learning_check.py"), str(plsm_run), "--out", str(out)],
+        [sys.executable, str(ROOT / "benchmarks" / "learning_check.py"), str(plsm_run), "--out", str(out)],
         capture_output=True,
         text=True,
         check=True,
@@ -601,7 +601,7 @@ def test_learning_check_labels_a_bf16_run(plsm_run, tmp_path):
     proc = subprocess.run(
         [
             sys.executable,
-            str(ROOT / "benchmarks" / "tdmpc_learning_check.py"),
+            str(ROOT / "benchmarks" / "learning_check.py"),
             str(tmp_path),
             "--out",
             str(tmp_path / "check.png"),

@@ -1,19 +1,22 @@
-"""The CPU learning checks of tdmpc_plsm.py and tdmpc2_plsm.py: plot runs' eval curves against the reference's;
-prints the points.
+"""The CPU learning checks of tdmpc_plsm.py, tdmpc2_plsm.py and spr_plsm.py: plot runs' eval curves against the
+reference's; prints the points.
 
     python tdmpc_plsm.py --env cartpole-swingup --total-timesteps 100000 --eval-freq 20000 --eval-episodes 5 \\
         --checkpoint-freq 20000 --run-dir runs/learn_cartpole_plsm        # about 1.5 h on 2 idle cores
     python tdmpc_plsm.py --env cartpole-swingup --total-timesteps 100000 --eval-freq 20000 --eval-episodes 5 \\
         --checkpoint-freq 20000 --run-dir runs/learn_cartpole_tdmpc --no-plsm
-    python benchmarks/tdmpc_learning_check.py runs/learn_cartpole_plsm runs/learn_cartpole_tdmpc \\
+    python benchmarks/learning_check.py runs/learn_cartpole_plsm runs/learn_cartpole_tdmpc \\
         --out docs/img/tdmpc_cartpole_check.png
 
-    python benchmarks/tdmpc_learning_check.py runs/walker_plsm runs/walker_tdmpc2 --out docs/img/tdmpc2_walker_check.png
+    python benchmarks/learning_check.py runs/walker_plsm runs/walker_tdmpc2 --out docs/img/tdmpc2_walker_check.png
+    python benchmarks/learning_check.py runs/boxing_plsm runs/boxing_spr --out docs/img/spr_boxing_100k.png
 
-It reads each run's summary.json, or its checkpoint.pt while the run is still going. The reference curves: for
-tdmpc_plsm.py nicklashansen/tdmpc's v1 results CSV for cartpole-swingup (mean over 5 seeds, 10 eval episodes; fact
-sheet "Reference learning curves"); for tdmpc2_plsm.py the 100k-step point of nicklashansen/tdmpc2's walker-walk CSV
-(mean of its 3 seeds, 947.7, 966.7 and 971.3, for the 5M model).
+It reads each run's summary.json, or its checkpoint.pt while the run is still going (memory-mapped: a checkpoint
+with its replay buffer is not read whole). The references: for tdmpc_plsm.py nicklashansen/tdmpc's v1 results CSV
+for cartpole-swingup (mean over 5 seeds, 10 eval episodes; fact sheet "Reference learning curves"); for
+tdmpc2_plsm.py the 100k-step point of nicklashansen/tdmpc2's walker-walk CSV (mean of its 3 seeds, 947.7, 966.7 and
+971.3, for the 5M model); for spr_plsm.py the paper's per-game means at 100k agent steps (benchmarks/
+paper_results.json: SPR as rliable reports it, SPR + PLSM over 5 seeds), drawn as horizontal lines.
 """
 
 import argparse
@@ -33,19 +36,21 @@ REFERENCE = {  # (model, env): (label, points)
     ),
     ("TD-MPC2", "walker-walk"): ("TD-MPC2 CSV, 5M model, 3 seeds", [(100_000, 962)]),
 }
+ATARI = json.loads((Path(__file__).parent / "paper_results.json").read_text())["atari100k"]["games"]
 
 
 def read_run(run_dir: Path) -> tuple[list, str, str, str]:
-    """(eval curve, env, model, label) of a finished or running tdmpc_plsm.py or tdmpc2_plsm.py run."""
+    """(eval curve, env, model, label) of a finished or running tdmpc_plsm.py, tdmpc2_plsm.py or spr_plsm.py run."""
     if (run_dir / "summary.json").exists():
         s = json.loads((run_dir / "summary.json").read_text())
-        curve, args = s["eval_curve"], s["args"]
     elif (run_dir / "checkpoint.pt").exists():
-        ckpt = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True)
-        curve, args = ckpt["eval_curve"], ckpt["args"]
+        s = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True, mmap=True)
     else:
         raise SystemExit(f"error: {run_dir} holds neither summary.json nor checkpoint.pt")
-    model = "TD-MPC2" if "model_size" in args else "TD-MPC"  # only tdmpc2_plsm.py has --model-size
+    curve, args = s["eval_curve"], s["args"]
+    model = {"spr_plsm.py": "SPR", "tdmpc2_plsm.py": "TD-MPC2"}.get(s.get("script"), "TD-MPC")
+    if "model_size" in args:  # only tdmpc2_plsm.py has --model-size (its files before the "script" key)
+        model = "TD-MPC2"
     label = f"{model} + PLSM (ours)" if args["plsm"] else f"{model} (ours)"
     if model == "TD-MPC2":  # the widths, not --model-size, which explicit --mlp-dim / --latent-dim override
         label += f", mlp {args['mlp_dim']}, latent {args['latent_dim']}"
@@ -56,7 +61,7 @@ def read_run(run_dir: Path) -> tuple[list, str, str, str]:
 
 if __name__ == "__main__":
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("run_dirs", type=Path, nargs="+", help="tdmpc_plsm.py run directories of one env")
+    p.add_argument("run_dirs", type=Path, nargs="+", help="run directories of one script and one env")
     p.add_argument("--out", type=Path, default=None, help="the PNG (default: {first run_dir}/learning_check.png)")
     a = p.parse_args()
     runs = [read_run(d) for d in a.run_dirs]
@@ -65,21 +70,29 @@ if __name__ == "__main__":
         raise SystemExit(f"error: the runs are of different scripts or envs: {sorted(kinds)}")
     model, env = kinds.pop()
     ref_label, ref = REFERENCE.get((model, env), ("reference", []))
-    ref = dict(ref)
-    steps = sorted({s for curve, *_ in runs for s, _ in curve})
-    print("| env steps | " + " | ".join(label for *_, label in runs) + f" | {ref_label} |")
+    ref, lines = dict(ref), []
+    if model == "SPR" and env in ATARI:  # the paper's final scores, one line each
+        ref_label, game = "paper at 100k: SPR / SPR + PLSM", ATARI[env]
+        ref, lines = {100_000: f"{game['spr']} / {game['spr_plsm']}"}, [("SPR", game["spr"]), ("SPR + PLSM", game["spr_plsm"])]
+    steps, x_label = sorted({s for curve, *_ in runs for s, _ in curve}), "agent steps" if model == "SPR" else "env steps"
+    print(f"| {x_label} | " + " | ".join(label for *_, label in runs) + f" | {ref_label} |")
     print("|---" * (len(runs) + 2) + "|")
     for step in steps:
         cells = [f"{dict(curve)[step]:.1f}" if step in dict(curve) else "" for curve, *_ in runs]
         print(f"| {step} | " + " | ".join(cells) + f" | {ref.get(step, '')} |")
     fig, ax = plt.subplots(figsize=(5.5, 4.2))
-    for curve, *_, label in runs:
+    for i, (curve, *_, label) in enumerate(runs):
+        color = "tab:blue" if "PLSM" in label else "tab:orange"  # as benchmarks/aggregate.py colours the two variants
         if curve:
-            ax.plot(*zip(*curve), marker="o", label=f"{label}, 1 seed")
-    if ref:
+            ax.plot(*zip(*curve), marker="o", color=color if len(runs) <= 2 else f"C{i}", label=f"{label}, 1 seed")
+    if lines:
+        for (name, score), style in zip(lines, ("--", ":")):
+            ax.axhline(score, ls=style, color="gray", label=f"paper, {name}: {score} (per-game mean at 100k)")
+        ax.set_xlim(0, max(max(steps, default=0), 100_000) * 1.03)
+    elif ref:
         last = max(max(steps, default=0), 100_000)
         ax.plot(*zip(*[(s, r) for s, r in ref.items() if s <= last]), marker="s", ls="--", color="gray", label=ref_label)
-    ax.set(xlabel="env steps", ylabel="eval return", title=env)
+    ax.set(xlabel=x_label, ylabel="eval return", title=env)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.18), fontsize="small")  # below the axes: no curve hides
     fig.tight_layout()
