@@ -2,6 +2,7 @@
 made in all), and those idioms behave alike in every script."""
 
 import ast
+import functools
 import importlib
 import signal
 import sys
@@ -25,9 +26,12 @@ DIFFERS = {
 }
 
 
+@functools.cache
 def top_level_sources(script: str) -> dict:
+    """name -> source lines of each top-level def and class of a script"""
     text = (ROOT / script).read_text()
-    return {node.name: ast.get_source_segment(text, node) for node in ast.parse(text).body if hasattr(node, "name")}
+    lines = text.splitlines()
+    return {n.name: "\n".join(lines[n.lineno - 1 : n.end_lineno]) for n in ast.parse(text).body if hasattr(n, "name")}
 
 
 @pytest.mark.parametrize("helper", SHARED)
