@@ -16,6 +16,7 @@ import random
 import shlex
 import signal
 import sys
+import tempfile
 import time
 import timeit
 from dataclasses import asdict, dataclass, replace
@@ -796,9 +797,9 @@ def read_checkpoint(path, flag: str, keys: tuple) -> dict:
     except Exception as err:  # a corrupt or cut-short file: UnpicklingError, EOFError, RuntimeError, OSError, ...
         fail(f"{flag} {path}: corrupt, or not a checkpoint ({type(err).__name__})")
     ckpt = ckpt if isinstance(ckpt, dict) else {}
-    if ckpt.get("script", SCRIPT) != SCRIPT:
+    if ckpt.get("script") not in (None, SCRIPT):
         fail(f"{flag} {path}: made by {ckpt['script']}, not {SCRIPT}")
-    if set(ckpt.get("args") or ()) != set(asdict(Args())) or any(k not in ckpt for k in keys):
+    if not isinstance(ckpt.get("args"), dict) or set(ckpt["args"]) != set(asdict(Args())) or any(k not in ckpt for k in keys):
         fail(f"{flag} {path}: {OLDER}")
     return ckpt
 
@@ -880,17 +881,19 @@ def start_run(args: Args, run_dir: Path, resumed: dict | None) -> SummaryWriter:
 
 
 def make_run_dir(run_dir: Path) -> None:
+    """Create --run-dir, or stop with one line where it cannot be written to, removing the folders it created."""
+    created = [d for d in (run_dir, *run_dir.parents) if not os.path.exists(d)]  # deepest first; os.path: no raise
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / ".write_test").touch()
-        (run_dir / ".write_test").unlink()
-    except OSError as err:
+        tempfile.TemporaryFile(dir=run_dir).close()  # can it be written to?
+    except OSError as err:  # e.g. read-only, under a file, a name too long
+        for d in filter(os.path.isdir, created):
+            d.rmdir()
         fail(f"--run-dir {run_dir}: cannot write to it ({err.strerror or err})")
 
 
 def stop_on_signals(run_dir: Path, eval_only: bool) -> None:
-    """Ctrl-C (SIGINT) and SIGTERM end the run at once, exit status 128 + the signal (130, 143), with one line naming
-    the checkpoint to resume from (atomic_write leaves nothing half-written); --eval-only has none to name."""
+    """Ctrl-C (SIGINT) and SIGTERM exit with 128 + the signal (130, 143) and one line naming the checkpoint to resume."""
 
     def stop(signum, frame):
         ckpt, argv = run_dir / "checkpoint.pt", [a for a in sys.argv[1:] if a != "--resume"]

@@ -47,16 +47,22 @@ def read_run(run_dir: Path) -> tuple[list, str, str, str]:
         s = torch.load(run_dir / "checkpoint.pt", map_location="cpu", weights_only=True, mmap=True)
     else:
         raise SystemExit(f"error: {run_dir} holds neither summary.json nor checkpoint.pt")
-    curve, args = s["eval_curve"], s["args"]
-    model = {"spr_plsm.py": "SPR", "tdmpc2_plsm.py": "TD-MPC2"}.get(s.get("script"), "TD-MPC")
-    if "model_size" in args:  # only tdmpc2_plsm.py has --model-size (its files before the "script" key)
-        model = "TD-MPC2"
+    models = {"tdmpc_plsm.py": "TD-MPC", "tdmpc2_plsm.py": "TD-MPC2", "spr_plsm.py": "SPR"}
+    if s.get("script") is None:  # files from before the "script" key: only tdmpc2_plsm.py has --model-size
+        s["script"] = "tdmpc2_plsm.py" if "model_size" in s["args"] else "tdmpc_plsm.py"
+    if s["script"] not in models:
+        raise SystemExit(f"error: {run_dir} is a {s['script']} run; this check plots {', '.join(models)} runs")
+    curve, args, model = s["eval_curve"], s["args"], models[s["script"]]
+    env = args["env"]
+    if model == "SPR":  # the game's name as spr_plsm.py reads --env: Boxing, boxing, ALE/Boxing-v5
+        key = env.removeprefix("ALE/").removesuffix("-v5").replace("_", "").lower()
+        env = next((g for g in ATARI if g.lower() == key), env)
     label = f"{model} + PLSM (ours)" if args["plsm"] else f"{model} (ours)"
     if model == "TD-MPC2":  # the widths, not --model-size, which explicit --mlp-dim / --latent-dim override
         label += f", mlp {args['mlp_dim']}, latent {args['latent_dim']}"
     if args.get("bf16"):
         label += ", --bf16"
-    return [(int(s), float(r)) for s, r in curve], args["env"], model, label
+    return [(int(s), float(r)) for s, r in curve], env, model, label
 
 
 if __name__ == "__main__":

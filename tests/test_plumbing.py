@@ -63,6 +63,7 @@ def test_a_stop_signal_says_how_to_resume(script, tmp_path, monkeypatch, capsys)
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
     head = f"{name}: interrupted by"
+    assert (ROOT / script).read_text().count("stop_on_signals(run_dir, args.eval_only)") == 1  # __main__ passes its flag
     assert lines == [
         (143, f"{head} SIGTERM; no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed\n"),
         (130, f"{head} SIGINT; --eval-only writes no checkpoint.pt: nothing to resume\n"),
@@ -72,3 +73,15 @@ def test_a_stop_signal_says_how_to_resume(script, tmp_path, monkeypatch, capsys)
             "--resume\n",
         ),
     ]
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_run_dir_that_cannot_be_made_stops_in_one_line_and_leaves_nothing(script, tmp_path):
+    """A name too long for the file system, under a folder make_run_dir creates first: one line, and that folder gone."""
+    module, run_dir = importlib.import_module(script[:-3]), tmp_path / "made" / ("x" * 300) / "run"
+    if script == "cwm_plsm.py":  # its argument check looks first, and leaves the name to make_run_dir
+        assert module.path_problem(run_dir) is None
+    with pytest.raises(SystemExit) as err:
+        module.make_run_dir(run_dir, *([module.Args()] if script == "spr_plsm.py" else []))
+    assert str(err.value) == f"{script}: error: --run-dir {run_dir}: cannot write to it (File name too long)"
+    assert not list(tmp_path.iterdir())

@@ -519,13 +519,14 @@ def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
         (tmp_path / "file" / "run", under_file),
         (ro, denied),
         (ro / "new" / "run", denied),
+        (tmp_path / "made" / ("x" * 300) / "run", "cannot write to it (File name too long)"),  # "made" is removed again
     ]
     for run_dir, problem in cases:
         with pytest.raises(SystemExit) as err:
             R.make_run_dir(run_dir)
         assert str(err.value).startswith(f"repo_plsm.py: error: --run-dir {run_dir}: {problem}"), str(err.value)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["file", *(["ro"] if ro.parent == tmp_path else [])])
-    assert not (ro / "new").exists() and not (ro / ".write_test").exists()
+    assert not (ro / "new").exists()
     R.make_run_dir(tmp_path / "a" / "b")  # a fresh nested one is made
     assert (tmp_path / "a" / "b").is_dir() and not list((tmp_path / "a" / "b").iterdir())
 

@@ -599,6 +599,7 @@ def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
         (tmp_path / "file" / "run", {}, "cannot write to it (Not a directory)"),
         (ro, {}, "cannot write to it ("),  # (Permission denied), (Read-only file system)
         (ro / "new" / "run", {}, "cannot write to it ("),
+        (tmp_path / "made" / ("x" * 300) / "run", {}, "cannot write to it (File name too long)"),  # "made" is removed
         (tmp_path / "old", {}, "summary.json there is a directory, so this run could not write it"),
         (tmp_path / "old", dict(save_model=True), "summary.json there is a directory"),
     ]
@@ -613,7 +614,7 @@ def test_run_dir_fails_in_one_line_and_leaves_nothing(tmp_path):
             S.make_run_dir(tmp_path / "old", S.Args(**{flag: True}))
         assert str(err.value).startswith(f"spr_plsm.py: error: --run-dir {tmp_path / 'old'}: {problem}"), str(err.value)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["file", "old", *(["ro"] if ro.parent == tmp_path else [])])
-    assert not (ro / "new").exists() and not (ro / ".write_test").exists()
+    assert not (ro / "new").exists()
     S.make_run_dir(tmp_path / "a" / "b", S.Args())  # a fresh nested one is made, empty
     assert (tmp_path / "a" / "b").is_dir() and not list((tmp_path / "a" / "b").iterdir())
 
@@ -957,13 +958,14 @@ def test_progress_lines_in_every_long_phase(run_script, tmp_path):
 
 def test_learning_check_draws_the_papers_boxing_scores(tmp_path):
     """benchmarks/learning_check.py on two SPR runs, one finished (summary.json) and one still going (checkpoint.pt
-    only): their eval curves in agent steps, and the paper's per-game means at 100k beside them."""
+    only, --env as ALE names it): their eval curves in agent steps, the paper's per-game means at 100k beside them;
+    another script's run is refused in one line."""
     finished, running = tmp_path / "plsm", tmp_path / "spr"
     finished.mkdir()
     running.mkdir()
     summary = {"script": "spr_plsm.py", "args": {"env": "Boxing", "plsm": True}, "eval_curve": [[10000, -3.5], [100000, 21.2]]}
     (finished / "summary.json").write_text(json.dumps(summary))
-    state = {"script": "spr_plsm.py", "args": {"env": "Boxing", "plsm": False}, "eval_curve": [[10000, 1.25]]}
+    state = {"script": "spr_plsm.py", "args": {"env": "ALE/Boxing-v5", "plsm": False}, "eval_curve": [[10000, 1.25]]}
     torch.save({**state, "buffer": {"obs": torch.zeros(4, 84, 84, dtype=torch.uint8)}}, running / "checkpoint.pt")
     out = tmp_path / "boxing.png"
     proc = subprocess.run(
@@ -980,3 +982,10 @@ def test_learning_check_draws_the_papers_boxing_scores(tmp_path):
         f"wrote {out}",
     ]
     assert out.read_bytes().startswith(b"\x89PNG")
+    (running / "summary.json").write_text(json.dumps({**summary, "script": "repo_plsm.py"}))  # another script's run
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "learning_check.py"), str(running)], capture_output=True, text=True
+    )
+    assert proc.returncode == 1 and proc.stderr.strip() == (
+        f"error: {running} is a repo_plsm.py run; this check plots tdmpc_plsm.py, tdmpc2_plsm.py, spr_plsm.py runs"
+    )
