@@ -731,6 +731,10 @@ def check_args(args: Args) -> None:
             args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()),
             f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})",
         ),
+        (
+            not (args.resume or args.eval_only) and args.run_dir and os.path.isfile(Path(args.run_dir, "checkpoint.pt")),
+            f"--run-dir {args.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir",
+        ),
         (args.eval_only and args.checkpoint is None, "--eval-only needs --checkpoint: a model.pt or a checkpoint.pt"),
         (args.checkpoint and not args.eval_only, "--checkpoint is read only with --eval-only; to continue a run: --resume"),
         (args.eval_only and args.resume, "--eval-only and --resume exclude each other"),

@@ -723,6 +723,8 @@ def check_args(args: Args) -> None:
          f"--background {a.background} needs --background-dir pointing to {dir_kind}, got {a.background_dir}"),
         (a.resume and (a.run_dir is None or not Path(a.run_dir, "checkpoint.pt").is_file()),
          f"--resume needs --run-dir holding a checkpoint.pt (none in {a.run_dir})"),
+        (not (a.resume or a.eval_only) and a.run_dir and os.path.isfile(Path(a.run_dir, "checkpoint.pt")),
+         f"--run-dir {a.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir"),
         (a.eval_only and ckpt is None, "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt"),
     ]  # fmt: skip
     if problems := problems + [message for bad, message in rules if bad]:

@@ -706,6 +706,8 @@ def check_args(args: Args) -> None:
             problems.append(f"--{name.replace('_', '-')} must be at least {need} ({why}), got {getattr(args, name)}")
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
+    if not (args.resume or args.eval_only) and args.run_dir and os.path.isfile(Path(args.run_dir, "checkpoint.pt")):
+        problems.append(f"--run-dir {args.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir")
     if args.eval_only and args.checkpoint is None:
         problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
     if args.checkpoint is not None and not args.eval_only:

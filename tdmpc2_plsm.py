@@ -780,6 +780,8 @@ def check_args(args: Args) -> None:
         add(f"--vmin {a.vmin} must be below --vmax {a.vmax}")
     if a.resume and (a.run_dir is None or not Path(a.run_dir, "checkpoint.pt").is_file()):
         add(f"--resume needs --run-dir holding a checkpoint.pt (none in {a.run_dir})")
+    if not (a.resume or a.eval_only) and a.run_dir and os.path.isfile(Path(a.run_dir, "checkpoint.pt")):
+        add(f"--run-dir {a.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir")
     if a.eval_only and a.checkpoint is None:
         add("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
     if a.track and importlib.util.find_spec("wandb") is None:

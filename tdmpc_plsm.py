@@ -613,6 +613,8 @@ def check_args(args: Args) -> None:
         problems.append(f"--num-elites {args.num_elites} exceeds the sequences sampled per iteration")
     if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
+    if not (args.resume or args.eval_only) and args.run_dir and os.path.isfile(Path(args.run_dir, "checkpoint.pt")):
+        problems.append(f"--run-dir {args.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir")
     if args.eval_only and args.checkpoint is None:
         problems.append("--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt")
     if args.track and importlib.util.find_spec("wandb") is None:
@@ -653,13 +655,12 @@ def training_state(args, nets: dict, buffer, envs, counters: tuple) -> dict:
 def restore(ckpt: dict, flag: str, path, nets: dict, buffer=None, envs=()) -> list:
     """Load a checkpoint.pt into the run (--eval-only: a model.pt's model alone); returns its COUNTERS."""
     try:
-        nets["model"].load_state_dict(ckpt["model"])
+        for k, net in nets.items():  # the model first (--eval-only: alone)
+            net.load_state_dict(ckpt[k])
     except RuntimeError:  # another layout: the fused heads of the versions before the reference's own networks
         fail(f"{flag} {path}: {OLDER}")
     if buffer is None:
         return []
-    for k, net in nets.items():
-        net.load_state_dict(ckpt[k])
     if ckpt["buffer"] is not None:
         buffer.load_state_dict(ckpt["buffer"])
     set_rng_state(ckpt["rng"], envs)
@@ -768,8 +769,7 @@ def eta(done: float, total: float, since: float) -> str:
 
 
 def run_eta(args: Args, global_step: int, plan_since: tuple | None, update_s: float | None, burst_s: float = 0.0) -> str:
-    """The whole run's time left: at the rate of planned episodes (their updates included) since they began in this
-    process, or before that from the measured time of an update, a plan costing about as much (docs/tdmpc_plsm.md)."""
+    """The run's time left: at the planned steps' rate in this process, else an update's time x 2 per step (see docs)."""
     if plan_since is not None and global_step > plan_since[0]:
         return eta(global_step - plan_since[0], args.total_timesteps - plan_since[0], plan_since[1])
     planned = args.total_timesteps - max(global_step, args.learning_starts)

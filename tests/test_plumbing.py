@@ -85,3 +85,29 @@ def test_a_run_dir_that_cannot_be_made_stops_in_one_line_and_leaves_nothing(scri
         module.make_run_dir(run_dir, *([module.Args()] if script == "spr_plsm.py" else []))
     assert str(err.value) == f"{script}: error: --run-dir {run_dir}: cannot write to it (File name too long)"
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("script", SCRIPTS)
+def test_a_new_run_does_not_overwrite_an_earlier_runs_checkpoint(script, tmp_path, monkeypatch):
+    """A --run-dir holding a checkpoint.pt: --resume continues it; a new training run stops in one line, before any
+    work; without one, --resume stops in one line too."""
+    monkeypatch.setenv("MUJOCO_GL", "disable")  # as the scripts set it before dm_control is imported (no display)
+    module = importlib.import_module(script[:-3])
+
+    def problems(**flags) -> str:
+        args = module.Args(run_dir=str(tmp_path), **flags)
+        args = module.resolve_defaults(args) if hasattr(module, "resolve_defaults") else args
+        try:
+            module.check_args(args)
+        except SystemExit as err:
+            return str(err)
+        return ""
+
+    assert f"--resume needs --run-dir holding a checkpoint.pt (none in {tmp_path})" in problems(resume=True)
+    assert "checkpoint.pt" not in problems()
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    new_run = problems()
+    assert new_run.startswith(f"{script}: error: ") and new_run.endswith(
+        f"--run-dir {tmp_path} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir"
+    ), new_run
+    assert "checkpoint.pt" not in problems(resume=True)
