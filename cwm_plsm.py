@@ -20,6 +20,7 @@ import sys
 import tempfile
 import time
 from dataclasses import asdict, dataclass
+from os.path import exists, isdir, isfile  # not Path.is_file: no traceback on a name too long for the file system
 from pathlib import Path
 from typing import Literal, get_args
 
@@ -690,10 +691,10 @@ def check_args(args: Args) -> None:
     # --copy-action False: the objects the actions name (grid worlds: a // 4, dsprites: a // 8; else none)
     objects = (args.num_objects if grid else 4 if args.env == "dsprites" else 0) if args.copy_action is False else None
     dsprites, movi = args.dsprites_path and Path(args.dsprites_path), args.movi_dir and Path(args.movi_dir)
-    dsprites_why = dsprites and not dsprites.is_file() and ("is a directory" if dsprites.is_dir() else "does not exist")
-    movi_why = args.env == "movi" and movi and not all((movi / split).is_dir() for split in ("train", "validation"))
+    dsprites_why = dsprites and not isfile(dsprites) and ("is a directory" if isdir(dsprites) else "does not exist")
+    movi_why = args.env == "movi" and movi and not all(isdir(movi / split) for split in ("train", "validation"))
     movi_why = movi_why and (
-        "does not exist" if not movi.exists() else "is a file" if movi.is_file() else "lacks train/ or validation/"
+        "does not exist" if not exists(movi) else "is a file" if isfile(movi) else "lacks train/ or validation/"
     )
     data_dir = args.data_dir or datasets.default_data_dir()
     data_why, run_why = path_problem(Path(data_dir), probe=False), args.run_dir and path_problem(Path(args.run_dir))
@@ -728,7 +729,7 @@ def check_args(args: Args) -> None:
             f"{args.env}), got --num-slots {args.num_slots}; pass --copy-action True",
         ),
         (
-            args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()),
+            args.resume and (args.run_dir is None or not os.path.isfile(Path(args.run_dir, "checkpoint.pt"))),
             f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})",
         ),
         (

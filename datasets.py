@@ -112,7 +112,7 @@ def cached(name: str, params: dict, build: Callable[[], Episodes], data_dir: str
     leaves no file behind."""
     key = json.dumps({"name": name, "version": CACHE_VERSION, **params}, sort_keys=True, default=str)
     path = Path(data_dir or default_data_dir()) / f"{name}-{hashlib.sha256(key.encode()).hexdigest()[:16]}.npz"
-    if path.exists():
+    if os.path.exists(path):  # os.path: a name too long for the file system is a miss, not a traceback
         try:
             with np.load(path, allow_pickle=False) as f:
                 factors = f["factors"] if "factors" in f.files else None

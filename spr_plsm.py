@@ -704,7 +704,7 @@ def check_args(args: Args) -> None:
     for name in ("total_timesteps", "buffer_size"):  # the first update needs its data
         if getattr(args, name) < need and not args.eval_only:
             problems.append(f"--{name.replace('_', '-')} must be at least {need} ({why}), got {getattr(args, name)}")
-    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
+    if args.resume and (args.run_dir is None or not os.path.isfile(Path(args.run_dir, "checkpoint.pt"))):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if not (args.resume or args.eval_only) and args.run_dir and os.path.isfile(Path(args.run_dir, "checkpoint.pt")):
         problems.append(f"--run-dir {args.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir")

@@ -778,7 +778,7 @@ def check_args(args: Args) -> None:
         add(f"--log-std-min {a.log_std_min} must be below --log-std-max {a.log_std_max}")
     if a.vmin >= a.vmax:
         add(f"--vmin {a.vmin} must be below --vmax {a.vmax}")
-    if a.resume and (a.run_dir is None or not Path(a.run_dir, "checkpoint.pt").is_file()):
+    if a.resume and (a.run_dir is None or not os.path.isfile(Path(a.run_dir, "checkpoint.pt"))):
         add(f"--resume needs --run-dir holding a checkpoint.pt (none in {a.run_dir})")
     if not (a.resume or a.eval_only) and a.run_dir and os.path.isfile(Path(a.run_dir, "checkpoint.pt")):
         add(f"--run-dir {a.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir")

@@ -611,7 +611,7 @@ def check_args(args: Args) -> None:
         )
     if args.num_elites > args.num_samples + int(args.mixture_coef * args.num_samples):
         problems.append(f"--num-elites {args.num_elites} exceeds the sequences sampled per iteration")
-    if args.resume and (args.run_dir is None or not Path(args.run_dir, "checkpoint.pt").is_file()):
+    if args.resume and (args.run_dir is None or not os.path.isfile(Path(args.run_dir, "checkpoint.pt"))):
         problems.append(f"--resume needs --run-dir holding a checkpoint.pt (none in {args.run_dir})")
     if not (args.resume or args.eval_only) and args.run_dir and os.path.isfile(Path(args.run_dir, "checkpoint.pt")):
         problems.append(f"--run-dir {args.run_dir} holds a checkpoint.pt: resume it (--resume) or pick another --run-dir")

@@ -7,6 +7,10 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+# Headless MuJoCo rendering through Mesa on the CPU, set before any test imports dm_control: it picks its backend once
+# per process, so the first import must get a working one whichever tests run, in whatever order.
+for key, value in {"MUJOCO_GL": "egl", "EGL_PLATFORM": "surfaceless", "GALLIUM_DRIVER": "llvmpipe"}.items():
+    os.environ.setdefault(key, value)
 
 
 @pytest.fixture(scope="session")

@@ -1149,11 +1149,13 @@ def test_every_data_path_ends_in_one_line(tmp_path):
     (d / "empty" / "validation").mkdir()
     (d / "half" / "train").mkdir(parents=True)
     ro = read_only_dir(tmp_path)
-    tiny = dict(train_episodes=2, eval_episodes=2, data_dir=str(d / "cache"))
+    tiny, long = dict(train_episodes=2, eval_episodes=2, data_dir=str(d / "cache")), "x" * 300
     checked = [  # (Args, the message after "cwm_plsm.py: error: ") of check_args
         (dict(dsprites_path=str(d / "no.npz")), f"--dsprites-path {d / 'no.npz'}: does not exist"),
         (dict(dsprites_path=str(d)), f"--dsprites-path {d}: is a directory"),
         (dict(env="movi", movi_dir=str(d / "no")), f"--movi-dir {d / 'no'}: does not exist"),
+        (dict(dsprites_path=str(d / long)), f"--dsprites-path {d / long}: does not exist"),  # a name too long: no OSError
+        (dict(env="movi", movi_dir=str(d / long)), f"--movi-dir {d / long}: does not exist"),
         (dict(env="movi", movi_dir=str(d / "file")), f"--movi-dir {d / 'file'}: is a file"),
         (dict(env="movi", movi_dir=str(d / "half")), f"--movi-dir {d / 'half'}: lacks train/ or validation/"),
         (dict(data_dir=str(d / "file")), f"--data-dir {d / 'file'}: it is a file, not a directory"),

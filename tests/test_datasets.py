@@ -187,7 +187,7 @@ def test_cache_write_is_atomic(tmp_path, monkeypatch):
     assert not list(tmp_path.iterdir())  # no broken cache to be loaded later, and no temporary file either
 
 
-@pytest.mark.parametrize("how", ["read-only", "full", "under-a-file"])
+@pytest.mark.parametrize("how", ["read-only", "full", "under-a-file", "name-too-long"])
 def test_unwritable_cache_keeps_the_data_in_memory(how, tmp_path, monkeypatch, capsys):
     """A cache that cannot be written (was an OSError traceback from the write): the data built is returned, with one
     warning line naming the cache, and nothing is left in the folder."""
@@ -197,6 +197,8 @@ def test_unwritable_cache_keeps_the_data_in_memory(how, tmp_path, monkeypatch, c
     if how == "under-a-file":
         (tmp_path / "file").write_text("")
         data_dir = tmp_path / "file" / "cache"
+    elif how == "name-too-long":  # the file system refuses the name itself: looking for the cache must not raise either
+        data_dir = tmp_path / ("x" * 300)
     else:
         data_dir.mkdir()
         code = errno.EROFS if how == "read-only" else errno.ENOSPC
@@ -213,9 +215,10 @@ def test_unwritable_cache_keeps_the_data_in_memory(how, tmp_path, monkeypatch, c
     assert (
         line.startswith(f"warning: cannot write the dataset cache {data_dir}/shapes-") and "using the data in memory" in line
     )
-    why = {"read-only": "Read-only file system", "full": "No space left on device", "under-a-file": "Not a directory"}[how]
+    why = {"read-only": "Read-only file system", "full": "No space left on device", "under-a-file": "Not a directory"}
+    why = {**why, "name-too-long": "File name too long"}[how]
     assert f"({why})" in line
-    assert not data_dir.exists() or not list(data_dir.iterdir())
+    assert not os.path.exists(data_dir) or not list(data_dir.iterdir())
 
 
 def test_bad_dsprites_file_and_movi_frames_name_the_file(tmp_path):

@@ -7,7 +7,6 @@ this file holds what needs all five scripts: one tiny run of each, made once per
 """
 
 import importlib
-import os
 import shutil
 
 import pytest
@@ -31,7 +30,6 @@ TINY = {
 @pytest.fixture(scope="session")
 def real_files(run_script, tmp_path_factory) -> dict:
     """script -> the run dir of one tiny run with --save-model: its checkpoint.pt and model.pt"""
-    os.environ.setdefault("MUJOCO_GL", "disable")
     runs = {}
     for script, flags in TINY.items():
         runs[script] = tmp_path_factory.mktemp(script[:-3]) / "run"

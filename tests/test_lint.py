@@ -19,8 +19,9 @@ def test_ruff_passes():
 # Issue 30 asks for at most 850 lines (tdmpc, tdmpc2, spr) and 900 (repo, cwm), and run plumbing at most 25% of each
 # file; its first pass reached the figures below without dropping a feature (docs/<script>.md, Measurement log). They
 # are ceilings: lower them as a file shrinks, until they are the issue's. They grew once, by 2-4 lines, for the check
-# that a new run does not overwrite the checkpoint.pt of an earlier one in its --run-dir.
-MAX_LINES = {"tdmpc_plsm.py": 978, "tdmpc2_plsm.py": 1137, "spr_plsm.py": 1084, "repo_plsm.py": 1148, "cwm_plsm.py": 1081}
+# that a new run does not overwrite the checkpoint.pt of an earlier one in its --run-dir, and cwm's by 1 for os.path's
+# checks of its data paths (Path.is_file raises on a name too long for the file system).
+MAX_LINES = {"tdmpc_plsm.py": 978, "tdmpc2_plsm.py": 1137, "spr_plsm.py": 1084, "repo_plsm.py": 1148, "cwm_plsm.py": 1082}
 MAX_PLUMBING_SHARE = {
     "tdmpc_plsm.py": 0.25,
     "tdmpc2_plsm.py": 0.25,

@@ -88,14 +88,13 @@ def test_a_run_dir_that_cannot_be_made_stops_in_one_line_and_leaves_nothing(scri
 
 
 @pytest.mark.parametrize("script", SCRIPTS)
-def test_a_new_run_does_not_overwrite_an_earlier_runs_checkpoint(script, tmp_path, monkeypatch):
+def test_a_new_run_does_not_overwrite_an_earlier_runs_checkpoint(script, tmp_path):
     """A --run-dir holding a checkpoint.pt: --resume continues it; a new training run stops in one line, before any
-    work; without one, --resume stops in one line too."""
-    monkeypatch.setenv("MUJOCO_GL", "disable")  # as the scripts set it before dm_control is imported (no display)
+    work; without one (or with a name too long for the file system), --resume stops in one line too."""
     module = importlib.import_module(script[:-3])
 
-    def problems(**flags) -> str:
-        args = module.Args(run_dir=str(tmp_path), **flags)
+    def problems(run_dir=tmp_path, **flags) -> str:
+        args = module.Args(run_dir=str(run_dir), **flags)
         args = module.resolve_defaults(args) if hasattr(module, "resolve_defaults") else args
         try:
             module.check_args(args)
@@ -104,6 +103,8 @@ def test_a_new_run_does_not_overwrite_an_earlier_runs_checkpoint(script, tmp_pat
         return ""
 
     assert f"--resume needs --run-dir holding a checkpoint.pt (none in {tmp_path})" in problems(resume=True)
+    too_long = tmp_path / ("x" * 300)  # a name the file system refuses: the same line, not an OSError traceback
+    assert f"--resume needs --run-dir holding a checkpoint.pt (none in {too_long})" in problems(too_long, resume=True)
     assert "checkpoint.pt" not in problems()
     (tmp_path / "checkpoint.pt").write_bytes(b"")
     new_run = problems()

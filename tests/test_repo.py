@@ -370,6 +370,7 @@ BAD_ARGS = [
     (dict(background="davis", background_dir="/nonexistent/davis"), "needs --background-dir pointing to a DAVIS 2017"),
     (dict(background="folder"), "--background folder needs --background-dir pointing to a folder of videos"),
     (dict(background="folder", background_dir=__file__), "pointing to a folder of videos, got " + __file__),  # a file
+    (dict(background="davis", background_dir="/" + "x" * 300), "needs --background-dir pointing to a DAVIS"),  # too long
     # a missing --checkpoint file or a folder: read_checkpoint's line (test_every_bad_checkpoint_ends_in_one_line)
     (dict(eval_only=True), "--eval-only needs --checkpoint pointing to a model.pt or checkpoint.pt"),
     (dict(checkpoint="/x/model.pt"), "--checkpoint /x/model.pt is read only with --eval-only (to continue a run: --resume"),

@@ -18,7 +18,6 @@ import tyro
 from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-os.environ.setdefault("MUJOCO_GL", "disable")
 import tdmpc_plsm as T  # noqa: E402
 
 # a few thousand env steps, with tiny seeding, batch and planning: 10-20 s on 2 cores

@@ -19,7 +19,6 @@ import torch.nn.functional as F
 from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-os.environ.setdefault("MUJOCO_GL", "disable")
 import tdmpc2_plsm as T  # noqa: E402
 
 # 200 decisions: 50 random, 50 pretraining updates, 150 planned with one update each; about 10 s on one core
