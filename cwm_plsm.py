@@ -881,7 +881,7 @@ def stop_on_signals(run_dir: Path, eval_only: bool) -> None:
         how = "no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed"
         if eval_only:
             how = "--eval-only writes no checkpoint.pt: nothing to resume"
-        elif ckpt.is_file():
+        elif os.path.isfile(ckpt):  # os.path: no raise on a --run-dir name too long for the file system
             how = f"resume from {ckpt} with: {shlex.join(['python', sys.argv[0], *argv, '--resume'])}"
         print(f"{SCRIPT}: interrupted by {signal.Signals(signum).name}; {how}", file=sys.stderr, flush=True)
         sys.exit(128 + signum)

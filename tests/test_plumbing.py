@@ -47,24 +47,33 @@ def test_plumbing_idiom_is_one_text(helper):
 
 @pytest.mark.parametrize("script", SCRIPTS)
 def test_a_stop_signal_says_how_to_resume(script, tmp_path, monkeypatch, capsys):
-    """The one line of Ctrl-C / SIGTERM: no checkpoint yet; the command that resumes from one; --eval-only has none."""
+    """The one line of Ctrl-C / SIGTERM: no checkpoint yet (also under a --run-dir name too long to be made); the command
+    that resumes from one; --eval-only has none."""
     module, name = importlib.import_module(script[:-3]), script
     monkeypatch.setattr(sys, "argv", [name, "--seed", "3", "--resume"])
     handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     lines = []
     try:
-        for eval_only, sig in ((False, signal.SIGTERM), (True, signal.SIGINT), (False, signal.SIGINT)):
-            module.stop_on_signals(tmp_path, eval_only)
+        cases = [
+            (tmp_path / ("x" * 300), False, signal.SIGTERM),  # repo sets its handler before it makes the run dir
+            (tmp_path, False, signal.SIGTERM),
+            (tmp_path, True, signal.SIGINT),
+            (tmp_path, False, signal.SIGINT),
+        ]
+        for run_dir, eval_only, sig in cases:
+            module.stop_on_signals(run_dir, eval_only)
             with pytest.raises(SystemExit) as err:
                 signal.raise_signal(sig)
             lines.append((err.value.code, capsys.readouterr().err))
-            (tmp_path / "checkpoint.pt").write_bytes(b"")  # from the second case on, the run dir holds one
+            if run_dir == tmp_path:
+                (tmp_path / "checkpoint.pt").write_bytes(b"")  # from the third case on, the run dir holds one
     finally:
         signal.signal(signal.SIGINT, handlers[0])
         signal.signal(signal.SIGTERM, handlers[1])
     head = f"{name}: interrupted by"
     assert (ROOT / script).read_text().count("stop_on_signals(run_dir, args.eval_only)") == 1  # __main__ passes its flag
     assert lines == [
+        (143, f"{head} SIGTERM; no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed\n"),
         (143, f"{head} SIGTERM; no checkpoint.pt was written yet (see --checkpoint-freq), so it cannot be resumed\n"),
         (130, f"{head} SIGINT; --eval-only writes no checkpoint.pt: nothing to resume\n"),
         (
