@@ -415,7 +415,7 @@ class QNetwork(nn.Module):
 
 def conv_block(inp: int, out: int, hidden: int = 64) -> nn.Sequential:
     """Conv3x3 -> ReLU -> BatchNorm -> Conv3x3, the reference TransitionModel with 0 residual blocks."""
-    conv = lambda i, o: nn.Conv2d(i, o, 3, padding=1)  # noqa: E731
+    conv = lambda i, o: nn.Conv2d(i, o, 3, padding=1)
     return nn.Sequential(conv(inp, hidden), nn.ReLU(), nn.BatchNorm2d(hidden), conv(hidden, out))
 
 

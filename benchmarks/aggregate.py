@@ -28,10 +28,10 @@ from typing import Literal
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import tyro  # noqa: E402
-from scipy import stats  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+import tyro
+from scipy import stats
 
 ROOT = Path(__file__).resolve().parents[1]
 PAPER_FILE = ROOT / "benchmarks" / "paper_results.json"

@@ -26,8 +26,8 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
+import matplotlib.pyplot as plt
+import torch
 
 REFERENCE = {  # (model, env): (label, points)
     ("TD-MPC", "cartpole-swingup"): (

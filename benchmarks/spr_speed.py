@@ -35,9 +35,9 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from timing import interleaved  # noqa: E402
+from timing import interleaved
 
-import spr_plsm as S  # noqa: E402
+import spr_plsm as S
 
 
 def peaks(device, repeats: int) -> dict:

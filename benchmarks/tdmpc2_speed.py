@@ -28,9 +28,9 @@ from torch.utils.flop_counter import FlopCounterMode
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from timing import checkpoint_write_figures, interleaved, matmul_peaks, medians  # noqa: E402
+from timing import checkpoint_write_figures, interleaved, matmul_peaks, medians
 
-import tdmpc2_plsm as T  # noqa: E402
+import tdmpc2_plsm as T
 
 
 def hms(seconds: float) -> str:

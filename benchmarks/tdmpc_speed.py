@@ -36,9 +36,9 @@ import torch.nn.functional as F
 
 os.environ.setdefault("MUJOCO_GL", "disable")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from timing import checkpoint_write_figures, timed  # noqa: E402
+from timing import checkpoint_write_figures, timed
 
-import tdmpc_plsm as T  # noqa: E402
+import tdmpc_plsm as T
 
 
 # ---- the reference, restated: tdmpc's helper.py ----

@@ -10,8 +10,8 @@ import pytest
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import aggregate as A  # noqa: E402
-import sweep as S  # noqa: E402
+import aggregate as A
+import sweep as S
 
 PAPER = json.loads((ROOT / "benchmarks" / "paper_results.json").read_text())
 

@@ -9,7 +9,7 @@ import torch
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import cwm_analyses as A  # noqa: E402
+import cwm_analyses as A
 
 C = A.C  # cwm_plsm, as the analyses import it
 

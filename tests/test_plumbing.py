@@ -55,7 +55,7 @@ def test_a_stop_signal_says_how_to_resume(script, tmp_path, monkeypatch, capsys)
     lines = []
     try:
         cases = [
-            (tmp_path / ("x" * 300), False, signal.SIGTERM),  # repo sets its handler before it makes the run dir
+            (tmp_path / ("x" * 300), False, signal.SIGTERM),  # repo and cwm set theirs before they make the run dir
             (tmp_path, False, signal.SIGTERM),
             (tmp_path, True, signal.SIGINT),
             (tmp_path, False, signal.SIGINT),

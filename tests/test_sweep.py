@@ -11,7 +11,7 @@ import tyro
 from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "benchmarks"))
-import sweep as S  # noqa: E402
+import sweep as S
 
 # A stand-in for the Python interpreter: it "runs" a script by recording its argv and writing summary.json into
 # --run-dir (or failing when the flags ask it to), so the pool and the SLURM array are tested without training.

@@ -18,7 +18,7 @@ import tyro
 from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import tdmpc_plsm as T  # noqa: E402
+import tdmpc_plsm as T
 
 # a few thousand env steps, with tiny seeding, batch and planning: 10-20 s on 2 cores
 TINY = ["--env", "cartpole-swingup", "--total-timesteps", "3200", "--learning-starts", "800", "--episode-length", "400",
@@ -101,7 +101,7 @@ def test_the_reference_networks_under_the_reference_names(plsm):
     torch.manual_seed(0)
     model = T.TOLD(5, 2, tiny_args(plsm=plsm))
     shapes = {n: tuple(p.shape) for n, p in model.named_parameters()}
-    mlp = lambda name, i, o: {f"{name}.0.weight": (32, i), f"{name}.2.weight": (32, 32), f"{name}.4.weight": (o, 32)}  # noqa: E731
+    mlp = lambda name, i, o: {f"{name}.0.weight": (32, i), f"{name}.2.weight": (32, 32), f"{name}.4.weight": (o, 32)}
     expected = {
         "_encoder.0.weight": (16, 5),
         "_encoder.2.weight": (8, 16),

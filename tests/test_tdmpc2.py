@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from conftest import ROOT, check_machine
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-import tdmpc2_plsm as T  # noqa: E402
+import tdmpc2_plsm as T
 
 # 200 decisions: 50 random, 50 pretraining updates, 150 planned with one update each; about 10 s on one core
 TINY = ["--env", "cartpole-swingup", "--total-timesteps", "400", "--learning-starts", "100", "--episode-length", "100",
